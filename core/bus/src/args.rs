@@ -1,0 +1,224 @@
+//! Shared command-line flags and the zenoh configuration they produce.
+
+use std::path::PathBuf;
+
+use crate::{Bus, BusError, validate_robot_name};
+
+/// With no endpoints configured, the first fiveshot process on a machine listens here and the
+/// others connect to it (and to each other through zenoh gossip over those links).
+pub const DEFAULT_HUB: &str = "tcp/127.0.0.1:7447";
+
+/// The zenoh node role.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ZenohMode {
+    /// Direct peer-to-peer links; no router needed on one machine.
+    Peer,
+    /// Connect to a `zenohd` router only (lab networks).
+    Client,
+    /// Act as a router (rarely needed: prefer running `zenohd`).
+    Router,
+}
+
+impl ZenohMode {
+    fn as_str(self) -> &'static str {
+        match self {
+            ZenohMode::Peer => "peer",
+            ZenohMode::Client => "client",
+            ZenohMode::Router => "router",
+        }
+    }
+}
+
+/// Bus flags shared by every fiveshot app (flatten into the app's clap struct).
+#[derive(Clone, Debug, clap::Args)]
+pub struct BusArgs {
+    /// Robot name; every key is `fiveshot/<robot>/...`.
+    #[arg(long, env = "FIVESHOT_ROBOT", default_value = "ur3")]
+    pub robot: String,
+    /// zenoh mode.
+    #[arg(long, value_enum, default_value_t = ZenohMode::Peer)]
+    pub mode: ZenohMode,
+    /// Endpoint to connect to, e.g. `tcp/127.0.0.1:7447` or `tls/robot-pc:7447` (repeatable).
+    #[arg(long = "connect", value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// Endpoint to listen on, e.g. `tcp/127.0.0.1:7448` (repeatable).
+    #[arg(long = "listen", value_name = "ENDPOINT")]
+    pub listen: Vec<String>,
+    /// A zenoh JSON5 config file (TLS, authentication, access control, ...). Flags given on the
+    /// command line override its mode and endpoints.
+    #[arg(
+        long = "zenoh-config",
+        env = "FIVESHOT_ZENOH_CONFIG",
+        value_name = "FILE"
+    )]
+    pub zenoh_config: Option<PathBuf>,
+    /// Turn on zenoh multicast scouting (off by default so nothing leaves loopback).
+    #[arg(long)]
+    pub scouting: bool,
+}
+
+impl Default for BusArgs {
+    fn default() -> Self {
+        Self {
+            robot: "ur3".into(),
+            mode: ZenohMode::Peer,
+            connect: Vec::new(),
+            listen: Vec::new(),
+            zenoh_config: None,
+            scouting: false,
+        }
+    }
+}
+
+impl BusArgs {
+    /// Loopback-only flags: listen on `listen` and connect to `connect` (tests, benchmarks).
+    pub fn loopback(robot: &str, listen: Option<u16>, connect: &[u16]) -> Self {
+        Self {
+            robot: robot.into(),
+            listen: listen
+                .map(|p| vec![format!("tcp/127.0.0.1:{p}")])
+                .unwrap_or_default(),
+            connect: connect
+                .iter()
+                .map(|p| format!("tcp/127.0.0.1:{p}"))
+                .collect(),
+            ..Self::default()
+        }
+    }
+
+    /// Whether the user said where to meet (flags or a config file); otherwise the default
+    /// loopback hub is used.
+    fn has_explicit_endpoints(&self) -> bool {
+        !self.connect.is_empty() || !self.listen.is_empty() || self.zenoh_config.is_some()
+    }
+
+    /// The zenoh configuration these flags describe, with `listen` / `connect` overriding.
+    pub fn zenoh_config_with(
+        &self,
+        listen: &[String],
+        connect: &[String],
+    ) -> Result<zenoh::Config, BusError> {
+        let path = self.zenoh_config.clone();
+        let err = |reason: String| BusError::Config {
+            path: path.clone(),
+            reason,
+        };
+        let mut config = match &self.zenoh_config {
+            Some(file) => zenoh::Config::from_file(file).map_err(|e| err(e.to_string()))?,
+            None => {
+                let mut config = zenoh::Config::default();
+                // Without a file, nothing leaves loopback unless asked: no multicast scouting,
+                // SHM initialised at open so the first large frames are not slow.
+                config
+                    .insert_json5("scouting/multicast/enabled", "false")
+                    .map_err(|e| err(e.to_string()))?;
+                config
+                    .insert_json5("transport/shared_memory/mode", "\"init\"")
+                    .map_err(|e| err(e.to_string()))?;
+                config
+            }
+        };
+        let set = |config: &mut zenoh::Config, key: &str, value: String| {
+            config
+                .insert_json5(key, &value)
+                .map_err(|e| err(format!("{key} = {value}: {e}")))
+        };
+        if self.zenoh_config.is_none() || self.mode != ZenohMode::Peer {
+            set(&mut config, "mode", json_string(self.mode.as_str()))?;
+        }
+        if self.scouting {
+            set(&mut config, "scouting/multicast/enabled", "true".into())?;
+        }
+        if !listen.is_empty() {
+            set(&mut config, "listen/endpoints", json_list(listen))?;
+        }
+        if !connect.is_empty() {
+            set(&mut config, "connect/endpoints", json_list(connect))?;
+        }
+        Ok(config)
+    }
+
+    /// Opens the session. With no endpoints configured, becomes the loopback hub on
+    /// [`DEFAULT_HUB`] if it is free, or else listens on an ephemeral loopback port and connects
+    /// to the hub.
+    pub async fn open(&self) -> Result<Bus, BusError> {
+        validate_robot_name(&self.robot)?;
+        if self.has_explicit_endpoints() {
+            let config = self.zenoh_config_with(&self.listen, &self.connect)?;
+            let session = zenoh::open(config)
+                .await
+                .map_err(|e| BusError::Open(e.to_string()))?;
+            return Bus::from_session(session, &self.robot);
+        }
+        let hub = vec![DEFAULT_HUB.to_owned()];
+        let as_hub = self.zenoh_config_with(&hub, &[])?;
+        match zenoh::open(as_hub).await {
+            Ok(session) => {
+                tracing::debug!("bus: listening as the loopback hub on {DEFAULT_HUB}");
+                Bus::from_session(session, &self.robot)
+            }
+            Err(hub_err) => {
+                tracing::debug!("bus: {DEFAULT_HUB} taken ({hub_err}); connecting to it");
+                let ephemeral = vec!["tcp/127.0.0.1:0".to_owned()];
+                let config = self.zenoh_config_with(&ephemeral, &hub)?;
+                let session = zenoh::open(config)
+                    .await
+                    .map_err(|e| BusError::Open(e.to_string()))?;
+                Bus::from_session(session, &self.robot)
+            }
+        }
+    }
+}
+
+fn json_string(s: &str) -> String {
+    serde_json::Value::String(s.to_owned()).to_string()
+}
+
+fn json_list(items: &[String]) -> String {
+    serde_json::Value::Array(
+        items
+            .iter()
+            .map(|s| serde_json::Value::String(s.clone()))
+            .collect(),
+    )
+    .to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_config_keeps_multicast_scouting_off() {
+        let config = BusArgs::default().zenoh_config_with(&[], &[]).unwrap();
+        let json = serde_json::to_value(&config).unwrap();
+        assert_eq!(json["scouting"]["multicast"]["enabled"], false);
+        assert_eq!(json["mode"], "peer");
+    }
+
+    #[test]
+    fn flags_override_endpoints_and_mode() {
+        let args = BusArgs {
+            mode: ZenohMode::Client,
+            scouting: true,
+            ..BusArgs::default()
+        };
+        let config = args
+            .zenoh_config_with(&[], &["tcp/127.0.0.1:9000".into()])
+            .unwrap();
+        let json = serde_json::to_value(&config).unwrap();
+        assert_eq!(json["mode"], "client");
+        assert_eq!(json["scouting"]["multicast"]["enabled"], true);
+        assert_eq!(json["connect"]["endpoints"][0], "tcp/127.0.0.1:9000");
+    }
+
+    #[test]
+    fn missing_config_file_is_named() {
+        let args = BusArgs {
+            zenoh_config: Some("/nonexistent/zenoh.json5".into()),
+            ..BusArgs::default()
+        };
+        let err = args.zenoh_config_with(&[], &[]).unwrap_err().to_string();
+        assert!(err.contains("/nonexistent/zenoh.json5"), "{err}");
+    }
+}

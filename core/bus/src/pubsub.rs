@@ -1,0 +1,240 @@
+//! Typed publishers and subscribers.
+
+use std::marker::PhantomData;
+use std::time::Duration;
+
+use fiveshot_msgs::Message;
+use zenoh::Wait;
+use zenoh::handlers::{FifoChannel, FifoChannelHandler};
+use zenoh::qos::{CongestionControl, Reliability};
+use zenoh::sample::Sample;
+
+use crate::{BusError, Topic};
+
+/// Publishes `M` on one key expression.
+#[derive(Debug)]
+pub struct Publisher<M> {
+    key: String,
+    inner: zenoh::pubsub::Publisher<'static>,
+    _message: PhantomData<fn(M)>,
+}
+
+impl<M: Message> Publisher<M> {
+    pub(crate) async fn declare(
+        session: &zenoh::Session,
+        key: String,
+        topic: &Topic<M>,
+    ) -> Result<Self, BusError> {
+        // Reliable and blocking on congestion: recorders must see every message, and on
+        // loopback a blocked put means a reader is seriously behind. Readers that only want the
+        // latest value (live viewers) bound their own queues.
+        let inner = session
+            .declare_publisher(key.clone())
+            .reliability(Reliability::Reliable)
+            .congestion_control(CongestionControl::Block)
+            .priority(topic.priority())
+            .express(topic.express())
+            .await
+            .map_err(|e| BusError::Zenoh {
+                key: key.clone(),
+                reason: e.to_string(),
+            })?;
+        Ok(Self {
+            key,
+            inner,
+            _message: PhantomData,
+        })
+    }
+
+    /// The full key expression.
+    pub fn key(&self) -> &str {
+        &self.key
+    }
+
+    fn encode(&self, msg: &M) -> Result<Vec<u8>, BusError> {
+        fiveshot_msgs::encode(msg).map_err(|source| BusError::Encode {
+            key: self.key.clone(),
+            source,
+        })
+    }
+
+    fn zenoh_err(&self, e: zenoh::Error) -> BusError {
+        BusError::Zenoh {
+            key: self.key.clone(),
+            reason: e.to_string(),
+        }
+    }
+
+    /// Whether any subscriber on the bus currently matches this key.
+    pub async fn has_subscribers(&self) -> Result<bool, BusError> {
+        let status = self
+            .inner
+            .matching_status()
+            .await
+            .map_err(|e| self.zenoh_err(e))?;
+        Ok(status.matching())
+    }
+
+    /// Waits until a subscriber matches (e.g. the driver is up), or `timeout` passes.
+    pub async fn wait_for_subscribers(&self, timeout: Duration) -> Result<bool, BusError> {
+        let deadline = tokio::time::Instant::now() + timeout;
+        loop {
+            if self.has_subscribers().await? {
+                return Ok(true);
+            }
+            if tokio::time::Instant::now() >= deadline {
+                return Ok(false);
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    }
+
+    /// Publishes one message.
+    pub async fn put(&self, msg: &M) -> Result<(), BusError> {
+        let bytes = self.encode(msg)?;
+        self.inner.put(bytes).await.map_err(|e| self.zenoh_err(e))
+    }
+
+    /// Publishes one message from synchronous code (control loops on their own thread).
+    pub fn put_blocking(&self, msg: &M) -> Result<(), BusError> {
+        let bytes = self.encode(msg)?;
+        self.inner.put(bytes).wait().map_err(|e| self.zenoh_err(e))
+    }
+
+    /// Publishes an already-encoded CDR payload (bridges, replays).
+    pub async fn put_raw(&self, cdr: Vec<u8>) -> Result<(), BusError> {
+        self.inner.put(cdr).await.map_err(|e| self.zenoh_err(e))
+    }
+}
+
+/// A received message with its raw CDR payload (what the recorder writes to MCAP).
+#[derive(Debug, Clone)]
+pub struct Received<M> {
+    pub msg: M,
+    pub cdr: Vec<u8>,
+}
+
+/// Receives `M` from one key expression (or a wildcard) through a bounded FIFO queue.
+#[derive(Debug)]
+pub struct Subscriber<M> {
+    key: String,
+    inner: zenoh::pubsub::Subscriber<FifoChannelHandler<Sample>>,
+    decode_errors: std::sync::atomic::AtomicU64,
+    _message: PhantomData<fn() -> M>,
+}
+
+impl<M: Message> Subscriber<M> {
+    pub(crate) async fn declare(
+        session: &zenoh::Session,
+        key: String,
+        queue_depth: usize,
+    ) -> Result<Self, BusError> {
+        let inner = session
+            .declare_subscriber(key.clone())
+            .with(FifoChannel::new(queue_depth))
+            .await
+            .map_err(|e| BusError::Zenoh {
+                key: key.clone(),
+                reason: e.to_string(),
+            })?;
+        Ok(Self {
+            key,
+            inner,
+            decode_errors: std::sync::atomic::AtomicU64::new(0),
+            _message: PhantomData,
+        })
+    }
+
+    /// The key expression subscribed to.
+    pub fn key(&self) -> &str {
+        &self.key
+    }
+
+    /// Payloads that did not decode so far (each was logged and skipped).
+    pub fn decode_errors(&self) -> u64 {
+        self.decode_errors
+            .load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Decodes one sample; `Err` names the sample's key expression and the expected type.
+    pub fn decode_sample(sample: &Sample) -> Result<Received<M>, BusError> {
+        let cdr = sample.payload().to_bytes().into_owned();
+        match fiveshot_msgs::decode::<M>(&cdr) {
+            Ok(msg) => Ok(Received { msg, cdr }),
+            Err(source) => Err(BusError::Decode {
+                key: sample.key_expr().as_str().to_owned(),
+                source,
+            }),
+        }
+    }
+
+    /// Next sample, decoded or not: `Ok(Err(..))` is a malformed payload (the subscription goes
+    /// on), `Err` means the session closed.
+    pub async fn recv_checked(&self) -> Result<Result<Received<M>, BusError>, BusError> {
+        let sample = self
+            .inner
+            .recv_async()
+            .await
+            .map_err(|_| BusError::Closed {
+                key: self.key.clone(),
+            })?;
+        Ok(Self::decode_sample(&sample))
+    }
+
+    /// Next well-formed message; malformed payloads are logged (key and type) and skipped.
+    /// `None` once the session is closed.
+    pub async fn recv(&self) -> Option<Received<M>> {
+        loop {
+            match self.recv_checked().await {
+                Ok(Ok(received)) => return Some(received),
+                Ok(Err(err)) => self.note_decode_error(&err),
+                Err(_) => return None,
+            }
+        }
+    }
+
+    /// Like [`Self::recv`] for synchronous code, giving up after `timeout`.
+    pub fn recv_timeout(&self, timeout: Duration) -> Result<Option<Received<M>>, BusError> {
+        let deadline = std::time::Instant::now() + timeout;
+        loop {
+            let sample = self
+                .inner
+                .recv_deadline(deadline)
+                .map_err(|_| BusError::Closed {
+                    key: self.key.clone(),
+                })?;
+            match sample {
+                None => return Ok(None),
+                Some(sample) => match Self::decode_sample(&sample) {
+                    Ok(received) => return Ok(Some(received)),
+                    Err(err) => self.note_decode_error(&err),
+                },
+            }
+        }
+    }
+
+    /// Everything queued now, without waiting (control loops drain targets once per cycle).
+    pub fn drain(&self) -> Result<Vec<Received<M>>, BusError> {
+        let mut out = Vec::new();
+        loop {
+            match self.inner.try_recv() {
+                Ok(Some(sample)) => match Self::decode_sample(&sample) {
+                    Ok(received) => out.push(received),
+                    Err(err) => self.note_decode_error(&err),
+                },
+                Ok(None) => return Ok(out),
+                Err(_) => {
+                    return Err(BusError::Closed {
+                        key: self.key.clone(),
+                    });
+                }
+            }
+        }
+    }
+
+    fn note_decode_error(&self, err: &BusError) {
+        self.decode_errors
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        tracing::warn!("skipping malformed message: {err}");
+    }
+}

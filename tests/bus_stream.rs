@@ -1,0 +1,220 @@
+//! Two real zenoh sessions on loopback stream joint states at 500 Hz and two 640x480 rgb8
+//! cameras at 30 Hz: nothing lost, nothing reordered, every payload decodes.
+
+use std::time::Duration;
+
+use fiveshot_bus::{BusArgs, Camera, Subscriber, topics};
+use fiveshot_integration::free_port;
+use fiveshot_msgs::Message;
+use fiveshot_msgs::sensor_msgs::{Image, JointState};
+use fiveshot_msgs::std_msgs::Header;
+
+const SECONDS: u64 = 3;
+const JOINT_RATE_HZ: u64 = 500;
+const TICKS: u64 = SECONDS * JOINT_RATE_HZ;
+/// Every 17th 2 ms tick: 29.4 Hz.
+const FRAME_EVERY: u64 = 17;
+
+fn frame(seq: u64, camera: Camera) -> Image {
+    let offset = if camera == Camera::Front { 0 } else { 101 };
+    let data = (0..640 * 480 * 3)
+        .map(|i| ((seq + offset + i as u64 / 997) % 251) as u8)
+        .collect();
+    Image::rgb8(
+        Header::new(seq as i64, format!("{camera}_camera")),
+        640,
+        480,
+        data,
+    )
+}
+
+async fn collect<M: Message>(
+    sub: Subscriber<M>,
+    expected: u64,
+    seq_of: fn(&M) -> u64,
+) -> Vec<(u64, M)> {
+    let mut out = Vec::new();
+    while (out.len() as u64) < expected {
+        match tokio::time::timeout(Duration::from_secs(10), sub.recv_checked()).await {
+            Ok(Ok(Ok(r))) => out.push((seq_of(&r.msg), r.msg)),
+            Ok(Ok(Err(e))) => panic!("payload did not decode: {e}"),
+            Ok(Err(e)) => panic!("{e}"),
+            Err(_) => break,
+        }
+    }
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn joint_states_and_two_cameras_stream_without_loss() {
+    let port = free_port();
+    let driver = BusArgs::loopback("stream_test", Some(port), &[])
+        .open()
+        .await
+        .unwrap();
+    let reader = BusArgs::loopback("stream_test", None, &[port])
+        .open()
+        .await
+        .unwrap();
+
+    let js_sub = reader.subscriber(&topics::joint_states()).await.unwrap();
+    let front_sub = reader
+        .subscriber(&topics::image(Camera::Front))
+        .await
+        .unwrap();
+    let wrist_sub = reader
+        .subscriber(&topics::image(Camera::Wrist))
+        .await
+        .unwrap();
+    let js_pub = driver.publisher(&topics::joint_states()).await.unwrap();
+    let front_pub = driver
+        .publisher(&topics::image(Camera::Front))
+        .await
+        .unwrap();
+    let wrist_pub = driver
+        .publisher(&topics::image(Camera::Wrist))
+        .await
+        .unwrap();
+    for p in [
+        js_pub
+            .wait_for_subscribers(Duration::from_secs(5))
+            .await
+            .unwrap(),
+        front_pub
+            .wait_for_subscribers(Duration::from_secs(5))
+            .await
+            .unwrap(),
+        wrist_pub
+            .wait_for_subscribers(Duration::from_secs(5))
+            .await
+            .unwrap(),
+    ] {
+        assert!(p, "subscriber not matched within 5 s");
+    }
+
+    let frames = TICKS.div_ceil(FRAME_EVERY);
+    let seq_of_js = |m: &JointState| m.header.stamp.to_nanos() as u64;
+    let seq_of_img = |m: &Image| m.header.stamp.to_nanos() as u64;
+    let js_task = tokio::spawn(collect(js_sub, TICKS, seq_of_js));
+    let front_task = tokio::spawn(collect(front_sub, frames, seq_of_img));
+    let wrist_task = tokio::spawn(collect(wrist_sub, frames, seq_of_img));
+
+    let mut interval = tokio::time::interval(Duration::from_micros(1_000_000 / JOINT_RATE_HZ));
+    interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
+    let names: Vec<String> = (1..=6).map(|i| format!("joint_{i}")).collect();
+    for tick in 0..TICKS {
+        interval.tick().await;
+        let q = tick as f64 * 1e-3;
+        let js = JointState {
+            header: Header::new(tick as i64, "base_link"),
+            name: names.clone(),
+            position: vec![q; 6],
+            velocity: vec![1e-3; 6],
+            effort: vec![0.0; 6],
+        };
+        js_pub.put(&js).await.unwrap();
+        if tick % FRAME_EVERY == 0 {
+            let seq = tick / FRAME_EVERY;
+            front_pub.put(&frame(seq, Camera::Front)).await.unwrap();
+            wrist_pub.put(&frame(seq, Camera::Wrist)).await.unwrap();
+        }
+    }
+
+    let js = js_task.await.unwrap();
+    assert_eq!(js.len() as u64, TICKS, "joint states lost");
+    for (i, (seq, msg)) in js.iter().enumerate() {
+        assert_eq!(*seq, i as u64, "joint states out of order");
+        assert_eq!(msg.position[0], i as f64 * 1e-3);
+    }
+    for (camera, task) in [(Camera::Front, front_task), (Camera::Wrist, wrist_task)] {
+        let got = task.await.unwrap();
+        assert_eq!(got.len() as u64, frames, "{camera} frames lost");
+        for (i, (seq, img)) in got.iter().enumerate() {
+            assert_eq!(*seq, i as u64, "{camera} frames out of order");
+            img.validate().unwrap();
+            assert_eq!(
+                img.data,
+                frame(*seq, camera).data,
+                "{camera} frame {seq} corrupted"
+            );
+        }
+    }
+    driver.close().await.unwrap();
+    reader.close().await.unwrap();
+}
+
+/// A malformed payload on a typed key is reported with the key and type; the subscriber keeps
+/// delivering the next good message.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_payload_names_key_and_type_and_subscription_survives() {
+    let port = free_port();
+    let a = BusArgs::loopback("bad_input", Some(port), &[])
+        .open()
+        .await
+        .unwrap();
+    let b = BusArgs::loopback("bad_input", None, &[port])
+        .open()
+        .await
+        .unwrap();
+    let sub = b.subscriber(&topics::joint_states()).await.unwrap();
+    let publ = a.publisher(&topics::joint_states()).await.unwrap();
+    assert!(
+        publ.wait_for_subscribers(Duration::from_secs(5))
+            .await
+            .unwrap()
+    );
+
+    publ.put_raw(vec![0x00, 0x01, 0x00, 0x00, 0xff])
+        .await
+        .unwrap();
+    let good = JointState {
+        header: Header::new(7, "base_link"),
+        ..JointState::default()
+    };
+    publ.put(&good).await.unwrap();
+
+    let first = tokio::time::timeout(Duration::from_secs(5), sub.recv_checked())
+        .await
+        .unwrap()
+        .unwrap();
+    let err = first.unwrap_err().to_string();
+    assert!(err.contains("fiveshot/bad_input/joint_states"), "{err}");
+    assert!(err.contains("sensor_msgs/msg/JointState"), "{err}");
+    let second = tokio::time::timeout(Duration::from_secs(5), sub.recv())
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(second.msg, good);
+}
+
+/// With no endpoints, the first session becomes the loopback hub on 7447 and the second
+/// connects to it. Runs only where 7447 is free (skips, saying so, otherwise).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn default_flags_meet_on_the_loopback_hub() {
+    if std::net::TcpListener::bind("127.0.0.1:7447").is_err() {
+        eprintln!("127.0.0.1:7447 is in use; skipping the default-hub test");
+        return;
+    }
+    let args = BusArgs {
+        robot: "hub_test".into(),
+        ..BusArgs::default()
+    };
+    let first = args.open().await.unwrap();
+    let second = args.open().await.unwrap();
+    let sub = first.subscriber(&topics::clock()).await.unwrap();
+    let publ = second.publisher(&topics::clock()).await.unwrap();
+    assert!(
+        publ.wait_for_subscribers(Duration::from_secs(5))
+            .await
+            .unwrap()
+    );
+    let clock = fiveshot_msgs::rosgraph_msgs::Clock {
+        clock: fiveshot_msgs::builtin_interfaces::Time { sec: 3, nanosec: 0 },
+    };
+    publ.put(&clock).await.unwrap();
+    let got = tokio::time::timeout(Duration::from_secs(5), sub.recv())
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(got.msg, clock);
+}
