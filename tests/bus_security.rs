@@ -1,6 +1,8 @@
 //! The secure bus sample (docs/security/): TLS, user/password authentication and an access-control
 //! list. Targets from an unauthenticated session or a `viewer` never reach the robot; `teleop`'s do.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers may panic
+
 use std::path::Path;
 use std::time::Duration;
 

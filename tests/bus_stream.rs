@@ -1,6 +1,8 @@
 //! Two real zenoh sessions on loopback stream joint states at 500 Hz and two 640x480 rgb8
 //! cameras at 30 Hz: nothing lost, nothing reordered, every payload decodes.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers may panic
+
 use std::time::Duration;
 
 use fiveshot_bus::{BusArgs, Camera, Subscriber, topics};

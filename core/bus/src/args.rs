@@ -8,6 +8,9 @@ use crate::{Bus, BusError, validate_robot_name};
 /// others connect to it (and to each other through zenoh gossip over those links).
 pub const DEFAULT_HUB: &str = "tcp/127.0.0.1:7447";
 
+/// Where a session listens when nothing else is configured: an ephemeral loopback port.
+const LOOPBACK_EPHEMERAL: &str = "tcp/127.0.0.1:0";
+
 /// The zenoh node role.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum ZenohMode {
@@ -131,6 +134,14 @@ impl BusArgs {
         }
         if !listen.is_empty() {
             set(&mut config, "listen/endpoints", json_list(listen))?;
+        } else if self.zenoh_config.is_none() {
+            // zenoh's own default for peers is `tcp/[::]:0`: every interface, advertised to the
+            // other peers by gossip. Stay on loopback unless the user says otherwise.
+            set(
+                &mut config,
+                "listen/endpoints",
+                json_list(&[LOOPBACK_EPHEMERAL.to_owned()]),
+            )?;
         }
         if !connect.is_empty() {
             set(&mut config, "connect/endpoints", json_list(connect))?;
@@ -159,8 +170,7 @@ impl BusArgs {
             }
             Err(hub_err) => {
                 tracing::debug!("bus: {DEFAULT_HUB} taken ({hub_err}); connecting to it");
-                let ephemeral = vec!["tcp/127.0.0.1:0".to_owned()];
-                let config = self.zenoh_config_with(&ephemeral, &hub)?;
+                let config = self.zenoh_config_with(&[], &hub)?;
                 let session = zenoh::open(config)
                     .await
                     .map_err(|e| BusError::Open(e.to_string()))?;
@@ -194,6 +204,7 @@ mod tests {
         let json = serde_json::to_value(&config).unwrap();
         assert_eq!(json["scouting"]["multicast"]["enabled"], false);
         assert_eq!(json["mode"], "peer");
+        assert_eq!(json["listen"]["endpoints"][0], "tcp/127.0.0.1:0");
     }
 
     #[test]

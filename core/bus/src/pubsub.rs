@@ -58,7 +58,7 @@ impl<M: Message> Publisher<M> {
         })
     }
 
-    fn zenoh_err(&self, e: zenoh::Error) -> BusError {
+    fn zenoh_err(&self, e: &zenoh::Error) -> BusError {
         BusError::Zenoh {
             key: self.key.clone(),
             reason: e.to_string(),
@@ -71,7 +71,7 @@ impl<M: Message> Publisher<M> {
             .inner
             .matching_status()
             .await
-            .map_err(|e| self.zenoh_err(e))?;
+            .map_err(|e| self.zenoh_err(&e))?;
         Ok(status.matching())
     }
 
@@ -92,18 +92,18 @@ impl<M: Message> Publisher<M> {
     /// Publishes one message.
     pub async fn put(&self, msg: &M) -> Result<(), BusError> {
         let bytes = self.encode(msg)?;
-        self.inner.put(bytes).await.map_err(|e| self.zenoh_err(e))
+        self.inner.put(bytes).await.map_err(|e| self.zenoh_err(&e))
     }
 
     /// Publishes one message from synchronous code (control loops on their own thread).
     pub fn put_blocking(&self, msg: &M) -> Result<(), BusError> {
         let bytes = self.encode(msg)?;
-        self.inner.put(bytes).wait().map_err(|e| self.zenoh_err(e))
+        self.inner.put(bytes).wait().map_err(|e| self.zenoh_err(&e))
     }
 
     /// Publishes an already-encoded CDR payload (bridges, replays).
     pub async fn put_raw(&self, cdr: Vec<u8>) -> Result<(), BusError> {
-        self.inner.put(cdr).await.map_err(|e| self.zenoh_err(e))
+        self.inner.put(cdr).await.map_err(|e| self.zenoh_err(&e))
     }
 }
 

@@ -96,6 +96,12 @@ impl<M: Message> Topic<M> {
         }
     }
 
+    /// A topic outside the fiveshot table (tools, benchmarks, extensions), with the QoS of
+    /// small state messages or, with `bulk`, of images.
+    pub fn custom(suffix: impl Into<String>, bulk: bool) -> Self {
+        Self::new(suffix, if bulk { Class::Bulk } else { Class::State })
+    }
+
     /// The part after `fiveshot/<robot>/`.
     pub fn suffix(&self) -> &str {
         &self.suffix

@@ -1,6 +1,8 @@
 //! CDR encoding: golden bytes from the published ROS 2 / OMG CDR layout, round trips, and
 //! malformed input.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers may panic
+
 use fiveshot_msgs::builtin_interfaces::Time;
 use fiveshot_msgs::fiveshot_msgs::{
     ActionChunk, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, Target,

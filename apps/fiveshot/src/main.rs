@@ -1,0 +1,132 @@
+//! `fiveshot`: parses the command line and dispatches to the library crates.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use fiveshot_bus::BusArgs;
+use fiveshot_robot::{RobotDescription, RobotModel};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "fiveshot",
+    version,
+    about = "Teach a UR3 a task from five demonstrations"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// List what one robot publishes on the bus: keys, types, rates, and whether payloads decode.
+    Topics {
+        #[command(flatten)]
+        bus: BusArgs,
+        /// How long to listen.
+        #[arg(long, default_value_t = 2.0)]
+        duration_s: f64,
+    },
+    /// The robot description: URDF / MJCF export, forward and inverse kinematics.
+    Robot {
+        #[command(subcommand)]
+        command: RobotCommand,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum RobotCommand {
+    /// Write the URDF (for Rerun, ROS tools) to stdout or a file.
+    Urdf {
+        #[arg(long, default_value = "ur3")]
+        model: RobotModel,
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Write the standalone MuJoCo MJCF to stdout or a file.
+    Mjcf {
+        #[arg(long, default_value = "ur3")]
+        model: RobotModel,
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// TCP pose in base_link for six joint angles (rad).
+    Fk {
+        #[arg(long, default_value = "ur3")]
+        model: RobotModel,
+        #[arg(num_args = 6, allow_negative_numbers = true, required = true)]
+        joints_rad: Vec<f64>,
+    },
+    /// Joint angles reaching a TCP pose: x y z (m) roll pitch yaw (rad) in base_link.
+    Ik {
+        #[arg(long, default_value = "ur3")]
+        model: RobotModel,
+        /// Seed joints (rad), comma-separated; the nearest branch is chosen.
+        #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+        seed: Option<Vec<f64>>,
+        #[arg(num_args = 6, allow_negative_numbers = true, required = true)]
+        pose: Vec<f64>,
+    },
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Topics { bus, duration_s } => {
+            let runtime = tokio::runtime::Runtime::new()?;
+            runtime.block_on(async {
+                let bus = bus.open().await?;
+                let stats = fiveshot_bus::survey(&bus, Duration::from_secs_f64(duration_s)).await?;
+                print!("{}", fiveshot_bus::format_survey(&stats));
+                anyhow::Ok(())
+            })
+        }
+        Command::Robot { command } => robot(command),
+    }
+}
+
+fn write_out(text: &str, out: Option<PathBuf>) -> Result<()> {
+    match out {
+        Some(path) => {
+            std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))
+        }
+        None => {
+            print!("{text}");
+            Ok(())
+        }
+    }
+}
+
+fn robot(command: RobotCommand) -> Result<()> {
+    match command {
+        RobotCommand::Urdf { model, out } => write_out(&RobotDescription::new(model).urdf(), out),
+        RobotCommand::Mjcf { model, out } => write_out(&RobotDescription::new(model).mjcf(), out),
+        RobotCommand::Fk { model, joints_rad } => {
+            let q = fiveshot_robot::joints_from_slice(&joints_rad)?;
+            println!(
+                "{}",
+                fiveshot_robot::format_pose(&RobotDescription::new(model).fk_tcp(&q))
+            );
+            Ok(())
+        }
+        RobotCommand::Ik { model, seed, pose } => {
+            let desc = RobotDescription::new(model);
+            let seed = match seed {
+                Some(s) => fiveshot_robot::joints_from_slice(&s)?,
+                None => fiveshot_robot::HOME_JOINTS,
+            };
+            let target = fiveshot_robot::pose_from_xyz_rpy(&pose)?;
+            let q = desc.ik_tcp(&target, &seed)?;
+            println!("{}", q.map(|v| format!("{v:.6}")).join(" "));
+            Ok(())
+        }
+    }
+}
