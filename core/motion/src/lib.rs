@@ -39,6 +39,7 @@ mod config;
 mod controller;
 mod gripper;
 mod otg;
+mod report;
 mod safety;
 
 #[cfg(test)]
