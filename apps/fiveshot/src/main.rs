@@ -29,6 +29,14 @@ enum Command {
         #[arg(long, default_value_t = 2.0)]
         duration_s: f64,
     },
+    /// The simulated UR3 in MuJoCo on the bus: joint states, gripper, TCP pose, two cameras, clock;
+    /// takes targets through the same motion layer as the real robot.
+    Sim {
+        #[command(flatten)]
+        bus: BusArgs,
+        #[command(flatten)]
+        sim: fiveshot_sim::SimArgs,
+    },
     /// The robot description: URDF / MJCF export, forward and inverse kinematics.
     Robot {
         #[command(subcommand)]
@@ -89,8 +97,43 @@ fn main() -> Result<()> {
                 anyhow::Ok(())
             })
         }
+        Command::Sim { bus, sim } => {
+            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            let flag = stop.clone();
+            ctrlc_flag(flag)?;
+            let report = fiveshot_sim::run(&bus, &sim, &stop)?;
+            println!(
+                "simulated {:.2} s in {:.2} s wall (real-time factor {:.2}), {} cycles, {} frames per camera, {} targets accepted, {} rejected",
+                report.sim_time_s,
+                report.wall_time_s,
+                report.real_time_factor(),
+                report.cycles,
+                report.frames_per_camera,
+                report.targets_accepted,
+                report.targets_rejected
+            );
+            Ok(())
+        }
         Command::Robot { command } => robot(command),
     }
+}
+
+/// Sets `flag` on Ctrl-C (SIGINT) or SIGTERM so drivers stop cleanly.
+fn ctrlc_flag(flag: std::sync::Arc<std::sync::atomic::AtomicBool>) -> Result<()> {
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    std::thread::Builder::new().name("signals".into()).spawn(move || {
+        runtime.block_on(async {
+            let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = async { match term.as_mut() { Some(t) => { t.recv().await; } None => std::future::pending().await } } => {}
+            }
+            flag.store(true, std::sync::atomic::Ordering::Relaxed);
+        });
+    })?;
+    Ok(())
 }
 
 fn write_out(text: &str, out: Option<PathBuf>) -> Result<()> {

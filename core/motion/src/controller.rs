@@ -245,6 +245,19 @@ impl MotionController {
         result
     }
 
+    /// Sets only the gripper opening (m); the arm keeps following its target. Gripper commands
+    /// do not feed the arm's watchdog.
+    pub fn set_gripper(&mut self, opening_m: f64, now_s: f64) -> Result<(), SafetyViolation> {
+        let result = self
+            .gripper
+            .validate(opening_m)
+            .and_then(|()| self.gripper.set_target(opening_m));
+        if let Err(violation) = &result {
+            self.record(now_s, MotionEventKind::TargetRejected(violation.clone()));
+        }
+        result
+    }
+
     fn accept(
         &mut self,
         command: Command,

@@ -41,6 +41,7 @@ mod gripper;
 mod otg;
 mod report;
 mod safety;
+mod target_msg;
 
 #[cfg(test)]
 mod tests;
@@ -56,6 +57,7 @@ pub use safety::{
     Axis, FloorPlane, JointPositionLimits, JointVelocityLimits, SafetyRule, SafetyRules,
     SafetyViolation, Watchdog, WorkspaceBox, check_finite_joints, check_pose_well_formed,
 };
+pub use target_msg::{DecodedTarget, TargetError, decode_target};
 
 /// Errors building a [`MotionController`].
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

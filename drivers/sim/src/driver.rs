@@ -1,0 +1,388 @@
+//! `fiveshot sim`: the simulator on the bus, publishing exactly what the real driver publishes.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use fiveshot_bus::{Bus, BusArgs, BusError, Camera, Publisher, topics};
+use fiveshot_motion::{MotionEvent, MotionState, decode_target};
+use fiveshot_msgs::builtin_interfaces::Time;
+use fiveshot_msgs::fiveshot_msgs::{GripperState, RobotStatus, SafetyEvent};
+use fiveshot_msgs::geometry_msgs::{Point, Pose, PoseStamped, Quaternion};
+use fiveshot_msgs::rosgraph_msgs::Clock;
+use fiveshot_msgs::sensor_msgs::{CameraInfo, Image, JointState};
+use fiveshot_msgs::std_msgs::Header;
+use fiveshot_robot::{JOINT_NAMES, RobotModel};
+
+use crate::scene::{FRONT_FOVY_DEG, Quality, WRIST_FOVY_DEG};
+use crate::sim::{Frame, RobotState, Sim, SimConfig, SimError};
+
+/// Flags of `fiveshot sim`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct SimArgs {
+    /// Robot model.
+    #[arg(long, default_value = "ur3")]
+    pub model: RobotModel,
+    /// Run as fast as possible instead of in real time (data generation, evaluation).
+    #[arg(long)]
+    pub fast: bool,
+    /// Camera image width (px).
+    #[arg(long, default_value_t = 640)]
+    pub width: u32,
+    /// Camera image height (px).
+    #[arg(long, default_value_t = 480)]
+    pub height: u32,
+    /// Camera rate (Hz of simulation time).
+    #[arg(long, default_value_t = 30.0)]
+    pub fps: f64,
+    /// Rendering quality.
+    #[arg(long, value_enum, default_value_t = Quality::Fast)]
+    pub quality: Quality,
+    /// Physics and joint states only, no cameras.
+    #[arg(long)]
+    pub no_cameras: bool,
+    /// Stop after this much simulation time (s); run until Ctrl-C otherwise.
+    #[arg(long)]
+    pub duration_s: Option<f64>,
+    /// Use this MJCF file instead of the generated scene (it must keep the robot's names).
+    #[arg(long)]
+    pub mjcf: Option<PathBuf>,
+}
+
+impl SimArgs {
+    /// The simulator configuration these flags describe.
+    pub fn sim_config(&self) -> Result<SimConfig, DriverError> {
+        let mjcf_override = match &self.mjcf {
+            Some(path) => Some(std::fs::read_to_string(path).map_err(|e| DriverError::Io {
+                path: path.clone(),
+                reason: e.to_string(),
+            })?),
+            None => None,
+        };
+        Ok(SimConfig {
+            model: self.model,
+            image_width: self.width,
+            image_height: self.height,
+            camera_fps: self.fps,
+            quality: self.quality,
+            cameras: !self.no_cameras,
+            mjcf_override,
+            ..SimConfig::default()
+        })
+    }
+}
+
+/// Why `fiveshot sim` stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum DriverError {
+    #[error("{path}: {reason}")]
+    Io { path: PathBuf, reason: String },
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    #[error("tokio runtime: {0}")]
+    Runtime(String),
+}
+
+/// What a run did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunReport {
+    pub sim_time_s: f64,
+    pub wall_time_s: f64,
+    pub cycles: u64,
+    pub frames_per_camera: u64,
+    pub targets_accepted: u64,
+    pub targets_rejected: u64,
+}
+
+impl RunReport {
+    /// Simulated seconds per wall second.
+    pub fn real_time_factor(&self) -> f64 {
+        self.sim_time_s / self.wall_time_s.max(1e-9)
+    }
+}
+
+struct Outputs {
+    joint_states: Publisher<JointState>,
+    gripper: Publisher<GripperState>,
+    tcp_pose: Publisher<PoseStamped>,
+    clock: Publisher<Clock>,
+    status: Publisher<RobotStatus>,
+    safety: Publisher<SafetyEvent>,
+    images: [Publisher<Image>; 2],
+    infos: [Publisher<CameraInfo>; 2],
+}
+
+fn stamp(t_s: f64) -> i64 {
+    (t_s * 1e9).round() as i64
+}
+
+fn camera_frame_id(camera: Camera) -> String {
+    format!("{camera}_camera_color_optical_frame")
+}
+
+/// Runs the simulator on `bus_args`' bus until `stop` is set or `duration_s` passes.
+pub fn run(
+    bus_args: &BusArgs,
+    args: &SimArgs,
+    stop: &AtomicBool,
+) -> Result<RunReport, DriverError> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .map_err(|e| DriverError::Runtime(e.to_string()))?;
+    let bus = runtime.block_on(bus_args.open())?;
+    let mut sim = Sim::new(args.sim_config()?)?;
+    let report = runtime.block_on(async { serve(&bus, &mut sim, args, stop).await });
+    let _ = runtime.block_on(bus.close());
+    report
+}
+
+async fn serve(
+    bus: &Bus,
+    sim: &mut Sim,
+    args: &SimArgs,
+    stop: &AtomicBool,
+) -> Result<RunReport, DriverError> {
+    let out = Outputs {
+        joint_states: bus.publisher(&topics::joint_states()).await?,
+        gripper: bus.publisher(&topics::gripper_state()).await?,
+        tcp_pose: bus.publisher(&topics::tcp_pose()).await?,
+        clock: bus.publisher(&topics::clock()).await?,
+        status: bus.publisher(&topics::status()).await?,
+        safety: bus.publisher(&topics::safety_events()).await?,
+        images: [
+            bus.publisher(&topics::image(Camera::Front)).await?,
+            bus.publisher(&topics::image(Camera::Wrist)).await?,
+        ],
+        infos: [
+            bus.publisher(&topics::camera_info(Camera::Front)).await?,
+            bus.publisher(&topics::camera_info(Camera::Wrist)).await?,
+        ],
+    };
+    let targets = bus.subscriber(&topics::target()).await?;
+    tracing::info!(
+        "sim: {} at {:.0} Hz on fiveshot/{}/..., cameras {}",
+        sim.config().model,
+        1.0 / sim.dt_s(),
+        bus.robot(),
+        if sim.config().cameras {
+            format!(
+                "{}x{} @ {} Hz",
+                sim.config().image_width,
+                sim.config().image_height,
+                sim.config().camera_fps
+            )
+        } else {
+            "off".into()
+        }
+    );
+    let wall_start = Instant::now();
+    let mut report = RunReport {
+        sim_time_s: 0.0,
+        wall_time_s: 0.0,
+        cycles: 0,
+        frames_per_camera: 0,
+        targets_accepted: 0,
+        targets_rejected: 0,
+    };
+    let mut next_status_s = 0.0;
+    loop {
+        if stop.load(Ordering::Relaxed) || args.duration_s.is_some_and(|d| sim.time_s() >= d - 1e-9)
+        {
+            break;
+        }
+        for received in targets.drain()? {
+            match apply_target(sim, &received.msg) {
+                Outcome::Accepted => report.targets_accepted += 1,
+                Outcome::Refused => report.targets_rejected += 1,
+                Outcome::Malformed(event) => {
+                    report.targets_rejected += 1;
+                    tracing::warn!("safety: {}", event.message);
+                    out.safety.put(&event).await?;
+                }
+            }
+        }
+        let frames = sim.step_cycle()?;
+        report.cycles += 1;
+        let state = sim.state();
+        publish_state(&out, sim, &state).await?;
+        for event in sim.drain_events() {
+            publish_event(&out, &event).await?;
+        }
+        if !frames.is_empty() {
+            report.frames_per_camera += 1;
+        }
+        for frame in frames {
+            publish_frame(&out, frame).await?;
+        }
+        let now_s = sim.time_s();
+        let wall_s = wall_start.elapsed().as_secs_f64();
+        if now_s >= next_status_s {
+            next_status_s += 0.5;
+            out.status
+                .put(&status(sim, now_s / wall_s.max(1e-9)))
+                .await?;
+        }
+        if !args.fast {
+            // Real time: never run ahead of the wall clock.
+            let ahead_s = now_s - wall_start.elapsed().as_secs_f64();
+            if ahead_s > 0.0 {
+                tokio::time::sleep(Duration::from_secs_f64(ahead_s)).await;
+            }
+        }
+    }
+    report.sim_time_s = sim.time_s();
+    report.wall_time_s = wall_start.elapsed().as_secs_f64();
+    tracing::info!(
+        "sim: {:.2} s simulated in {:.2} s (real-time factor {:.2}), {} frames per camera",
+        report.sim_time_s,
+        report.wall_time_s,
+        report.real_time_factor(),
+        report.frames_per_camera
+    );
+    Ok(report)
+}
+
+/// Hands one bus target to the motion layer. A target that cannot even be decoded comes back as
+/// the event to publish (motion-layer refusals are published from the motion events).
+fn apply_target(sim: &mut Sim, msg: &fiveshot_msgs::fiveshot_msgs::Target) -> Outcome {
+    let now_s = sim.time_s();
+    let decoded = match decode_target(msg) {
+        Ok(decoded) => decoded,
+        Err(e) => {
+            return Outcome::Malformed(Box::new(SafetyEvent {
+                header: Header::new(stamp(now_s), "base_link"),
+                rule: e.rule().into(),
+                message: format!("target from {:?}: {e}", msg.source),
+                action: SafetyEvent::REJECTED,
+                value: f64::NAN,
+                limit: f64::NAN,
+                ..SafetyEvent::default()
+            }));
+        }
+    };
+    // Motion-layer refusals are recorded as motion events and published from there.
+    let result = match (decoded.command, decoded.gripper_opening_m) {
+        (Some(command), gripper) => sim.set_target(command, gripper),
+        (None, Some(opening_m)) => sim.set_gripper(opening_m),
+        (None, None) => Ok(()),
+    };
+    match result {
+        Ok(()) => Outcome::Accepted,
+        Err(v) => {
+            tracing::debug!("target from {:?} rejected: {v}", msg.source);
+            Outcome::Refused
+        }
+    }
+}
+
+/// What became of one bus target.
+enum Outcome {
+    Accepted,
+    /// Refused by the motion layer (published from its events).
+    Refused,
+    /// Not a valid target message at all.
+    Malformed(Box<SafetyEvent>),
+}
+
+async fn publish_event(out: &Outputs, event: &MotionEvent) -> Result<(), BusError> {
+    if let Some(msg) = event.to_safety_msg() {
+        tracing::warn!("safety: {}", msg.message);
+        out.safety.put(&msg).await?;
+    }
+    Ok(())
+}
+
+async fn publish_state(out: &Outputs, sim: &Sim, state: &RobotState) -> Result<(), BusError> {
+    let t = stamp(state.stamp_s);
+    out.clock
+        .put(&Clock {
+            clock: Time::from_nanos(t),
+        })
+        .await?;
+    out.joint_states
+        .put(&JointState {
+            header: Header::new(t, "base_link"),
+            name: JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect(),
+            position: state.position_rad.to_vec(),
+            velocity: state.velocity_rad_s.to_vec(),
+            effort: state.effort_nm.to_vec(),
+        })
+        .await?;
+    let commanded = sim
+        .last_setpoint()
+        .map_or(state.gripper_opening_m, |s| s.gripper_opening_m);
+    out.gripper
+        .put(&GripperState {
+            header: Header::new(t, "tool0"),
+            opening_m: state.gripper_opening_m,
+            velocity_m_s: state.gripper_velocity_m_s,
+            commanded_opening_m: commanded,
+            force_n: 0.0,
+            // Stopped well short of a closing command: something is between the pads.
+            object_detected: commanded < state.gripper_opening_m - 0.003
+                && state.gripper_velocity_m_s.abs() < 1e-3,
+        })
+        .await?;
+    let p = state.base_link_from_tcp.translation.vector;
+    let q = state.base_link_from_tcp.rotation.quaternion();
+    out.tcp_pose
+        .put(&PoseStamped {
+            header: Header::new(t, "base_link"),
+            pose: Pose {
+                position: Point {
+                    x: p.x,
+                    y: p.y,
+                    z: p.z,
+                },
+                orientation: Quaternion {
+                    x: q.i,
+                    y: q.j,
+                    z: q.k,
+                    w: q.w,
+                },
+            },
+        })
+        .await
+}
+
+async fn publish_frame(out: &Outputs, frame: Frame) -> Result<(), BusError> {
+    let (i, fovy_deg) = match frame.camera {
+        Camera::Front => (0, FRONT_FOVY_DEG),
+        Camera::Wrist => (1, WRIST_FOVY_DEG),
+    };
+    let header = Header::new(stamp(frame.stamp_s), camera_frame_id(frame.camera));
+    out.infos[i]
+        .put(&CameraInfo::pinhole(
+            header.clone(),
+            frame.width,
+            frame.height,
+            fovy_deg.to_radians(),
+        ))
+        .await?;
+    out.images[i]
+        .put(&Image::rgb8(header, frame.width, frame.height, frame.rgb))
+        .await
+}
+
+fn status(sim: &Sim, real_time_factor: f64) -> RobotStatus {
+    let state = match sim.last_setpoint().map(|s| s.state) {
+        Some(MotionState::Tracking) => "tracking",
+        Some(MotionState::Stopping) => "stopping",
+        _ => "holding",
+    };
+    RobotStatus {
+        header: Header::new(stamp(sim.time_s()), "base_link"),
+        robot_model: sim.config().model.name().into(),
+        driver: "sim".into(),
+        motion_state: state.into(),
+        motion_enabled: true,
+        program_running: true,
+        safety_mode: "NORMAL".into(),
+        speed_scaling: 1.0,
+        real_time_factor,
+    }
+}

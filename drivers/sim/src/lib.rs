@@ -1,0 +1,16 @@
+//! The simulated UR3: the robot for CI, laptops, data generation and evaluation.
+//!
+//! - [`scene`] assembles the MJCF: the robot from `fiveshot-robot` on a table, lights, the front
+//!   camera on a tripod, task objects.
+//! - [`Sim`] steps MuJoCo at the controller rate under the same `fiveshot-motion` controller the
+//!   real driver runs, and renders the front and wrist cameras offscreen (EGL; Mesa llvmpipe on
+//!   CPU) at 30 Hz of simulation time.
+//! - [`driver::run`] (`fiveshot sim`) puts it on the bus with the same keys and types as the real
+//!   robot, stamped with simulation time, in real time or as fast as possible.
+
+pub mod driver;
+pub mod scene;
+mod sim;
+
+pub use driver::{DriverError, RunReport, SimArgs, run};
+pub use sim::{Frame, ObjectState, RobotState, Sim, SimConfig, SimError};

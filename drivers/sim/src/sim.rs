@@ -1,0 +1,454 @@
+//! The simulation itself, independent of the bus: MuJoCo physics stepped at the controller rate
+//! under the shared motion layer, and two offscreen cameras.
+
+use std::rc::Rc;
+
+use fiveshot_motion::{Command, MotionConfig, MotionController, MotionEvent, Setpoint};
+use fiveshot_robot::{
+    GRIPPER_MIMIC_JOINT, HOME_JOINTS, JOINT_NAMES, Joints, MJCF_GRIPPER_ACTUATOR,
+    MJCF_WRIST_CAMERA, RobotDescription, RobotModel,
+};
+use mujoco_rs::prelude::*;
+use mujoco_rs::renderer::MjRenderer;
+use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
+
+use crate::scene::{FRONT_CAMERA, ObjectSpec, Quality, SceneSpec, TIMESTEP_S, scene_mjcf};
+
+/// How the simulator is set up.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SimConfig {
+    pub model: RobotModel,
+    /// Controller rate; defaults to the model's (125 Hz CB3, 500 Hz e-Series).
+    pub controller_rate_hz: Option<f64>,
+    pub image_width: u32,
+    pub image_height: u32,
+    pub camera_fps: f64,
+    pub quality: Quality,
+    /// Render cameras at all (off for physics-only runs).
+    pub cameras: bool,
+    pub objects: Vec<ObjectSpec>,
+    pub motion: MotionConfig,
+    /// Replaces the generated MJCF (a user's own scene); must keep the robot's names.
+    pub mjcf_override: Option<String>,
+    pub initial_joints: Joints,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            model: RobotModel::Ur3,
+            controller_rate_hz: None,
+            image_width: 640,
+            image_height: 480,
+            camera_fps: 30.0,
+            quality: Quality::Fast,
+            cameras: true,
+            objects: Vec::new(),
+            motion: MotionConfig::default(),
+            mjcf_override: None,
+            initial_joints: HOME_JOINTS,
+        }
+    }
+}
+
+/// Why the simulator could not start or was handed something it cannot use.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error("MuJoCo could not load the scene: {0}")]
+    Load(String),
+    #[error("the scene has no {kind} named {name:?} (custom MJCF must keep the robot's names)")]
+    MissingName { kind: &'static str, name: String },
+    #[error("offscreen rendering failed (is Mesa EGL installed? libegl1 libgl1-mesa-dri): {0}")]
+    Render(String),
+    #[error("motion layer: {0}")]
+    Motion(String),
+    #[error("invalid configuration: {0}")]
+    Config(String),
+}
+
+/// One camera frame (rgb8, row-major, top row first).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Frame {
+    pub camera: fiveshot_bus::Camera,
+    pub stamp_s: f64,
+    pub width: u32,
+    pub height: u32,
+    pub rgb: Vec<u8>,
+}
+
+/// Measured robot state after a cycle.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RobotState {
+    pub stamp_s: f64,
+    pub position_rad: Joints,
+    pub velocity_rad_s: Joints,
+    pub effort_nm: Joints,
+    pub gripper_opening_m: f64,
+    pub gripper_velocity_m_s: f64,
+    pub base_link_from_tcp: Isometry3<f64>,
+}
+
+/// Ground truth of a free object (sim only).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ObjectState {
+    pub name: String,
+    pub position_m: Vector3<f64>,
+    pub orientation: UnitQuaternion<f64>,
+}
+
+/// The simulated UR3: physics, motion layer, cameras. Not `Send` (MuJoCo's GL context and the
+/// Ruckig planner live on the thread that created them).
+pub struct Sim {
+    config: SimConfig,
+    robot: RobotDescription,
+    data: MjData<Rc<MjModel>>,
+    motion: MotionController,
+    renderer: Option<MjRenderer>,
+    camera_ids: [usize; 2],
+    arm_joints: Vec<MjJointDataInfo>,
+    substeps: usize,
+    cycle: u64,
+    next_frame_s: f64,
+    last_setpoint: Option<Setpoint>,
+}
+
+impl std::fmt::Debug for Sim {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Sim")
+            .field("model", &self.config.model)
+            .field("time_s", &self.time_s())
+            .field("cycle", &self.cycle)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Sim {
+    /// Builds the scene, loads it in MuJoCo, places the arm at `initial_joints`.
+    pub fn new(config: SimConfig) -> Result<Self, SimError> {
+        let robot = RobotDescription::new(config.model);
+        if config.image_width == 0 || config.image_height == 0 || config.camera_fps <= 0.0 {
+            return Err(SimError::Config(format!(
+                "image size {}x{} at {} fps",
+                config.image_width, config.image_height, config.camera_fps
+            )));
+        }
+        let rate_hz = config
+            .controller_rate_hz
+            .unwrap_or_else(|| config.model.controller_rate_hz());
+        let substeps_f = 1.0 / (rate_hz * TIMESTEP_S);
+        let substeps = substeps_f.round() as usize;
+        if substeps == 0 || (substeps_f - substeps as f64).abs() > 1e-9 {
+            return Err(SimError::Config(format!(
+                "controller rate {rate_hz} Hz must divide the {} Hz physics rate",
+                1.0 / TIMESTEP_S
+            )));
+        }
+        let xml = match &config.mjcf_override {
+            Some(xml) => xml.clone(),
+            None => scene_mjcf(
+                &robot,
+                &SceneSpec {
+                    objects: config.objects.clone(),
+                    max_render_width: config.image_width,
+                    max_render_height: config.image_height,
+                    quality: config.quality,
+                },
+            ),
+        };
+        let model =
+            Rc::new(MjModel::from_xml_string(&xml).map_err(|e| SimError::Load(e.to_string()))?);
+        let find = |kind: &'static str, obj: MjtObjBase, name: &str| {
+            model
+                .name_to_id(obj, name)
+                .ok_or_else(|| SimError::MissingName {
+                    kind,
+                    name: name.to_owned(),
+                })
+        };
+        for name in JOINT_NAMES
+            .iter()
+            .chain([&robot.gripper.joint_name, &GRIPPER_MIMIC_JOINT])
+        {
+            find("joint", MjtObjBase::mjOBJ_JOINT, name)?;
+        }
+        for name in JOINT_NAMES.iter().chain([&MJCF_GRIPPER_ACTUATOR]) {
+            find("actuator", MjtObjBase::mjOBJ_ACTUATOR, name)?;
+        }
+        find("site", MjtObjBase::mjOBJ_SITE, "tcp")?;
+        let camera_ids = [
+            find("camera", MjtObjBase::mjOBJ_CAMERA, FRONT_CAMERA)?,
+            find("camera", MjtObjBase::mjOBJ_CAMERA, MJCF_WRIST_CAMERA)?,
+        ];
+        let renderer = if config.cameras {
+            let vis = &model.vis().global;
+            if config.image_width > vis.offwidth as u32
+                || config.image_height > vis.offheight as u32
+            {
+                return Err(SimError::Config(format!(
+                    "render size {}x{} exceeds the offscreen buffer {}x{} (<visual><global offwidth offheight>)",
+                    config.image_width, config.image_height, vis.offwidth, vis.offheight
+                )));
+            }
+            Some(
+                MjRenderer::builder()
+                    .width(config.image_width)
+                    .height(config.image_height)
+                    .build(&model)
+                    .map_err(|e| SimError::Render(e.to_string()))?,
+            )
+        } else {
+            None
+        };
+        let mut motion_config = config.motion.clone();
+        motion_config.controller_rate_hz = Some(rate_hz);
+        let motion = MotionController::new(
+            robot.clone(),
+            motion_config,
+            config.initial_joints,
+            robot.gripper.stroke_m,
+        )
+        .map_err(|e| SimError::Motion(e.to_string()))?;
+        let data = MjData::new(model);
+        let arm_joints = JOINT_NAMES.iter().filter_map(|n| data.joint(n)).collect();
+        let mut sim = Self {
+            config,
+            robot,
+            data,
+            motion,
+            renderer,
+            camera_ids,
+            arm_joints,
+            substeps,
+            cycle: 0,
+            next_frame_s: 0.0,
+            last_setpoint: None,
+        };
+        sim.place_arm(
+            &sim.config.initial_joints.clone(),
+            sim.robot.gripper.stroke_m,
+        );
+        Ok(sim)
+    }
+
+    fn place_arm(&mut self, q: &Joints, opening_m: f64) {
+        for (name, value) in JOINT_NAMES.iter().zip(q) {
+            self.set_joint(name, *value);
+            self.set_ctrl(name, *value);
+        }
+        let travel = opening_m / 2.0;
+        self.set_joint(self.robot.gripper.joint_name, travel);
+        self.set_joint(GRIPPER_MIMIC_JOINT, travel);
+        self.set_ctrl(MJCF_GRIPPER_ACTUATOR, opening_m);
+        self.data.forward();
+    }
+
+    fn set_joint(&mut self, name: &str, value: f64) {
+        if let Some(j) = self.data.joint(name) {
+            j.view_mut(&mut self.data).qpos[0] = value;
+        }
+    }
+
+    fn set_ctrl(&mut self, name: &str, value: f64) {
+        if let Some(a) = self.data.actuator(name) {
+            a.view_mut(&mut self.data).ctrl[0] = value;
+        }
+    }
+
+    fn joint_qpos(&self, name: &str) -> (f64, f64) {
+        self.data
+            .joint(name)
+            .map(|j| {
+                let v = j.view(&self.data);
+                (v.qpos[0], v.qvel[0])
+            })
+            .unwrap_or((f64::NAN, f64::NAN))
+    }
+
+    /// Simulation time (s).
+    pub fn time_s(&self) -> f64 {
+        self.data.ffi().time
+    }
+
+    /// Controller period (s).
+    pub fn dt_s(&self) -> f64 {
+        self.substeps as f64 * TIMESTEP_S
+    }
+
+    pub fn robot(&self) -> &RobotDescription {
+        &self.robot
+    }
+
+    pub fn config(&self) -> &SimConfig {
+        &self.config
+    }
+
+    /// Hands a target to the motion layer (validated there; a refusal is returned and also
+    /// appears in [`Self::drain_events`]).
+    pub fn set_target(
+        &mut self,
+        command: Command,
+        gripper_opening_m: Option<f64>,
+    ) -> Result<(), fiveshot_motion::SafetyViolation> {
+        let now = self.time_s();
+        self.motion.set_target(command, gripper_opening_m, now)
+    }
+
+    /// Only the gripper.
+    pub fn set_gripper(&mut self, opening_m: f64) -> Result<(), fiveshot_motion::SafetyViolation> {
+        let now = self.time_s();
+        self.motion.set_gripper(opening_m, now)
+    }
+
+    /// Motion-layer events since the last call.
+    pub fn drain_events(&mut self) -> Vec<MotionEvent> {
+        self.motion.drain_events()
+    }
+
+    /// The motion layer's last setpoint.
+    pub fn last_setpoint(&self) -> Option<&Setpoint> {
+        self.last_setpoint.as_ref()
+    }
+
+    /// One controller cycle: motion update, actuator commands, physics substeps. Returns the
+    /// frames that came due during the cycle (30 Hz by simulation time).
+    pub fn step_cycle(&mut self) -> Result<Vec<Frame>, SimError> {
+        let now = self.time_s();
+        let setpoint = self.motion.update(now);
+        for (name, value) in JOINT_NAMES.iter().zip(setpoint.position_rad) {
+            self.set_ctrl(name, value);
+        }
+        self.set_ctrl(MJCF_GRIPPER_ACTUATOR, setpoint.gripper_opening_m);
+        self.last_setpoint = Some(setpoint);
+        for _ in 0..self.substeps {
+            // Gravity and Coriolis compensation, as UR's controller does under servoj: the
+            // position servos then track without a steady-state sag (6 mrad at the shoulder
+            // without it).
+            for joint in &self.arm_joints {
+                let bias = joint.view(&self.data).qfrc_bias[0];
+                joint.view_mut(&mut self.data).qfrc_applied[0] = bias;
+            }
+            self.data.step();
+        }
+        self.cycle += 1;
+        let mut frames = Vec::new();
+        if self.renderer.is_some() && self.time_s() + 1e-9 >= self.next_frame_s {
+            let stamp_s = self.time_s();
+            self.next_frame_s += 1.0 / self.config.camera_fps;
+            for camera in fiveshot_bus::Camera::ALL {
+                frames.push(self.render(camera, stamp_s)?);
+            }
+        }
+        Ok(frames)
+    }
+
+    /// Renders one camera now.
+    pub fn render(
+        &mut self,
+        camera: fiveshot_bus::Camera,
+        stamp_s: f64,
+    ) -> Result<Frame, SimError> {
+        let id = match camera {
+            fiveshot_bus::Camera::Front => self.camera_ids[0],
+            fiveshot_bus::Camera::Wrist => self.camera_ids[1],
+        };
+        let (width, height) = (self.config.image_width, self.config.image_height);
+        let renderer = self
+            .renderer
+            .as_mut()
+            .ok_or_else(|| SimError::Config("cameras are disabled".into()))?;
+        renderer.set_camera(MjvCamera::new_fixed(id));
+        renderer
+            .sync_data(&mut self.data)
+            .map_err(|e| SimError::Render(e.to_string()))?;
+        renderer
+            .render()
+            .map_err(|e| SimError::Render(e.to_string()))?;
+        let rgb = renderer
+            .rgb_flat()
+            .ok_or_else(|| SimError::Render("no RGB buffer".into()))?
+            .to_vec();
+        Ok(Frame {
+            camera,
+            stamp_s,
+            width,
+            height,
+            rgb,
+        })
+    }
+
+    /// Measured joints, gripper and TCP.
+    pub fn state(&self) -> RobotState {
+        let mut position_rad = [0.0; 6];
+        let mut velocity_rad_s = [0.0; 6];
+        let mut effort_nm = [0.0; 6];
+        for (i, name) in JOINT_NAMES.iter().enumerate() {
+            (position_rad[i], velocity_rad_s[i]) = self.joint_qpos(name);
+            if let Some(a) = self.data.actuator(name) {
+                effort_nm[i] = a.view(&self.data).force[0];
+            }
+        }
+        let (a, va) = self.joint_qpos(self.robot.gripper.joint_name);
+        let (b, vb) = self.joint_qpos(GRIPPER_MIMIC_JOINT);
+        RobotState {
+            stamp_s: self.time_s(),
+            position_rad,
+            velocity_rad_s,
+            effort_nm,
+            gripper_opening_m: a + b,
+            gripper_velocity_m_s: va + vb,
+            base_link_from_tcp: self.site_pose("tcp").unwrap_or_else(Isometry3::identity),
+        }
+    }
+
+    fn site_pose(&self, name: &str) -> Option<Isometry3<f64>> {
+        let site = self.data.site(name)?;
+        let view = site.view(&self.data);
+        let xpos = Vector3::new(view.xpos[0], view.xpos[1], view.xpos[2]);
+        let xmat = Matrix3::from_row_slice(&view.xmat[..9]);
+        let rotation =
+            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(xmat));
+        Some(Isometry3::from_parts(Translation3::from(xpos), rotation))
+    }
+
+    /// Ground-truth poses of the free objects (success checks, experts).
+    pub fn objects(&self) -> Vec<ObjectState> {
+        self.config
+            .objects
+            .iter()
+            .filter_map(|o| {
+                let body = self.data.body(&o.name)?;
+                let view = body.view(&self.data);
+                let q = view.xquat;
+                Some(ObjectState {
+                    name: o.name.clone(),
+                    position_m: Vector3::new(view.xpos[0], view.xpos[1], view.xpos[2]),
+                    orientation: UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                        q[0], q[1], q[2], q[3],
+                    )),
+                })
+            })
+            .collect()
+    }
+
+    /// Back to time 0 with the arm at `joints` and objects at their configured places.
+    pub fn reset(&mut self, joints: Joints) -> Result<(), SimError> {
+        self.data.reset();
+        let opening = self.robot.gripper.stroke_m;
+        self.place_arm(&joints, opening);
+        self.motion = MotionController::new(
+            self.robot.clone(),
+            {
+                let mut m = self.config.motion.clone();
+                m.controller_rate_hz = Some(1.0 / self.dt_s());
+                m
+            },
+            joints,
+            opening,
+        )
+        .map_err(|e| SimError::Motion(e.to_string()))?;
+        self.cycle = 0;
+        self.next_frame_s = 0.0;
+        self.last_setpoint = None;
+        Ok(())
+    }
+}

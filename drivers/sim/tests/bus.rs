@@ -1,0 +1,152 @@
+//! `fiveshot sim` on a real zenoh bus (loopback): the same keys and types as the real driver,
+//! targets move the arm, bad targets come back as safety events, the sim keeps running.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers may panic
+
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+use fiveshot_bus::{BusArgs, Camera, topics};
+use fiveshot_msgs::fiveshot_msgs::Target;
+use fiveshot_msgs::std_msgs::Header;
+use fiveshot_robot::{HOME_JOINTS, JOINT_NAMES, RobotModel};
+use fiveshot_sim::scene::Quality;
+use fiveshot_sim::{SimArgs, run};
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn joint_target(names: Vec<String>, q: &[f64]) -> Target {
+    Target {
+        header: Header::new(0, "base_link"),
+        mode: Target::MODE_JOINTS,
+        joint_names: names,
+        joint_positions: q.to_vec(),
+        source: "test".into(),
+        ..Target::default()
+    }
+}
+
+#[test]
+fn sim_serves_the_bus_like_the_real_robot() {
+    let port = free_port();
+    let driver_bus = BusArgs::loopback("sim_test", Some(port), &[]);
+    let args = SimArgs {
+        model: RobotModel::Ur3,
+        fast: false,
+        width: 64,
+        height: 48,
+        fps: 30.0,
+        quality: Quality::Fast,
+        no_cameras: false,
+        duration_s: Some(4.0),
+        mjcf: None,
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let driver = std::thread::spawn(move || run(&driver_bus, &args, &stop));
+
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let bus = BusArgs::loopback("sim_test", None, &[port])
+            .open()
+            .await
+            .unwrap();
+        let joints = bus.subscriber(&topics::joint_states()).await.unwrap();
+        let front = bus.subscriber(&topics::image(Camera::Front)).await.unwrap();
+        let info = bus
+            .subscriber(&topics::camera_info(Camera::Wrist))
+            .await
+            .unwrap();
+        let clock = bus.subscriber(&topics::clock()).await.unwrap();
+        let safety = bus.subscriber(&topics::safety_events()).await.unwrap();
+        let targets = bus.publisher(&topics::target()).await.unwrap();
+        let within = |s| Duration::from_secs(s);
+
+        let js = tokio::time::timeout(within(10), joints.recv())
+            .await
+            .expect("joint states")
+            .unwrap()
+            .msg;
+        assert_eq!(js.name, JOINT_NAMES.map(String::from).to_vec());
+        assert_eq!(js.position.len(), 6);
+        let img = tokio::time::timeout(within(10), front.recv())
+            .await
+            .expect("front image")
+            .unwrap()
+            .msg;
+        img.validate().unwrap();
+        assert_eq!(
+            (img.width, img.height, img.encoding.as_str()),
+            (64, 48, "rgb8")
+        );
+        let ci = tokio::time::timeout(within(10), info.recv())
+            .await
+            .expect("camera info")
+            .unwrap()
+            .msg;
+        assert_eq!((ci.width, ci.height), (64, 48));
+        let c = tokio::time::timeout(within(10), clock.recv())
+            .await
+            .expect("clock")
+            .unwrap()
+            .msg;
+        assert!(c.clock.to_secs_f64() >= 0.0);
+        // Readers that stop reading must unsubscribe: a full queue back-pressures the session.
+        drop((front, info, clock));
+
+        assert!(targets.wait_for_subscribers(within(5)).await.unwrap());
+        // A target naming a joint the robot does not have: refused with a clear message.
+        let mut names: Vec<String> = JOINT_NAMES.map(String::from).to_vec();
+        names[5] = "wrist_4_joint".into();
+        targets
+            .put(&joint_target(names, &HOME_JOINTS))
+            .await
+            .unwrap();
+        let event = tokio::time::timeout(within(5), safety.recv())
+            .await
+            .expect("safety event")
+            .unwrap()
+            .msg;
+        assert_eq!(event.rule, "malformed_target");
+        assert!(event.message.contains("wrist_4_joint"), "{}", event.message);
+
+        // Then a good target, streamed at 50 Hz: the arm goes there.
+        let mut goal = HOME_JOINTS;
+        goal[0] += 0.3;
+        for _ in 0..75 {
+            targets.put(&joint_target(Vec::new(), &goal)).await.unwrap();
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        let mut last = None;
+        for r in joints.drain().unwrap() {
+            last = Some(r.msg);
+        }
+        let last = last.expect("joint states keep coming");
+        assert!(
+            (last.position[0] - goal[0]).abs() < 0.01,
+            "shoulder at {} not {}",
+            last.position[0],
+            goal[0]
+        );
+    });
+    let report = driver.join().unwrap().unwrap();
+    assert!(
+        report.targets_rejected >= 1 && report.targets_accepted >= 50,
+        "{report:?}"
+    );
+    let rtf = report.real_time_factor();
+    assert!(
+        (0.5..1.2).contains(&rtf),
+        "real-time pacing gave a real-time factor of {rtf}"
+    );
+}
