@@ -162,8 +162,15 @@ impl BusArgs {
             return Bus::from_session(session, &self.robot);
         }
         let hub = vec![DEFAULT_HUB.to_owned()];
+        // Probe the port first: zenoh logs a warning for every listener it cannot open.
+        let hub_free = std::net::TcpListener::bind(DEFAULT_HUB.trim_start_matches("tcp/")).is_ok();
         let as_hub = self.zenoh_config_with(&hub, &[])?;
-        match zenoh::open(as_hub).await {
+        let opened = if hub_free {
+            zenoh::open(as_hub).await
+        } else {
+            Err("the port is in use".into())
+        };
+        match opened {
             Ok(session) => {
                 tracing::debug!("bus: listening as the loopback hub on {DEFAULT_HUB}");
                 Bus::from_session(session, &self.robot)

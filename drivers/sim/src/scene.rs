@@ -42,9 +42,9 @@ pub struct ObjectSpec {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Quality {
-    /// No shadows: CI, data generation.
+    /// No shadows, no multisampling: CI, data generation.
     Fast,
-    /// Shadow mapping on.
+    /// Shadow mapping and 4x multisampling on.
     Shadows,
 }
 
@@ -67,9 +67,12 @@ pub fn scene_mjcf(robot: &RobotDescription, scene: &SceneSpec) -> String {
     let shadows = scene.quality == Quality::Shadows;
     let cast = if shadows { "true" } else { "false" };
     let shadowsize = if shadows { 2048 } else { 0 };
-    // The offscreen buffer must hold the largest render, or MuJoCo silently crops.
-    let offwidth = scene.max_render_width.max(640);
-    let offheight = scene.max_render_height.max(480);
+    // Multisampling is the other big cost on llvmpipe; the fast quality renders without it.
+    let offsamples = if shadows { 4 } else { 0 };
+    // The offscreen buffer must hold the largest render, or MuJoCo silently crops; a larger one
+    // only costs (it is cleared every frame).
+    let offwidth = scene.max_render_width;
+    let offheight = scene.max_render_height;
     let mut objects = String::new();
     for o in &scene.objects {
         let (ty, size) = match o.shape {
@@ -101,7 +104,7 @@ pub fn scene_mjcf(robot: &RobotDescription, scene: &SceneSpec) -> String {
 <option timestep="{TIMESTEP_S}" integrator="implicitfast" cone="elliptic" impratio="10"/>
 <visual>
   <global offwidth="{offwidth}" offheight="{offheight}"/>
-  <quality shadowsize="{shadowsize}"/>
+  <quality shadowsize="{shadowsize}" offsamples="{offsamples}"/>
   <headlight ambient="0.35 0.35 0.35" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
 </visual>
 <default>
