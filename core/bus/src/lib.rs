@@ -14,6 +14,7 @@
 //!   and skipped; it never ends the subscription.
 
 mod args;
+pub mod control;
 mod pubsub;
 mod survey;
 pub mod topics;
@@ -53,6 +54,10 @@ pub enum BusError {
     Zenoh { key: String, reason: String },
     #[error("{key}: the subscription ended (session closed)")]
     Closed { key: String },
+    #[error("{key}: refused: {message}")]
+    Refused { key: String, message: String },
+    #[error("{key}: no reply within {timeout_s} s (is the server running with the same --robot?)")]
+    NoReply { key: String, timeout_s: f64 },
 }
 
 /// An open zenoh session bound to one robot's namespace.

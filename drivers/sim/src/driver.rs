@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use fiveshot_bus::{Bus, BusArgs, BusError, Camera, Publisher, topics};
+use fiveshot_bus::{Bus, BusArgs, BusError, Camera, Publisher, control, topics};
 use fiveshot_motion::{MotionEvent, MotionState, decode_target};
 use fiveshot_msgs::builtin_interfaces::Time;
 use fiveshot_msgs::fiveshot_msgs::{GripperState, RobotStatus, SafetyEvent};
@@ -14,7 +14,7 @@ use fiveshot_msgs::sensor_msgs::{CameraInfo, Image, JointState};
 use fiveshot_msgs::std_msgs::Header;
 use fiveshot_robot::{JOINT_NAMES, RobotModel};
 
-use crate::scene::{FRONT_FOVY_DEG, Quality, WRIST_FOVY_DEG};
+use crate::scene::{FRONT_FOVY_DEG, ObjectSpec, Quality, WRIST_FOVY_DEG};
 use crate::sim::{Frame, RobotState, Sim, SimConfig, SimError};
 
 /// Flags of `fiveshot sim`.
@@ -163,6 +163,8 @@ async fn serve(
         ],
     };
     let targets = bus.subscriber(&topics::target()).await?;
+    let resets = bus.serve_control(control::SIM_RESET).await?;
+    let object_queries = bus.serve_control(control::SIM_OBJECTS).await?;
     tracing::info!(
         "sim: {} at {:.0} Hz on fiveshot/{}/..., cameras {}",
         sim.config().model,
@@ -179,7 +181,10 @@ async fn serve(
             "off".into()
         }
     );
-    let wall_start = Instant::now();
+    let mut wall_start = Instant::now();
+    // Simulated time of episodes before the last reset (sim time restarts at 0 on reset).
+    let mut earlier_episodes_s = 0.0;
+    let mut earlier_wall_s = 0.0;
     let mut report = RunReport {
         sim_time_s: 0.0,
         wall_time_s: 0.0,
@@ -204,6 +209,25 @@ async fn serve(
                     out.safety.put(&event).await?;
                 }
             }
+        }
+        for request in resets.drain()? {
+            let before_s = sim.time_s();
+            match reset(sim, &request.payload()) {
+                Ok(reply) => {
+                    earlier_episodes_s += before_s;
+                    earlier_wall_s += wall_start.elapsed().as_secs_f64();
+                    wall_start = Instant::now();
+                    next_status_s = 0.0;
+                    request.reply(reply).await?;
+                }
+                Err(message) => {
+                    tracing::warn!("sim/reset refused: {message}");
+                    request.refuse(&message).await?;
+                }
+            }
+        }
+        for request in object_queries.drain()? {
+            request.reply(objects_json(sim)).await?;
         }
         let frames = sim.step_cycle()?;
         report.cycles += 1;
@@ -234,8 +258,8 @@ async fn serve(
             }
         }
     }
-    report.sim_time_s = sim.time_s();
-    report.wall_time_s = wall_start.elapsed().as_secs_f64();
+    report.sim_time_s = earlier_episodes_s + sim.time_s();
+    report.wall_time_s = earlier_wall_s + wall_start.elapsed().as_secs_f64();
     tracing::info!(
         "sim: {:.2} s simulated in {:.2} s (real-time factor {:.2}), {} frames per camera",
         report.sim_time_s,
@@ -244,6 +268,60 @@ async fn serve(
         report.frames_per_camera
     );
     Ok(report)
+}
+
+/// A `sim/reset` request: the scene's objects (replacing the current ones) and, optionally, the
+/// arm's joints; the scene is rebuilt and time restarts at 0.
+#[derive(Debug, Clone, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ResetRequest {
+    #[serde(default)]
+    pub objects: Vec<ObjectSpec>,
+    pub joints: Option<[f64; 6]>,
+    /// The scene seed the requester laid the objects out with (echoed in the reply).
+    pub seed: Option<u64>,
+}
+
+fn reset(sim: &mut Sim, payload: &[u8]) -> Result<Vec<u8>, String> {
+    let request: ResetRequest = if payload.is_empty() {
+        ResetRequest {
+            objects: sim.config().objects.clone(),
+            joints: None,
+            seed: None,
+        }
+    } else {
+        serde_json::from_slice(payload).map_err(|e| format!("reset request: {e}"))?
+    };
+    let mut config = sim.config().clone();
+    config.objects = request.objects;
+    if let Some(q) = request.joints {
+        config.initial_joints = q;
+    }
+    *sim = Sim::new(config).map_err(|e| e.to_string())?;
+    let reply = serde_json::json!({
+        "time_s": sim.time_s(),
+        "objects": sim.config().objects.len(),
+        "seed": request.seed,
+    });
+    Ok(reply.to_string().into_bytes())
+}
+
+fn objects_json(sim: &Sim) -> Vec<u8> {
+    let objects: Vec<_> = sim
+        .objects()
+        .into_iter()
+        .map(|o| {
+            let q = o.orientation.quaternion();
+            serde_json::json!({
+                "name": o.name,
+                "position_m": [o.position_m.x, o.position_m.y, o.position_m.z],
+                "orientation_xyzw": [q.i, q.j, q.k, q.w],
+            })
+        })
+        .collect();
+    serde_json::json!({ "time_s": sim.time_s(), "objects": objects })
+        .to_string()
+        .into_bytes()
 }
 
 /// Hands one bus target to the motion layer. A target that cannot even be decoded comes back as

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
-use fiveshot_bus::{BusArgs, Camera, topics};
+use fiveshot_bus::{BusArgs, Camera, control, topics};
 use fiveshot_msgs::fiveshot_msgs::Target;
 use fiveshot_msgs::std_msgs::Header;
 use fiveshot_robot::{HOME_JOINTS, JOINT_NAMES, RobotModel};
@@ -45,7 +45,7 @@ fn sim_serves_the_bus_like_the_real_robot() {
         fps: 30.0,
         quality: Quality::Fast,
         no_cameras: false,
-        duration_s: Some(4.0),
+        duration_s: Some(6.0),
         mjcf: None,
     };
     let stop = Arc::new(AtomicBool::new(false));
@@ -138,6 +138,60 @@ fn sim_serves_the_bus_like_the_real_robot() {
             last.position[0],
             goal[0]
         );
+
+        // Episode control: lay out one cube, then read its ground truth back.
+        let cube = serde_json::json!({
+            "seed": 7,
+            "objects": [{
+                "name": "red_cube", "shape": "box", "half_size_m": [0.02, 0.02, 0.02],
+                "rgba": [0.9, 0.1, 0.1, 1.0], "mass_kg": 0.05,
+                "position_m": [0.35, 0.1, 0.02], "yaw_rad": 0.3
+            }]
+        });
+        let reply = bus
+            .request(
+                control::SIM_RESET,
+                cube.to_string().into_bytes(),
+                within(10),
+            )
+            .await
+            .unwrap();
+        let reply: serde_json::Value = serde_json::from_slice(&reply).unwrap();
+        assert_eq!(
+            (reply["objects"].as_u64(), reply["seed"].as_u64()),
+            (Some(1), Some(7))
+        );
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let objects = bus
+            .request(control::SIM_OBJECTS, Vec::new(), within(5))
+            .await
+            .unwrap();
+        let objects: serde_json::Value = serde_json::from_slice(&objects).unwrap();
+        let p = &objects["objects"][0]["position_m"];
+        assert_eq!(objects["objects"][0]["name"], "red_cube");
+        let (x, y, z) = (
+            p[0].as_f64().unwrap(),
+            p[1].as_f64().unwrap(),
+            p[2].as_f64().unwrap(),
+        );
+        assert!(
+            (x - 0.35).abs() < 0.005 && (y - 0.1).abs() < 0.005 && (z - 0.02).abs() < 0.003,
+            "cube at {p}"
+        );
+
+        // A reset with a misspelt field is refused with the field's name; the sim keeps running.
+        let bad = serde_json::json!({ "objecs": [] });
+        let err = bus
+            .request(control::SIM_RESET, bad.to_string().into_bytes(), within(5))
+            .await
+            .unwrap_err();
+        assert!(err.to_string().contains("objecs"), "{err}");
+        let _ = joints.drain().unwrap();
+        let after = tokio::time::timeout(within(5), joints.recv())
+            .await
+            .expect("still publishing")
+            .unwrap();
+        assert_eq!(after.msg.position.len(), 6);
     });
     let report = driver.join().unwrap().unwrap();
     assert!(
