@@ -98,9 +98,7 @@ fn main() -> Result<()> {
             })
         }
         Command::Sim { bus, sim } => {
-            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-            let flag = stop.clone();
-            ctrlc_flag(flag)?;
+            let stop = fiveshot_bus::stop_on_signals()?;
             let report = fiveshot_sim::run(&bus, &sim, &stop)?;
             println!(
                 "simulated {:.2} s in {:.2} s wall (real-time factor {:.2}), {} cycles, {} frames per camera, {} targets accepted, {} rejected",
@@ -116,24 +114,6 @@ fn main() -> Result<()> {
         }
         Command::Robot { command } => robot(command),
     }
-}
-
-/// Sets `flag` on Ctrl-C (SIGINT) or SIGTERM so drivers stop cleanly.
-fn ctrlc_flag(flag: std::sync::Arc<std::sync::atomic::AtomicBool>) -> Result<()> {
-    let runtime = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()?;
-    std::thread::Builder::new().name("signals".into()).spawn(move || {
-        runtime.block_on(async {
-            let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
-            tokio::select! {
-                _ = tokio::signal::ctrl_c() => {}
-                _ = async { match term.as_mut() { Some(t) => { t.recv().await; } None => std::future::pending().await } } => {}
-            }
-            flag.store(true, std::sync::atomic::Ordering::Relaxed);
-        });
-    })?;
-    Ok(())
 }
 
 fn write_out(text: &str, out: Option<PathBuf>) -> Result<()> {

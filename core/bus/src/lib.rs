@@ -16,11 +16,13 @@
 mod args;
 pub mod control;
 mod pubsub;
+mod shutdown;
 mod survey;
 pub mod topics;
 
 pub use args::{BusArgs, DEFAULT_HUB, ZenohMode};
 pub use pubsub::{Publisher, Received, Subscriber};
+pub use shutdown::stop_on_signals;
 pub use survey::{TopicStats, format_survey, survey};
 pub use topics::{Camera, Topic};
 
