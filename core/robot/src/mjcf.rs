@@ -87,6 +87,16 @@ pub struct MjcfParts {
     pub sensors: String,
 }
 
+impl MjcfParts {
+    /// The sections that follow `</worldbody>`: tendon, actuator, equality, contact, sensor.
+    pub fn sections_after_worldbody(&self) -> String {
+        format!(
+            "<tendon>\n{}</tendon>\n<actuator>\n{}</actuator>\n<equality>\n{}</equality>\n<contact>\n{}</contact>\n<sensor>\n{}</sensor>\n",
+            self.tendons, self.actuators, self.equality, self.contact, self.sensors
+        )
+    }
+}
+
 fn pos_quat(pose: &Isometry3<f64>) -> String {
     let q = pose.rotation.quaternion();
     let mut s = String::new();
@@ -349,16 +359,14 @@ pub(crate) fn parts(robot: &RobotDescription) -> MjcfParts {
 }
 
 pub(crate) fn standalone(robot: &RobotDescription) -> String {
+    let parts = parts(robot);
+    let after_worldbody = parts.sections_after_worldbody();
     let MjcfParts {
         defaults,
         assets,
         robot_body,
-        tendons,
-        actuators,
-        equality,
-        contact,
-        sensors,
-    } = parts(robot);
+        ..
+    } = parts;
     let name = robot.model.name();
     let model = robot.model;
     format!(
@@ -377,17 +385,7 @@ pub(crate) fn standalone(robot: &RobotDescription) -> String {
 <light name="top" pos="0 0 3" dir="0 0 -1" directional="true"/>
 <geom name="floor" type="plane" size="0 0 0.05" rgba="0.8 0.8 0.8 1"/>
 {robot_body}</worldbody>
-<tendon>
-{tendons}</tendon>
-<actuator>
-{actuators}</actuator>
-<equality>
-{equality}</equality>
-<contact>
-{contact}</contact>
-<sensor>
-{sensors}</sensor>
-</mujoco>
+{after_worldbody}</mujoco>
 "#
     )
 }

@@ -127,25 +127,11 @@ pub fn scene_mjcf(robot: &RobotDescription, scene: &SceneSpec) -> String {
 <geom name="table" class="table" type="box" pos="0.3 0 -0.02" size="0.6 0.6 0.02" material="table_mat"/>
 <camera name="{FRONT_CAMERA}" pos="1.05 0.0 0.55" xyaxes="0 1 0 -0.45 0 0.89" fovy="{front_fovy}"/>
 {objects}{robot_body}</worldbody>
-<tendon>
-{tendons}</tendon>
-<actuator>
-{actuators}</actuator>
-<equality>
-{equality}</equality>
-<contact>
-{contact}</contact>
-<sensor>
-{sensors}</sensor>
-</mujoco>
+{after_worldbody}</mujoco>
 "#,
         defaults = p.defaults,
         assets = p.assets,
         robot_body = p.robot_body,
-        tendons = p.tendons,
-        actuators = p.actuators,
-        equality = p.equality,
-        contact = p.contact,
-        sensors = p.sensors,
+        after_worldbody = p.sections_after_worldbody(),
     )
 }
