@@ -8,10 +8,13 @@ use fiveshot_bus::{Bus, BusArgs, BusError, Camera, Publisher, control, topics};
 use fiveshot_motion::{MotionEvent, MotionState, decode_target};
 use fiveshot_msgs::builtin_interfaces::Time;
 use fiveshot_msgs::fiveshot_msgs::{GripperState, RobotStatus, SafetyEvent};
-use fiveshot_msgs::geometry_msgs::{Point, Pose, PoseStamped, Quaternion};
+use fiveshot_msgs::geometry_msgs::{
+    Point, Pose, PoseStamped, Quaternion, Transform, TransformStamped, Vector3,
+};
 use fiveshot_msgs::rosgraph_msgs::Clock;
 use fiveshot_msgs::sensor_msgs::{CameraInfo, Image, JointState};
 use fiveshot_msgs::std_msgs::Header;
+use fiveshot_msgs::tf2_msgs::TfMessage;
 use fiveshot_robot::{JOINT_NAMES, RobotModel};
 
 use crate::scene::{FRONT_FOVY_DEG, ObjectSpec, Quality, WRIST_FOVY_DEG};
@@ -111,6 +114,7 @@ struct Outputs {
     status: Publisher<RobotStatus>,
     safety: Publisher<SafetyEvent>,
     images: [Publisher<Image>; 2],
+    tf: Publisher<TfMessage>,
     infos: [Publisher<CameraInfo>; 2],
 }
 
@@ -161,6 +165,7 @@ async fn serve(
             bus.publisher(&topics::camera_info(Camera::Front)).await?,
             bus.publisher(&topics::camera_info(Camera::Wrist)).await?,
         ],
+        tf: bus.publisher(&topics::tf()).await?,
     };
     let targets = bus.subscriber(&topics::target()).await?;
     let resets = bus.serve_control(control::SIM_RESET).await?;
@@ -238,6 +243,7 @@ async fn serve(
         }
         if !frames.is_empty() {
             report.frames_per_camera += 1;
+            out.tf.put(&transforms(sim, &state)).await?;
         }
         for frame in frames {
             publish_frame(&out, frame).await?;
@@ -444,6 +450,41 @@ async fn publish_frame(out: &Outputs, frame: Frame) -> Result<(), BusError> {
     out.images[i]
         .put(&Image::rgb8(header, frame.width, frame.height, frame.rgb))
         .await
+}
+
+fn transform(stamp_ns: i64, child: String, pose: &nalgebra::Isometry3<f64>) -> TransformStamped {
+    let t = pose.translation.vector;
+    let q = pose.rotation.quaternion();
+    TransformStamped {
+        header: Header::new(stamp_ns, "base_link"),
+        child_frame_id: child,
+        transform: Transform {
+            translation: Vector3 {
+                x: t.x,
+                y: t.y,
+                z: t.z,
+            },
+            rotation: Quaternion {
+                x: q.i,
+                y: q.j,
+                z: q.k,
+                w: q.w,
+            },
+        },
+    }
+}
+
+/// The TCP and both camera optical frames in base_link, at the frame instant (link frames follow
+/// from joint_states and the URDF, as robot_state_publisher does).
+fn transforms(sim: &Sim, state: &RobotState) -> TfMessage {
+    let t = stamp(state.stamp_s);
+    let mut transforms = vec![transform(t, "tcp".into(), &state.base_link_from_tcp)];
+    for camera in Camera::ALL {
+        if let Some(pose) = sim.camera_pose(camera) {
+            transforms.push(transform(t, camera_frame_id(camera), &pose));
+        }
+    }
+    TfMessage { transforms }
 }
 
 fn status(sim: &Sim, real_time_factor: f64) -> RobotStatus {

@@ -400,6 +400,22 @@ impl Sim {
         }
     }
 
+    /// `base_link_from_<camera>_optical`: the ROS optical frame (z forward, x right, y down) of
+    /// a camera; MuJoCo cameras look along -z with y up, a half turn about x away.
+    pub fn camera_pose(&self, camera: fiveshot_bus::Camera) -> Option<Isometry3<f64>> {
+        let name = match camera {
+            fiveshot_bus::Camera::Front => FRONT_CAMERA,
+            fiveshot_bus::Camera::Wrist => MJCF_WRIST_CAMERA,
+        };
+        let view = self.data.camera(name)?.view(&self.data);
+        let xpos = Vector3::new(view.xpos[0], view.xpos[1], view.xpos[2]);
+        let xmat = Matrix3::from_row_slice(&view.xmat[..9]);
+        let mujoco = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(xmat));
+        let optical =
+            mujoco * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
+        Some(Isometry3::from_parts(Translation3::from(xpos), optical))
+    }
+
     fn site_pose(&self, name: &str) -> Option<Isometry3<f64>> {
         let site = self.data.site(name)?;
         let view = site.view(&self.data);
