@@ -105,7 +105,7 @@ pub struct Sim {
     motion: MotionController,
     renderer: Option<MjRenderer>,
     camera_ids: [usize; 2],
-    arm_joints: Vec<MjJointDataInfo>,
+    handles: Handles,
     substeps: usize,
     cycle: u64,
     next_frame_s: f64,
@@ -157,6 +157,8 @@ impl Sim {
         };
         let model =
             Rc::new(MjModel::from_xml_string(&xml).map_err(|e| SimError::Load(e.to_string()))?);
+        let data = MjData::new(Rc::clone(&model));
+        let handles = Handles::find(&data, &robot)?;
         let find = |kind: &'static str, obj: MjtObjBase, name: &str| {
             model
                 .name_to_id(obj, name)
@@ -165,15 +167,6 @@ impl Sim {
                     name: name.to_owned(),
                 })
         };
-        for name in JOINT_NAMES
-            .iter()
-            .chain([&robot.gripper.joint_name, &GRIPPER_MIMIC_JOINT])
-        {
-            find("joint", MjtObjBase::mjOBJ_JOINT, name)?;
-        }
-        for name in JOINT_NAMES.iter().chain([&MJCF_GRIPPER_ACTUATOR]) {
-            find("actuator", MjtObjBase::mjOBJ_ACTUATOR, name)?;
-        }
         find("site", MjtObjBase::mjOBJ_SITE, "tcp")?;
         let camera_ids = [
             find("camera", MjtObjBase::mjOBJ_CAMERA, FRONT_CAMERA)?,
@@ -208,8 +201,6 @@ impl Sim {
             robot.gripper.stroke_m,
         )
         .map_err(|e| SimError::Motion(e.to_string()))?;
-        let data = MjData::new(model);
-        let arm_joints = JOINT_NAMES.iter().filter_map(|n| data.joint(n)).collect();
         let mut sim = Self {
             config,
             robot,
@@ -217,7 +208,7 @@ impl Sim {
             motion,
             renderer,
             camera_ids,
-            arm_joints,
+            handles,
             substeps,
             cycle: 0,
             next_frame_s: 0.0,
@@ -231,37 +222,16 @@ impl Sim {
     }
 
     fn place_arm(&mut self, q: &Joints, opening_m: f64) {
-        for (name, value) in JOINT_NAMES.iter().zip(q) {
-            self.set_joint(name, *value);
-            self.set_ctrl(name, *value);
+        let h = &self.handles;
+        for ((joint, actuator), value) in h.arm_joints.iter().zip(&h.arm_actuators).zip(q) {
+            joint.view_mut(&mut self.data).qpos[0] = *value;
+            actuator.view_mut(&mut self.data).ctrl[0] = *value;
         }
-        let travel = opening_m / 2.0;
-        self.set_joint(self.robot.gripper.joint_name, travel);
-        self.set_joint(GRIPPER_MIMIC_JOINT, travel);
-        self.set_ctrl(MJCF_GRIPPER_ACTUATOR, opening_m);
+        for finger in &h.fingers {
+            finger.view_mut(&mut self.data).qpos[0] = opening_m / 2.0;
+        }
+        h.gripper.view_mut(&mut self.data).ctrl[0] = opening_m;
         self.data.forward();
-    }
-
-    fn set_joint(&mut self, name: &str, value: f64) {
-        if let Some(j) = self.data.joint(name) {
-            j.view_mut(&mut self.data).qpos[0] = value;
-        }
-    }
-
-    fn set_ctrl(&mut self, name: &str, value: f64) {
-        if let Some(a) = self.data.actuator(name) {
-            a.view_mut(&mut self.data).ctrl[0] = value;
-        }
-    }
-
-    fn joint_qpos(&self, name: &str) -> (f64, f64) {
-        self.data
-            .joint(name)
-            .map(|j| {
-                let v = j.view(&self.data);
-                (v.qpos[0], v.qvel[0])
-            })
-            .unwrap_or((f64::NAN, f64::NAN))
     }
 
     /// Simulation time (s).
@@ -314,16 +284,16 @@ impl Sim {
     pub fn step_cycle(&mut self) -> Result<Vec<Frame>, SimError> {
         let now = self.time_s();
         let setpoint = self.motion.update(now);
-        for (name, value) in JOINT_NAMES.iter().zip(setpoint.position_rad) {
-            self.set_ctrl(name, value);
+        for (actuator, value) in self.handles.arm_actuators.iter().zip(setpoint.position_rad) {
+            actuator.view_mut(&mut self.data).ctrl[0] = value;
         }
-        self.set_ctrl(MJCF_GRIPPER_ACTUATOR, setpoint.gripper_opening_m);
+        self.handles.gripper.view_mut(&mut self.data).ctrl[0] = setpoint.gripper_opening_m;
         self.last_setpoint = Some(setpoint);
         for _ in 0..self.substeps {
             // Gravity and Coriolis compensation, as UR's controller does under servoj: the
             // position servos then track without a steady-state sag (6 mrad at the shoulder
             // without it).
-            for joint in &self.arm_joints {
+            for joint in &self.handles.arm_joints {
                 let bias = joint.view(&self.data).qfrc_bias[0];
                 joint.view_mut(&mut self.data).qfrc_applied[0] = bias;
             }
@@ -381,14 +351,14 @@ impl Sim {
         let mut position_rad = [0.0; 6];
         let mut velocity_rad_s = [0.0; 6];
         let mut effort_nm = [0.0; 6];
-        for (i, name) in JOINT_NAMES.iter().enumerate() {
-            (position_rad[i], velocity_rad_s[i]) = self.joint_qpos(name);
-            if let Some(a) = self.data.actuator(name) {
-                effort_nm[i] = a.view(&self.data).force[0];
-            }
+        let h = &self.handles;
+        for (i, (joint, actuator)) in h.arm_joints.iter().zip(&h.arm_actuators).enumerate() {
+            let view = joint.view(&self.data);
+            (position_rad[i], velocity_rad_s[i]) = (view.qpos[0], view.qvel[0]);
+            effort_nm[i] = actuator.view(&self.data).force[0];
         }
-        let (a, va) = self.joint_qpos(self.robot.gripper.joint_name);
-        let (b, vb) = self.joint_qpos(GRIPPER_MIMIC_JOINT);
+        let [a, b] = h.fingers.each_ref().map(|f| f.view(&self.data).qpos[0]);
+        let [va, vb] = h.fingers.each_ref().map(|f| f.view(&self.data).qvel[0]);
         RobotState {
             stamp_s: self.time_s(),
             position_rad,
@@ -445,26 +415,39 @@ impl Sim {
             })
             .collect()
     }
+}
 
-    /// Back to time 0 with the arm at `joints` and objects at their configured places.
-    pub fn reset(&mut self, joints: Joints) -> Result<(), SimError> {
-        self.data.reset();
-        let opening = self.robot.gripper.stroke_m;
-        self.place_arm(&joints, opening);
-        self.motion = MotionController::new(
-            self.robot.clone(),
-            {
-                let mut m = self.config.motion.clone();
-                m.controller_rate_hz = Some(1.0 / self.dt_s());
-                m
-            },
-            joints,
-            opening,
-        )
-        .map_err(|e| SimError::Motion(e.to_string()))?;
-        self.cycle = 0;
-        self.next_frame_s = 0.0;
-        self.last_setpoint = None;
-        Ok(())
+/// Joint and actuator handles looked up once by name (the control loop runs at 125-500 Hz).
+struct Handles {
+    arm_joints: Vec<MjJointDataInfo>,
+    arm_actuators: Vec<MjActuatorDataInfo>,
+    /// The actuated finger joint and its mimic.
+    fingers: [MjJointDataInfo; 2],
+    gripper: MjActuatorDataInfo,
+}
+
+impl Handles {
+    fn find(data: &MjData<Rc<MjModel>>, robot: &RobotDescription) -> Result<Self, SimError> {
+        let missing = |kind: &'static str, name: &str| SimError::MissingName {
+            kind,
+            name: name.to_owned(),
+        };
+        let joint = |name: &str| data.joint(name).ok_or_else(|| missing("joint", name));
+        let actuator = |name: &str| data.actuator(name).ok_or_else(|| missing("actuator", name));
+        Ok(Self {
+            arm_joints: JOINT_NAMES
+                .iter()
+                .map(|n| joint(n))
+                .collect::<Result<_, _>>()?,
+            arm_actuators: JOINT_NAMES
+                .iter()
+                .map(|n| actuator(n))
+                .collect::<Result<_, _>>()?,
+            fingers: [
+                joint(robot.gripper.joint_name)?,
+                joint(GRIPPER_MIMIC_JOINT)?,
+            ],
+            gripper: actuator(MJCF_GRIPPER_ACTUATOR)?,
+        })
     }
 }
