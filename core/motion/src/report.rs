@@ -97,7 +97,7 @@ impl MotionEvent {
         };
         let (joint, value, limit) = violation.subject();
         Some(SafetyEvent {
-            header: Header::new((self.stamp_s * 1e9).round() as i64, "base_link"),
+            header: Header::at_secs(self.stamp_s, "base_link"),
             rule: violation.rule().into(),
             message: violation.to_string(),
             joint,

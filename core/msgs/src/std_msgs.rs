@@ -19,6 +19,14 @@ impl Header {
             frame_id: frame_id.into(),
         }
     }
+
+    /// A header stamped at `stamp_s` seconds (rounded to the nanosecond) in `frame_id`.
+    pub fn at_secs(stamp_s: f64, frame_id: impl Into<String>) -> Self {
+        Self {
+            stamp: Time::from_secs_f64(stamp_s),
+            frame_id: frame_id.into(),
+        }
+    }
 }
 
 crate::ros_message!(

@@ -118,10 +118,6 @@ struct Outputs {
     infos: [Publisher<CameraInfo>; 2],
 }
 
-fn stamp(t_s: f64) -> i64 {
-    (t_s * 1e9).round() as i64
-}
-
 fn camera_frame_id(camera: Camera) -> String {
     format!("{camera}_camera_color_optical_frame")
 }
@@ -338,7 +334,7 @@ fn apply_target(sim: &mut Sim, msg: &fiveshot_msgs::fiveshot_msgs::Target) -> Ou
         Ok(decoded) => decoded,
         Err(e) => {
             return Outcome::Malformed(Box::new(SafetyEvent {
-                header: Header::new(stamp(now_s), "base_link"),
+                header: Header::at_secs(now_s, "base_link"),
                 rule: e.rule().into(),
                 message: format!("target from {:?}: {e}", msg.source),
                 action: SafetyEvent::REJECTED,
@@ -381,15 +377,15 @@ async fn publish_event(out: &Outputs, event: &MotionEvent) -> Result<(), BusErro
 }
 
 async fn publish_state(out: &Outputs, sim: &Sim, state: &RobotState) -> Result<(), BusError> {
-    let t = stamp(state.stamp_s);
+    let t = state.stamp_s;
     out.clock
         .put(&Clock {
-            clock: Time::from_nanos(t),
+            clock: Time::from_secs_f64(t),
         })
         .await?;
     out.joint_states
         .put(&JointState {
-            header: Header::new(t, "base_link"),
+            header: Header::at_secs(t, "base_link"),
             name: JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect(),
             position: state.position_rad.to_vec(),
             velocity: state.velocity_rad_s.to_vec(),
@@ -401,7 +397,7 @@ async fn publish_state(out: &Outputs, sim: &Sim, state: &RobotState) -> Result<(
         .map_or(state.gripper_opening_m, |s| s.gripper_opening_m);
     out.gripper
         .put(&GripperState {
-            header: Header::new(t, "tool0"),
+            header: Header::at_secs(t, "tool0"),
             opening_m: state.gripper_opening_m,
             velocity_m_s: state.gripper_velocity_m_s,
             commanded_opening_m: commanded,
@@ -415,7 +411,7 @@ async fn publish_state(out: &Outputs, sim: &Sim, state: &RobotState) -> Result<(
     let q = state.base_link_from_tcp.rotation.quaternion();
     out.tcp_pose
         .put(&PoseStamped {
-            header: Header::new(t, "base_link"),
+            header: Header::at_secs(t, "base_link"),
             pose: Pose {
                 position: Point {
                     x: p.x,
@@ -438,7 +434,7 @@ async fn publish_frame(out: &Outputs, frame: Frame) -> Result<(), BusError> {
         Camera::Front => (0, FRONT_FOVY_DEG),
         Camera::Wrist => (1, WRIST_FOVY_DEG),
     };
-    let header = Header::new(stamp(frame.stamp_s), camera_frame_id(frame.camera));
+    let header = Header::at_secs(frame.stamp_s, camera_frame_id(frame.camera));
     out.infos[i]
         .put(&CameraInfo::pinhole(
             header.clone(),
@@ -452,11 +448,11 @@ async fn publish_frame(out: &Outputs, frame: Frame) -> Result<(), BusError> {
         .await
 }
 
-fn transform(stamp_ns: i64, child: String, pose: &nalgebra::Isometry3<f64>) -> TransformStamped {
+fn transform(stamp_s: f64, child: String, pose: &nalgebra::Isometry3<f64>) -> TransformStamped {
     let t = pose.translation.vector;
     let q = pose.rotation.quaternion();
     TransformStamped {
-        header: Header::new(stamp_ns, "base_link"),
+        header: Header::at_secs(stamp_s, "base_link"),
         child_frame_id: child,
         transform: Transform {
             translation: Vector3 {
@@ -477,7 +473,7 @@ fn transform(stamp_ns: i64, child: String, pose: &nalgebra::Isometry3<f64>) -> T
 /// The TCP and both camera optical frames in base_link, at the frame instant (link frames follow
 /// from joint_states and the URDF, as robot_state_publisher does).
 fn transforms(sim: &Sim, state: &RobotState) -> TfMessage {
-    let t = stamp(state.stamp_s);
+    let t = state.stamp_s;
     let mut transforms = vec![transform(t, "tcp".into(), &state.base_link_from_tcp)];
     for camera in Camera::ALL {
         if let Some(pose) = sim.camera_pose(camera) {
@@ -494,7 +490,7 @@ fn status(sim: &Sim, real_time_factor: f64) -> RobotStatus {
         _ => "holding",
     };
     RobotStatus {
-        header: Header::new(stamp(sim.time_s()), "base_link"),
+        header: Header::at_secs(sim.time_s(), "base_link"),
         robot_model: sim.config().model.name().into(),
         driver: "sim".into(),
         motion_state: state.into(),
