@@ -86,9 +86,14 @@ impl ControlServer {
 }
 
 impl Bus {
+    /// `fiveshot/<robot>/<suffix>`, as topics are keyed.
+    fn control_key(&self, suffix: &str) -> String {
+        format!("{}/{}/{suffix}", crate::topics::ROOT, self.robot())
+    }
+
     /// Serves the control key `suffix` for this robot.
     pub async fn serve_control(&self, suffix: &str) -> Result<ControlServer, BusError> {
-        let key = format!("{}/{}/{suffix}", crate::topics::ROOT, self.robot());
+        let key = self.control_key(suffix);
         let inner = self
             .session()
             .declare_queryable(key.clone())
@@ -108,7 +113,7 @@ impl Bus {
         payload: Vec<u8>,
         timeout: Duration,
     ) -> Result<Vec<u8>, BusError> {
-        let key = format!("{}/{}/{suffix}", crate::topics::ROOT, self.robot());
+        let key = self.control_key(suffix);
         let zerr = |e: zenoh::Error| BusError::Zenoh {
             key: key.clone(),
             reason: e.to_string(),
