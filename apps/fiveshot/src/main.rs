@@ -37,6 +37,21 @@ enum Command {
         #[command(flatten)]
         sim: fiveshot_sim::SimArgs,
     },
+    /// The task family: list the tasks, show one with its scene for a seed.
+    Tasks {
+        #[command(flatten)]
+        tasks: fiveshot_tasks::cli::TasksArgs,
+        #[command(subcommand)]
+        command: fiveshot_tasks::cli::TasksCommand,
+    },
+    /// A task's scripted expert as a device: resets the simulator to the task and seed and
+    /// drives it through the bus (exit status 1 if an episode fails).
+    Expert {
+        #[command(flatten)]
+        bus: BusArgs,
+        #[command(flatten)]
+        expert: fiveshot_tasks::cli::ExpertArgs,
+    },
     /// The robot description: URDF / MJCF export, forward and inverse kinematics.
     Robot {
         #[command(subcommand)]
@@ -110,6 +125,17 @@ fn main() -> Result<()> {
                 report.targets_accepted,
                 report.targets_rejected
             );
+            Ok(())
+        }
+        Command::Tasks { tasks, command } => Ok(fiveshot_tasks::cli::run_tasks(&tasks, &command)?),
+        Command::Expert { bus, expert } => {
+            let stop = fiveshot_bus::stop_on_signals()?;
+            let runtime = tokio::runtime::Runtime::new()?;
+            let episodes =
+                runtime.block_on(fiveshot_tasks::cli::run_expert(&bus, &expert, &stop))?;
+            if episodes.iter().any(|e| !e.success) {
+                std::process::exit(1);
+            }
             Ok(())
         }
         Command::Robot { command } => robot(command),

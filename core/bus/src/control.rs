@@ -87,7 +87,7 @@ impl ControlServer {
 
 impl Bus {
     /// `fiveshot/<robot>/<suffix>`, as topics are keyed.
-    fn control_key(&self, suffix: &str) -> String {
+    pub fn control_key(&self, suffix: &str) -> String {
         format!("{}/{}/{suffix}", crate::topics::ROOT, self.robot())
     }
 

@@ -5,7 +5,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use fiveshot_bus::{Bus, BusArgs, BusError, Camera, Publisher, control, topics};
-use fiveshot_motion::{MotionEvent, MotionState, decode_target};
+use fiveshot_motion::{MotionEvent, MotionState};
 use fiveshot_msgs::builtin_interfaces::Time;
 use fiveshot_msgs::fiveshot_msgs::{GripperState, RobotStatus, SafetyEvent};
 use fiveshot_msgs::geometry_msgs::{
@@ -17,8 +17,10 @@ use fiveshot_msgs::std_msgs::Header;
 use fiveshot_msgs::tf2_msgs::TfMessage;
 use fiveshot_robot::{JOINT_NAMES, RobotModel};
 
-use crate::scene::{FRONT_FOVY_DEG, ObjectSpec, Quality, WRIST_FOVY_DEG};
-use crate::sim::{Frame, RobotState, Sim, SimConfig, SimError};
+use fiveshot_tasks::{ObjectSpec, Registry, TaskError};
+
+use crate::scene::{FRONT_FOVY_DEG, Quality, WRIST_FOVY_DEG};
+use crate::sim::{Frame, RobotState, Sim, SimConfig, SimError, TargetOutcome};
 
 /// Flags of `fiveshot sim`.
 #[derive(Clone, Debug, clap::Args)]
@@ -29,6 +31,10 @@ pub struct SimArgs {
     /// Run as fast as possible instead of in real time (data generation, evaluation).
     #[arg(long)]
     pub fast: bool,
+    /// Pace at this multiple of real time (ignored with --fast): bus clients such as the expert
+    /// must keep up with the 100 ms target watchdog in simulated time.
+    #[arg(long, default_value_t = 1.0, value_parser = positive)]
+    pub speed: f64,
     /// Camera image width (px).
     #[arg(long, default_value_t = 640)]
     pub width: u32,
@@ -48,13 +54,42 @@ pub struct SimArgs {
     #[arg(long)]
     pub duration_s: Option<f64>,
     /// Use this MJCF file instead of the generated scene (it must keep the robot's names).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "task")]
     pub mjcf: Option<PathBuf>,
+    /// Lay the scene out for this task (`fiveshot tasks list`); an empty table otherwise.
+    #[arg(long)]
+    pub task: Option<String>,
+    /// Scene seed for `--task`.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Also load the task files in this folder (ids must not clash with the shipped ones).
+    #[arg(long)]
+    pub tasks_dir: Option<PathBuf>,
+}
+
+fn positive(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("{s:?} is not a positive number")),
+    }
 }
 
 impl SimArgs {
+    /// The shipped tasks plus `--tasks-dir`.
+    pub fn registry(&self) -> Result<Registry, DriverError> {
+        let mut registry = Registry::embedded()?;
+        if let Some(dir) = &self.tasks_dir {
+            registry.load_dir(dir)?;
+        }
+        Ok(registry)
+    }
+
     /// The simulator configuration these flags describe.
     pub fn sim_config(&self) -> Result<SimConfig, DriverError> {
+        let objects = match &self.task {
+            Some(id) => self.registry()?.task(id)?.layout(self.seed)?.objects,
+            None => Vec::new(),
+        };
         let mjcf_override = match &self.mjcf {
             Some(path) => Some(std::fs::read_to_string(path).map_err(|e| DriverError::Io {
                 path: path.clone(),
@@ -70,6 +105,7 @@ impl SimArgs {
             quality: self.quality,
             cameras: !self.no_cameras,
             mjcf_override,
+            objects,
             ..SimConfig::default()
         })
     }
@@ -84,6 +120,8 @@ pub enum DriverError {
     Sim(#[from] SimError),
     #[error(transparent)]
     Bus(#[from] BusError),
+    #[error(transparent)]
+    Task(#[from] TaskError),
     #[error("tokio runtime: {0}")]
     Runtime(String),
 }
@@ -163,6 +201,7 @@ async fn serve(
         ],
         tf: bus.publisher(&topics::tf()).await?,
     };
+    let registry = args.registry()?;
     let targets = bus.subscriber(&topics::target()).await?;
     let resets = bus.serve_control(control::SIM_RESET).await?;
     let object_queries = bus.serve_control(control::SIM_OBJECTS).await?;
@@ -201,10 +240,10 @@ async fn serve(
             break;
         }
         for received in targets.drain()? {
-            match apply_target(sim, &received.msg) {
-                Outcome::Accepted => report.targets_accepted += 1,
-                Outcome::Refused => report.targets_rejected += 1,
-                Outcome::Malformed(event) => {
+            match sim.apply_target(&received.msg) {
+                TargetOutcome::Accepted => report.targets_accepted += 1,
+                TargetOutcome::Refused => report.targets_rejected += 1,
+                TargetOutcome::Malformed(event) => {
                     report.targets_rejected += 1;
                     tracing::warn!("safety: {}", event.message);
                     out.safety.put(&event).await?;
@@ -213,7 +252,7 @@ async fn serve(
         }
         for request in resets.drain()? {
             let before_s = sim.time_s();
-            match reset(sim, &request.payload()) {
+            match reset(sim, &registry, &request.payload()) {
                 Ok(reply) => {
                     earlier_episodes_s += before_s;
                     earlier_wall_s += wall_start.elapsed().as_secs_f64();
@@ -253,8 +292,8 @@ async fn serve(
                 .await?;
         }
         if !args.fast {
-            // Real time: never run ahead of the wall clock.
-            let ahead_s = now_s - wall_start.elapsed().as_secs_f64();
+            // Real time (or `speed` times it): never run ahead of the wall clock.
+            let ahead_s = now_s / args.speed - wall_start.elapsed().as_secs_f64();
             if ahead_s > 0.0 {
                 tokio::time::sleep(Duration::from_secs_f64(ahead_s)).await;
             }
@@ -272,100 +311,59 @@ async fn serve(
     Ok(report)
 }
 
-/// A `sim/reset` request: the scene's objects (replacing the current ones) and, optionally, the
-/// arm's joints; the scene is rebuilt and time restarts at 0.
-#[derive(Debug, Clone, serde::Deserialize)]
+/// A `sim/reset` request (JSON). Either a task and seed (the task's layout for that seed), or
+/// explicit objects (replacing the current ones), or nothing (the same scene again); optionally
+/// the arm's joints. The scene is rebuilt and time restarts at 0.
+#[derive(Debug, Clone, Default, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ResetRequest {
-    #[serde(default)]
-    pub objects: Vec<ObjectSpec>,
-    pub joints: Option<[f64; 6]>,
-    /// The scene seed the requester laid the objects out with (echoed in the reply).
+    /// A task id (`fiveshot tasks list`).
+    pub task: Option<String>,
+    /// The scene seed: lays out `task`; echoed back with explicit objects.
     pub seed: Option<u64>,
+    pub objects: Option<Vec<ObjectSpec>>,
+    pub joints: Option<[f64; 6]>,
 }
 
-fn reset(sim: &mut Sim, payload: &[u8]) -> Result<Vec<u8>, String> {
+fn reset(sim: &mut Sim, registry: &Registry, payload: &[u8]) -> Result<Vec<u8>, String> {
     let request: ResetRequest = if payload.is_empty() {
-        ResetRequest {
-            objects: sim.config().objects.clone(),
-            joints: None,
-            seed: None,
-        }
+        ResetRequest::default()
     } else {
         serde_json::from_slice(payload).map_err(|e| format!("reset request: {e}"))?
     };
     let mut config = sim.config().clone();
-    config.objects = request.objects;
+    let mut instruction = None;
+    match (&request.task, request.objects) {
+        (Some(_), Some(_)) => {
+            return Err("reset request: give either task (+ seed) or objects, not both".into());
+        }
+        (Some(id), None) => {
+            let layout = registry
+                .task(id)
+                .and_then(|t| t.layout(request.seed.unwrap_or(0)))
+                .map_err(|e| format!("reset request: {e}"))?;
+            instruction = Some(layout.instruction);
+            config.objects = layout.objects;
+        }
+        (None, Some(objects)) => config.objects = objects,
+        (None, None) => {}
+    }
     if let Some(q) = request.joints {
         config.initial_joints = q;
     }
     *sim = Sim::new(config).map_err(|e| e.to_string())?;
     let reply = serde_json::json!({
         "time_s": sim.time_s(),
-        "objects": sim.config().objects.len(),
+        "task": request.task,
         "seed": request.seed,
+        "instruction": instruction,
+        "objects": sim.config().objects.len(),
     });
     Ok(reply.to_string().into_bytes())
 }
 
 fn objects_json(sim: &Sim) -> Vec<u8> {
-    let objects: Vec<_> = sim
-        .objects()
-        .into_iter()
-        .map(|o| {
-            let q = o.orientation.quaternion();
-            serde_json::json!({
-                "name": o.name,
-                "position_m": [o.position_m.x, o.position_m.y, o.position_m.z],
-                "orientation_xyzw": [q.i, q.j, q.k, q.w],
-            })
-        })
-        .collect();
-    serde_json::json!({ "time_s": sim.time_s(), "objects": objects })
-        .to_string()
-        .into_bytes()
-}
-
-/// Hands one bus target to the motion layer. A target that cannot even be decoded comes back as
-/// the event to publish (motion-layer refusals are published from the motion events).
-fn apply_target(sim: &mut Sim, msg: &fiveshot_msgs::fiveshot_msgs::Target) -> Outcome {
-    let now_s = sim.time_s();
-    let decoded = match decode_target(msg) {
-        Ok(decoded) => decoded,
-        Err(e) => {
-            return Outcome::Malformed(Box::new(SafetyEvent {
-                header: Header::at_secs(now_s, "base_link"),
-                rule: e.rule().into(),
-                message: format!("target from {:?}: {e}", msg.source),
-                action: SafetyEvent::REJECTED,
-                value: f64::NAN,
-                limit: f64::NAN,
-                ..SafetyEvent::default()
-            }));
-        }
-    };
-    // Motion-layer refusals are recorded as motion events and published from there.
-    let result = match (decoded.command, decoded.gripper_opening_m) {
-        (Some(command), gripper) => sim.set_target(command, gripper),
-        (None, Some(opening_m)) => sim.set_gripper(opening_m),
-        (None, None) => Ok(()),
-    };
-    match result {
-        Ok(()) => Outcome::Accepted,
-        Err(v) => {
-            tracing::debug!("target from {:?} rejected: {v}", msg.source);
-            Outcome::Refused
-        }
-    }
-}
-
-/// What became of one bus target.
-enum Outcome {
-    Accepted,
-    /// Refused by the motion layer (published from its events).
-    Refused,
-    /// Not a valid target message at all.
-    Malformed(Box<SafetyEvent>),
+    serde_json::to_vec(&sim.world()).unwrap_or_default()
 }
 
 async fn publish_event(out: &Outputs, event: &MotionEvent) -> Result<(), BusError> {

@@ -9,8 +9,10 @@
 //!   robot, stamped with simulation time, in real time or as fast as possible.
 
 pub mod driver;
+pub mod episode;
 pub mod scene;
 mod sim;
 
 pub use driver::{DriverError, RunReport, SimArgs, run};
-pub use sim::{Frame, ObjectState, RobotState, Sim, SimConfig, SimError};
+pub use episode::{EpisodeLimits, EpisodeOutcome, run_expert_episode};
+pub use sim::{Frame, RobotState, Sim, SimConfig, SimError, TargetOutcome};

@@ -3,7 +3,11 @@
 
 use std::rc::Rc;
 
-use fiveshot_motion::{Command, MotionConfig, MotionController, MotionEvent, Setpoint};
+use fiveshot_motion::{
+    Command, MotionConfig, MotionController, MotionEvent, Setpoint, decode_target,
+};
+use fiveshot_msgs::fiveshot_msgs::{SafetyEvent, Target};
+use fiveshot_msgs::std_msgs::Header;
 use fiveshot_robot::{
     GRIPPER_MIMIC_JOINT, HOME_JOINTS, JOINT_NAMES, Joints, MJCF_GRIPPER_ACTUATOR,
     MJCF_WRIST_CAMERA, RobotDescription, RobotModel,
@@ -12,7 +16,9 @@ use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
-use crate::scene::{FRONT_CAMERA, ObjectSpec, Quality, SceneSpec, TIMESTEP_S, scene_mjcf};
+use fiveshot_tasks::{ObjectKind, ObjectSpec, ObjectState, WorldState};
+
+use crate::scene::{FRONT_CAMERA, Quality, SceneSpec, TIMESTEP_S, button_joint, scene_mjcf};
 
 /// How the simulator is set up.
 #[derive(Clone, Debug, PartialEq)]
@@ -88,12 +94,14 @@ pub struct RobotState {
     pub base_link_from_tcp: Isometry3<f64>,
 }
 
-/// Ground truth of a free object (sim only).
-#[derive(Clone, Debug, PartialEq)]
-pub struct ObjectState {
-    pub name: String,
-    pub position_m: Vector3<f64>,
-    pub orientation: UnitQuaternion<f64>,
+/// What became of one bus target.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TargetOutcome {
+    Accepted,
+    /// Refused by the motion layer (published from its events).
+    Refused,
+    /// Not a valid target message at all.
+    Malformed(Box<SafetyEvent>),
 }
 
 /// The simulated UR3: physics, motion layer, cameras. Not `Send` (MuJoCo's GL context and the
@@ -263,6 +271,39 @@ impl Sim {
         self.motion.set_target(command, gripper_opening_m, now)
     }
 
+    /// Hands one bus target to the motion layer, as the driver does with each one received. A target that cannot even be decoded comes back as
+    /// the event to publish (motion-layer refusals are published from the motion events).
+    pub fn apply_target(&mut self, msg: &Target) -> TargetOutcome {
+        let now_s = self.time_s();
+        let decoded = match decode_target(msg) {
+            Ok(decoded) => decoded,
+            Err(e) => {
+                return TargetOutcome::Malformed(Box::new(SafetyEvent {
+                    header: Header::at_secs(now_s, "base_link"),
+                    rule: e.rule().into(),
+                    message: format!("target from {:?}: {e}", msg.source),
+                    action: SafetyEvent::REJECTED,
+                    value: f64::NAN,
+                    limit: f64::NAN,
+                    ..SafetyEvent::default()
+                }));
+            }
+        };
+        // Motion-layer refusals are recorded as motion events and published from there.
+        let result = match (decoded.command, decoded.gripper_opening_m) {
+            (Some(command), gripper) => self.set_target(command, gripper),
+            (None, Some(opening_m)) => self.set_gripper(opening_m),
+            (None, None) => Ok(()),
+        };
+        match result {
+            Ok(()) => TargetOutcome::Accepted,
+            Err(v) => {
+                tracing::debug!("target from {:?} rejected: {v}", msg.source);
+                TargetOutcome::Refused
+            }
+        }
+    }
+
     /// Only the gripper.
     pub fn set_gripper(&mut self, opening_m: f64) -> Result<(), fiveshot_motion::SafetyViolation> {
         let now = self.time_s();
@@ -396,24 +437,36 @@ impl Sim {
         Some(Isometry3::from_parts(Translation3::from(xpos), rotation))
     }
 
-    /// Ground-truth poses of the free objects (success checks, experts).
-    pub fn objects(&self) -> Vec<ObjectState> {
-        self.config
+    /// Ground truth of every task object (success checks, experts): body poses, and the press
+    /// depth of buttons.
+    pub fn world(&self) -> WorldState {
+        let objects = self
+            .config
             .objects
             .iter()
             .filter_map(|o| {
                 let body = self.data.body(&o.name)?;
                 let view = body.view(&self.data);
                 let q = view.xquat;
+                let joint_m = match o.kind {
+                    ObjectKind::Button { .. } => self
+                        .data
+                        .joint(&button_joint(&o.name))
+                        .map(|j| j.view(&self.data).qpos[0]),
+                    _ => None,
+                };
                 Some(ObjectState {
                     name: o.name.clone(),
-                    position_m: Vector3::new(view.xpos[0], view.xpos[1], view.xpos[2]),
-                    orientation: UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-                        q[0], q[1], q[2], q[3],
-                    )),
+                    position_m: [view.xpos[0], view.xpos[1], view.xpos[2]],
+                    orientation_xyzw: [q[1], q[2], q[3], q[0]],
+                    joint_m,
                 })
             })
-            .collect()
+            .collect();
+        WorldState {
+            time_s: self.time_s(),
+            objects,
+        }
     }
 }
 

@@ -40,6 +40,7 @@ fn sim_serves_the_bus_like_the_real_robot() {
     let args = SimArgs {
         model: RobotModel::Ur3,
         fast: false,
+        speed: 1.0,
         width: 64,
         height: 48,
         fps: 30.0,
@@ -47,6 +48,9 @@ fn sim_serves_the_bus_like_the_real_robot() {
         no_cameras: false,
         duration_s: Some(6.0),
         mjcf: None,
+        task: None,
+        seed: 0,
+        tasks_dir: None,
     };
     let stop = Arc::new(AtomicBool::new(false));
     let driver = std::thread::spawn(move || run(&driver_bus, &args, &stop));
@@ -143,7 +147,7 @@ fn sim_serves_the_bus_like_the_real_robot() {
         let cube = serde_json::json!({
             "seed": 7,
             "objects": [{
-                "name": "red_cube", "shape": "box", "half_size_m": [0.02, 0.02, 0.02],
+                "name": "red_cube", "kind": "block", "size_m": [0.04, 0.04, 0.04],
                 "rgba": [0.9, 0.1, 0.1, 1.0], "mass_kg": 0.05,
                 "position_m": [0.35, 0.1, 0.02], "yaw_rad": 0.3
             }]
@@ -179,6 +183,52 @@ fn sim_serves_the_bus_like_the_real_robot() {
             "cube at {p}"
         );
 
+        // Reset to a task and seed: the scene is that task's layout for the seed.
+        let request = serde_json::json!({ "task": "bowl_red_block", "seed": 3 });
+        let reply = bus
+            .request(
+                control::SIM_RESET,
+                request.to_string().into_bytes(),
+                within(10),
+            )
+            .await
+            .unwrap();
+        let reply: serde_json::Value = serde_json::from_slice(&reply).unwrap();
+        let task = fiveshot_tasks::Registry::embedded().unwrap();
+        let layout = task.task("bowl_red_block").unwrap().layout(3).unwrap();
+        assert_eq!(reply["instruction"], layout.instruction.as_str());
+        assert_eq!(reply["objects"].as_u64(), Some(layout.objects.len() as u64));
+        let world: fiveshot_tasks::WorldState = serde_json::from_slice(
+            &bus.request(control::SIM_OBJECTS, Vec::new(), within(5))
+                .await
+                .unwrap(),
+        )
+        .unwrap();
+        let block = world.object("red_block").unwrap();
+        let laid = &layout.objects[0];
+        assert_eq!(laid.name, "red_block");
+        assert!(
+            (block.position_m[0] - laid.position_m[0]).abs() < 0.003
+                && (block.position_m[1] - laid.position_m[1]).abs() < 0.003,
+            "{block:?} vs {laid:?}"
+        );
+
+        // An unknown task id is refused with the known ones listed.
+        let err = bus
+            .request(
+                control::SIM_RESET,
+                serde_json::json!({ "task": "no_such_task" })
+                    .to_string()
+                    .into_bytes(),
+                within(5),
+            )
+            .await
+            .unwrap_err();
+        assert!(
+            err.to_string().contains("no_such_task") && err.to_string().contains("bowl_red_block"),
+            "{err}"
+        );
+
         // A reset with a misspelt field is refused with the field's name; the sim keeps running.
         let bad = serde_json::json!({ "objecs": [] });
         let err = bus
@@ -203,4 +253,69 @@ fn sim_serves_the_bus_like_the_real_robot() {
         (0.5..1.2).contains(&rtf),
         "real-time pacing gave a real-time factor of {rtf}"
     );
+}
+
+/// The scripted expert drives `fiveshot sim` through the bus (real zenoh on loopback) exactly as
+/// a teleop device would: reset to the task and seed, TCP pose targets at 50 Hz, ground truth
+/// from `sim/objects`.
+#[test]
+fn the_expert_solves_tasks_through_the_bus() {
+    let port = free_port();
+    let driver_bus = BusArgs::loopback("expert_test", Some(port), &[]);
+    let args = SimArgs {
+        model: RobotModel::Ur3,
+        fast: false,
+        speed: 3.0,
+        width: 64,
+        height: 48,
+        fps: 30.0,
+        quality: Quality::Fast,
+        no_cameras: true,
+        duration_s: Some(60.0),
+        mjcf: None,
+        task: None,
+        seed: 0,
+        tasks_dir: None,
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let driver_stop = Arc::clone(&stop);
+    let driver = std::thread::spawn(move || run(&driver_bus, &args, &driver_stop));
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let registry = fiveshot_tasks::Registry::embedded().unwrap();
+    let episodes = rt.block_on(async {
+        let bus = BusArgs::loopback("expert_test", None, &[port])
+            .open()
+            .await
+            .unwrap();
+        let mut episodes = Vec::new();
+        for (id, seed) in [("press_red_button", 5), ("bowl_red_block", 2)] {
+            let episode = fiveshot_tasks::run_expert_on_bus(
+                &bus,
+                registry.task(id).unwrap(),
+                seed,
+                fiveshot_tasks::DeviceOptions {
+                    reset: true,
+                    stop_at_success: true,
+                },
+                &AtomicBool::new(false),
+            )
+            .await
+            .unwrap();
+            episodes.push(episode);
+        }
+        bus.close().await.unwrap();
+        episodes
+    });
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let report = driver.join().unwrap().unwrap();
+    for e in &episodes {
+        assert!(e.success, "{e:?}");
+        assert!(e.instruction.is_some(), "{e:?}");
+        assert!(e.targets_sent > 50, "{e:?}");
+    }
+    assert_eq!(report.targets_rejected, 0, "{report:?}");
 }

@@ -1,0 +1,141 @@
+//! Expert episodes in lockstep with the simulator, without the bus: the expert observes every
+//! controller cycle and its targets go through [`Sim::apply_target`], the same path the driver
+//! takes for every target it receives. Success-rate measurement and corpus generation use it;
+//! demonstrations for people go through the bus (`fiveshot expert`).
+
+use fiveshot_tasks::{
+    EXPERT_RATE_HZ, Expert, Gripper, Layout, Observation, Step, SuccessTracker, Task,
+};
+
+use crate::sim::{Sim, SimConfig, SimError, TargetOutcome};
+
+/// How an expert episode ended.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeOutcome {
+    pub task_id: String,
+    pub seed: u64,
+    pub success: bool,
+    /// When success latched, simulation time (s).
+    pub success_at_s: Option<f64>,
+    /// Simulated duration of the episode, s.
+    pub duration_s: f64,
+    /// Targets the motion layer refused (an expert should have none).
+    pub targets_refused: u64,
+    /// Why the expert gave up, if it did.
+    pub expert_failure: Option<String>,
+    /// The predicates' last verdicts.
+    pub verdicts: Vec<String>,
+}
+
+/// When an episode stops.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EpisodeLimits {
+    /// Stop as soon as success latches (evaluation) instead of when the expert is done.
+    pub stop_at_success: bool,
+    /// Extra time after the expert finished, s.
+    pub settle_s: f64,
+}
+
+impl Default for EpisodeLimits {
+    fn default() -> Self {
+        Self {
+            stop_at_success: true,
+            settle_s: 0.5,
+        }
+    }
+}
+
+/// Runs `task`'s expert for scene and style `seed` on a simulator built from `base` (its
+/// objects replaced by the layout), until success, the task's time limit, or the expert's end.
+pub fn run_expert_episode(
+    task: &Task,
+    seed: u64,
+    base: &SimConfig,
+    limits: EpisodeLimits,
+) -> Result<EpisodeOutcome, SimError> {
+    let layout = task
+        .layout(seed)
+        .map_err(|e| SimError::Config(e.to_string()))?;
+    let mut sim = Sim::new(SimConfig {
+        objects: layout.objects.clone(),
+        ..base.clone()
+    })?;
+    run_in(&mut sim, task, &layout, limits)
+}
+
+/// As [`run_expert_episode`], on a simulator already laid out with `layout`.
+pub fn run_in(
+    sim: &mut Sim,
+    task: &Task,
+    layout: &Layout,
+    limits: EpisodeLimits,
+) -> Result<EpisodeOutcome, SimError> {
+    let mut expert = Expert::new(task, layout.seed);
+    let mut tracker = SuccessTracker::new();
+    let period_s = 1.0 / EXPERT_RATE_HZ;
+    let mut next_send_s = 0.0;
+    let mut refused = 0;
+    let mut failure = None;
+    let mut done_at_s = None;
+    let start_s = sim.time_s();
+    loop {
+        let now_s = sim.time_s();
+        let state = sim.state();
+        let world = sim.world();
+        let gripper = Gripper {
+            tcp_m: state.base_link_from_tcp.translation.vector,
+            opening_m: state.gripper_opening_m,
+        };
+        let succeeded = tracker.update(task, &world, &gripper);
+        if succeeded && limits.stop_at_success {
+            break;
+        }
+        if now_s - start_s >= task.file.time_limit_s {
+            break;
+        }
+        if done_at_s.is_some_and(|t| now_s - t >= limits.settle_s) {
+            break;
+        }
+        if now_s + 1e-9 >= next_send_s {
+            // Targets at the expert's rate; after the script ends it keeps holding its last
+            // command (which feeds the motion layer's watchdog) while the scene settles.
+            next_send_s += period_s;
+            let obs = Observation {
+                time_s: now_s,
+                tcp: state.base_link_from_tcp,
+                gripper_opening_m: state.gripper_opening_m,
+                world: &world,
+            };
+            let command = match expert.step(&obs) {
+                Step::Run(c) => c,
+                Step::Done(c) => {
+                    done_at_s.get_or_insert(now_s);
+                    c
+                }
+                Step::Failed(why) => {
+                    failure = Some(why);
+                    break;
+                }
+            };
+            if sim.apply_target(&command.to_target(now_s, "expert")) != TargetOutcome::Accepted {
+                refused += 1;
+            }
+        }
+        sim.step_cycle()?;
+        let _ = sim.drain_events();
+    }
+    Ok(EpisodeOutcome {
+        task_id: task.id().to_owned(),
+        seed: layout.seed,
+        success: tracker.succeeded_at_s().is_some(),
+        success_at_s: tracker.succeeded_at_s(),
+        duration_s: sim.time_s() - start_s,
+        targets_refused: refused,
+        expert_failure: failure,
+        verdicts: tracker
+            .verdicts()
+            .iter()
+            .map(|v| v.detail.clone())
+            .collect(),
+    })
+}

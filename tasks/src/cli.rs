@@ -1,0 +1,274 @@
+//! `fiveshot tasks list|show` and `fiveshot expert`.
+
+use std::fmt::Write as _;
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+
+use fiveshot_bus::BusArgs;
+
+use crate::Registry;
+use crate::device::{BusEpisode, DeviceError, DeviceOptions, run_expert_on_bus};
+use crate::scene::ObjectKind;
+use crate::spec::{ExpertSpec, Predicate, Split, Task, TaskError};
+
+/// Where tasks come from: the shipped ones plus a user folder.
+#[derive(Clone, Debug, clap::Args)]
+pub struct TasksArgs {
+    /// Also load the task files in this folder.
+    #[arg(long, global = true)]
+    pub tasks_dir: Option<PathBuf>,
+}
+
+impl TasksArgs {
+    pub fn registry(&self) -> Result<Registry, TaskError> {
+        let mut registry = Registry::embedded()?;
+        if let Some(dir) = &self.tasks_dir {
+            registry.load_dir(dir)?;
+        }
+        Ok(registry)
+    }
+}
+
+/// `fiveshot tasks ...`.
+#[derive(Clone, Debug, clap::Subcommand)]
+pub enum TasksCommand {
+    /// One line per task: id, split, skill, objects, first instruction.
+    List {
+        /// Only this split.
+        #[arg(long)]
+        split: Option<Split>,
+    },
+    /// A task in full, and its scene laid out for a seed.
+    Show {
+        id: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// The layout as JSON (what `sim/reset` builds).
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+impl clap::ValueEnum for Split {
+    fn value_variants<'a>() -> &'a [Self] {
+        &[Self::Eval, Self::Pretrain]
+    }
+
+    fn to_possible_value(&self) -> Option<clap::builder::PossibleValue> {
+        Some(clap::builder::PossibleValue::new(match self {
+            Self::Eval => "eval",
+            Self::Pretrain => "pretrain",
+        }))
+    }
+}
+
+fn skill(task: &Task) -> &'static str {
+    match task.file.expert {
+        ExpertSpec::PickPlace { .. } => "pick_place",
+        ExpertSpec::Push { .. } => "push",
+        ExpertSpec::Press { .. } => "press",
+        ExpertSpec::PickLift { .. } => "pick_lift",
+    }
+}
+
+fn describe_kind(kind: &ObjectKind) -> String {
+    let mm = |v: f64| format!("{:.0}", v * 1e3);
+    match *kind {
+        ObjectKind::Block { size_m } => {
+            format!(
+                "block {}x{}x{} mm",
+                mm(size_m[0]),
+                mm(size_m[1]),
+                mm(size_m[2])
+            )
+        }
+        ObjectKind::Cylinder {
+            diameter_m,
+            height_m,
+        } => format!("cylinder d{} h{} mm", mm(diameter_m), mm(height_m)),
+        ObjectKind::Ball { diameter_m } => format!("ball d{} mm", mm(diameter_m)),
+        ObjectKind::Bowl {
+            diameter_m,
+            height_m,
+        } => format!("bowl d{} h{} mm", mm(diameter_m), mm(height_m)),
+        ObjectKind::Zone { size_m } => format!("zone {}x{} mm", mm(size_m[0]), mm(size_m[1])),
+        ObjectKind::Button {
+            diameter_m,
+            travel_m,
+        } => format!("button d{} travel {} mm", mm(diameter_m), mm(travel_m)),
+    }
+}
+
+/// The `tasks list` table.
+pub fn list(registry: &Registry, split: Option<Split>) -> String {
+    let tasks: Vec<&Task> = match split {
+        Some(s) => registry.split(s),
+        None => registry.tasks(),
+    };
+    let width = tasks.iter().map(|t| t.id().len()).max().unwrap_or(2).max(2);
+    let mut out = format!(
+        "{:<width$}  {:<8}  {:<10}  {:>7}  instruction\n",
+        "id", "split", "skill", "objects"
+    );
+    for t in tasks {
+        let _ = writeln!(
+            out,
+            "{:<width$}  {:<8}  {:<10}  {:>7}  {}",
+            t.id(),
+            t.split().to_string(),
+            skill(t),
+            t.file.objects.len(),
+            t.file.instructions[0]
+        );
+    }
+    out
+}
+
+/// The `tasks show` text.
+pub fn show(task: &Task, seed: u64) -> Result<String, TaskError> {
+    let layout = task.layout(seed)?;
+    let f = &task.file;
+    let mut out = format!(
+        "{} ({}, {}; from {})\ninstructions:\n",
+        f.id,
+        f.split,
+        skill(task),
+        task.source
+    );
+    for i in &f.instructions {
+        let _ = writeln!(out, "  - {i}");
+    }
+    let _ = writeln!(out, "time limit: {} s", f.time_limit_s);
+    let _ = writeln!(out, "success (all, held {} s):", crate::HOLD_S);
+    for p in &f.success {
+        let line = match p {
+            Predicate::Inside { object, container } => format!("{object} inside {container}"),
+            Predicate::OnTop { object, base } => format!("{object} on top of {base}"),
+            Predicate::InZone { object, zone } => format!("{object} in {zone}"),
+            Predicate::Pressed { button } => format!("{button} pressed"),
+            Predicate::Lifted { object, height_m } => {
+                format!("{object} lifted {:.0} mm", height_m * 1e3)
+            }
+        };
+        let _ = writeln!(out, "  - {line}");
+    }
+    let _ = writeln!(
+        out,
+        "scene for seed {seed} (instruction: {:?}):",
+        layout.instruction
+    );
+    for (o, t) in layout.objects.iter().zip(&f.objects) {
+        let _ = writeln!(
+            out,
+            "  {:<18} {:<28} at x {:.3} y {:.3} m, yaw {:>4.0} deg{}",
+            o.name,
+            describe_kind(&o.kind),
+            o.position_m[0],
+            o.position_m[1],
+            o.yaw_rad.to_degrees(),
+            if t.distractor { " (distractor)" } else { "" }
+        );
+    }
+    Ok(out)
+}
+
+/// Runs the `tasks` subcommand, printing to stdout.
+pub fn run_tasks(args: &TasksArgs, command: &TasksCommand) -> Result<(), TaskError> {
+    let registry = args.registry()?;
+    match command {
+        TasksCommand::List { split } => print!("{}", list(&registry, *split)),
+        TasksCommand::Show { id, seed, json } => {
+            let task = registry.task(id)?;
+            if *json {
+                let layout = task.layout(*seed)?;
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&layout).unwrap_or_default()
+                );
+            } else {
+                print!("{}", show(task, *seed)?);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Flags of `fiveshot expert`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct ExpertArgs {
+    /// Task id (`fiveshot tasks list`).
+    #[arg(long)]
+    pub task: String,
+    /// Scene and style seed of the first episode.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Episodes to run, with seeds seed, seed+1, ...
+    #[arg(long, default_value_t = 1)]
+    pub episodes: u64,
+    /// Drive the scene as it is instead of resetting the simulator to the task and seed.
+    #[arg(long)]
+    pub no_reset: bool,
+    #[command(flatten)]
+    pub tasks: TasksArgs,
+}
+
+/// Why `fiveshot expert` failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ExpertCliError {
+    #[error(transparent)]
+    Task(#[from] TaskError),
+    #[error(transparent)]
+    Device(#[from] DeviceError),
+    #[error(transparent)]
+    Bus(#[from] fiveshot_bus::BusError),
+}
+
+/// Runs the expert on the bus for `args.episodes` episodes; prints one line per episode.
+pub async fn run_expert(
+    bus_args: &BusArgs,
+    args: &ExpertArgs,
+    stop: &AtomicBool,
+) -> Result<Vec<BusEpisode>, ExpertCliError> {
+    let registry = args.tasks.registry()?;
+    let task = registry.task(&args.task)?;
+    let bus = bus_args.open().await?;
+    let mut episodes = Vec::new();
+    for seed in args.seed..args.seed + args.episodes {
+        let episode = run_expert_on_bus(
+            &bus,
+            task,
+            seed,
+            DeviceOptions {
+                reset: !args.no_reset,
+                stop_at_success: false,
+            },
+            stop,
+        )
+        .await?;
+        println!(
+            "{} seed {}: {} in {:.1} s ({} targets){}",
+            episode.task_id,
+            episode.seed,
+            if episode.success { "success" } else { "FAILED" },
+            episode.duration_s,
+            episode.targets_sent,
+            if episode.success {
+                String::new()
+            } else {
+                format!(
+                    ": {}",
+                    episode
+                        .expert_failure
+                        .clone()
+                        .unwrap_or_else(|| episode.verdicts.join("; "))
+                )
+            }
+        );
+        episodes.push(episode);
+        if stop.load(std::sync::atomic::Ordering::Relaxed) {
+            break;
+        }
+    }
+    let _ = bus.close().await;
+    Ok(episodes)
+}

@@ -1,0 +1,200 @@
+//! The scripted expert as a bus device: it drives any robot on the bus that answers the sim-only
+//! ground-truth query, sending the same `target` messages a teleoperator's device sends, so its
+//! demonstrations flow through the same driver, motion layer and recorder.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use fiveshot_bus::{Bus, BusError, control, topics};
+use fiveshot_msgs::geometry_msgs::PoseStamped;
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+
+use crate::expert::{EXPERT_RATE_HZ, Expert, Observation, Step};
+use crate::scene::WorldState;
+use crate::spec::Task;
+use crate::success::{Gripper, SuccessTracker};
+
+/// How long the expert waits for the robot's state before giving up.
+const STATE_TIMEOUT: Duration = Duration::from_secs(3);
+/// Simulated time the scene may settle after the script ends before the verdict, s.
+const SETTLE_S: f64 = 0.5;
+
+/// Why the expert could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum DeviceError {
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    #[error(
+        "no {what} from robot {robot:?} within {timeout:?}: is `fiveshot sim --robot {robot}` running?"
+    )]
+    NoState {
+        what: &'static str,
+        robot: String,
+        timeout: Duration,
+    },
+    #[error("{key}: {reason}")]
+    BadReply { key: String, reason: String },
+}
+
+/// What an expert episode on the bus did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BusEpisode {
+    pub task_id: String,
+    pub seed: u64,
+    pub instruction: Option<String>,
+    pub success: bool,
+    pub success_at_s: Option<f64>,
+    /// Simulated time from the first state to the end, s.
+    pub duration_s: f64,
+    pub targets_sent: u64,
+    pub expert_failure: Option<String>,
+    pub verdicts: Vec<String>,
+}
+
+/// Options of one run.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DeviceOptions {
+    /// Reset the simulator to the task and seed first (`sim/reset`).
+    pub reset: bool,
+    /// End as soon as success latches instead of when the script is done.
+    pub stop_at_success: bool,
+}
+
+fn pose(msg: &PoseStamped) -> Isometry3<f64> {
+    let p = &msg.pose.position;
+    let q = &msg.pose.orientation;
+    Isometry3::from_parts(
+        Translation3::new(p.x, p.y, p.z),
+        UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z)),
+    )
+}
+
+async fn world(bus: &Bus) -> Result<WorldState, DeviceError> {
+    let reply = bus
+        .request(control::SIM_OBJECTS, Vec::new(), STATE_TIMEOUT)
+        .await?;
+    serde_json::from_slice(&reply).map_err(|e| DeviceError::BadReply {
+        key: bus.control_key(control::SIM_OBJECTS),
+        reason: e.to_string(),
+    })
+}
+
+/// Runs `task`'s expert with the variation of `seed` against the robot on `bus` until it is
+/// done (or succeeded), the time limit passes, or `stop` is set.
+pub async fn run_expert_on_bus(
+    bus: &Bus,
+    task: &Task,
+    seed: u64,
+    options: DeviceOptions,
+    stop: &AtomicBool,
+) -> Result<BusEpisode, DeviceError> {
+    let poses = bus.subscriber(&topics::tcp_pose()).await?;
+    let grippers = bus.subscriber(&topics::gripper_state()).await?;
+    let targets = bus.publisher(&topics::target()).await?;
+    let mut instruction = None;
+    if options.reset {
+        let request = serde_json::json!({ "task": task.id(), "seed": seed });
+        let reply = bus
+            .request(
+                control::SIM_RESET,
+                request.to_string().into_bytes(),
+                Duration::from_secs(10),
+            )
+            .await?;
+        let reply: serde_json::Value =
+            serde_json::from_slice(&reply).map_err(|e| DeviceError::BadReply {
+                key: bus.control_key(control::SIM_RESET),
+                reason: e.to_string(),
+            })?;
+        instruction = reply["instruction"].as_str().map(str::to_owned);
+        // States from before the reset are of the old scene.
+        let _ = poses.drain()?;
+        let _ = grippers.drain()?;
+    }
+    let no_state = |what| DeviceError::NoState {
+        what,
+        robot: bus.robot().to_owned(),
+        timeout: STATE_TIMEOUT,
+    };
+    let mut expert = Expert::new(task, seed);
+    let mut tracker = SuccessTracker::new();
+    let mut opening_m = None;
+    let mut next_send_s = f64::NEG_INFINITY;
+    let mut start_s = None;
+    let mut done_at_s = None;
+    let mut sent = 0;
+    let mut failure = None;
+    let mut now_s = 0.0;
+    while !stop.load(Ordering::Relaxed) {
+        let received = tokio::time::timeout(STATE_TIMEOUT, poses.recv())
+            .await
+            .ok()
+            .flatten()
+            .ok_or_else(|| no_state("tcp_pose"))?;
+        if let Some(g) = grippers.drain()?.pop() {
+            opening_m = Some(g.msg.opening_m);
+        }
+        let Some(opening) = opening_m else {
+            if grippers.recv_timeout(STATE_TIMEOUT)?.is_none() {
+                return Err(no_state("gripper/state"));
+            }
+            continue;
+        };
+        now_s = received.msg.header.stamp.to_secs_f64();
+        let start = *start_s.get_or_insert(now_s);
+        if now_s < next_send_s {
+            continue;
+        }
+        next_send_s = now_s + 1.0 / EXPERT_RATE_HZ - 1e-6;
+        let world = world(bus).await?;
+        let tcp = pose(&received.msg);
+        let succeeded = tracker.update(
+            task,
+            &world,
+            &Gripper {
+                tcp_m: tcp.translation.vector,
+                opening_m: opening,
+            },
+        );
+        if (succeeded && options.stop_at_success)
+            || now_s - start >= task.file.time_limit_s
+            || done_at_s.is_some_and(|t| now_s - t >= SETTLE_S)
+        {
+            break;
+        }
+        let obs = Observation {
+            time_s: now_s,
+            tcp,
+            gripper_opening_m: opening,
+            world: &world,
+        };
+        let command = match expert.step(&obs) {
+            Step::Run(c) => c,
+            Step::Done(c) => {
+                done_at_s.get_or_insert(now_s);
+                c
+            }
+            Step::Failed(why) => {
+                failure = Some(why);
+                break;
+            }
+        };
+        targets.put(&command.to_target(now_s, "expert")).await?;
+        sent += 1;
+    }
+    Ok(BusEpisode {
+        task_id: task.id().to_owned(),
+        seed,
+        instruction,
+        success: tracker.succeeded_at_s().is_some(),
+        success_at_s: tracker.succeeded_at_s(),
+        duration_s: now_s - start_s.unwrap_or(now_s),
+        targets_sent: sent,
+        expert_failure: failure,
+        verdicts: tracker
+            .verdicts()
+            .iter()
+            .map(|v| v.detail.clone())
+            .collect(),
+    })
+}

@@ -1,0 +1,251 @@
+//! The shipped task family loads, lays out deterministically, and bad task files are refused
+//! with the file and the field named.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::collections::HashSet;
+
+use fiveshot_tasks::{MAX_REACH_M, MIN_REACH_M, ObjectKind, ObjectSpec, Registry, Split, Task};
+
+const GOOD: &str = r#"
+id = "my_task"
+split = "pretrain"
+instructions = ["put the red block in the bowl"]
+time_limit_s = 20
+
+[[objects]]
+name = "red_block"
+kind = "block"
+size_m = [0.04, 0.04, 0.04]
+color = "red"
+x_m = [0.22, 0.38]
+y_m = [0.03, 0.2]
+yaw_deg = [-45, 45]
+
+[[objects]]
+name = "bowl"
+kind = "bowl"
+size_m = [0.15, 0.05]
+color = [0.9, 0.9, 0.9, 1.0]
+x_m = [0.22, 0.38]
+y_m = [-0.2, -0.05]
+
+[[success]]
+kind = "inside"
+object = "red_block"
+container = "bowl"
+
+[expert]
+skill = "pick_place"
+object = "red_block"
+target = "bowl"
+"#;
+
+#[test]
+fn the_family_has_four_eval_tasks_and_twenty_pretraining_variants() {
+    let registry = Registry::embedded().unwrap();
+    let eval = registry.split(Split::Eval);
+    let pretrain = registry.split(Split::Pretrain);
+    assert_eq!(
+        eval.len(),
+        4,
+        "{:?}",
+        eval.iter().map(|t| t.id()).collect::<Vec<_>>()
+    );
+    assert!(pretrain.len() >= 20, "{} pretraining tasks", pretrain.len());
+    // Four different skills among the evaluation tasks.
+    let skills: HashSet<_> = eval
+        .iter()
+        .map(|t| std::mem::discriminant(&t.file.success[0]))
+        .collect();
+    assert_eq!(skills.len(), 4);
+}
+
+/// The scene of a task without placement: each object's kind, size and colour, and the goal.
+fn signature(task: &Task) -> String {
+    let mut objects: Vec<String> = task
+        .kinds
+        .iter()
+        .zip(&task.rgba)
+        .map(|(k, c)| format!("{k:?} {c:?}"))
+        .collect();
+    objects.sort();
+    format!("{objects:?} {:?}", task.file.success)
+}
+
+#[test]
+fn evaluation_scenes_are_not_in_the_pretraining_family() {
+    let registry = Registry::embedded().unwrap();
+    let eval: Vec<String> = registry
+        .split(Split::Eval)
+        .into_iter()
+        .map(signature)
+        .collect();
+    for task in registry.split(Split::Pretrain) {
+        assert!(
+            !eval.contains(&signature(task)),
+            "{} repeats an evaluation task's scene",
+            task.id()
+        );
+        // Nor the same instruction.
+        for e in registry.split(Split::Eval) {
+            for i in &task.file.instructions {
+                assert!(!e.file.instructions.contains(i), "{}: {i:?}", task.id());
+            }
+        }
+    }
+}
+
+#[test]
+fn layouts_are_deterministic_separated_and_reachable() {
+    let registry = Registry::embedded().unwrap();
+    for task in registry.tasks() {
+        let mut distinct = HashSet::new();
+        for seed in 0..100 {
+            let layout = task.layout(seed).unwrap();
+            assert_eq!(
+                layout,
+                task.layout(seed).unwrap(),
+                "{} seed {seed}",
+                task.id()
+            );
+            distinct.insert(format!("{:?}", layout.objects[0].position_m));
+            for (i, a) in layout.objects.iter().enumerate() {
+                let r = a.position_m[0].hypot(a.position_m[1]);
+                assert!(
+                    (MIN_REACH_M..=MAX_REACH_M).contains(&r),
+                    "{} seed {seed}: {} at {r} m",
+                    task.id(),
+                    a.name
+                );
+                assert!((a.position_m[2] - a.kind.rest_height_m()).abs() < 1e-12);
+                for b in &layout.objects[i + 1..] {
+                    let d = (a.position_m[0] - b.position_m[0])
+                        .hypot(a.position_m[1] - b.position_m[1]);
+                    let need = a.kind.footprint_radius_m()
+                        + b.kind.footprint_radius_m()
+                        + task.file.min_separation_m;
+                    assert!(
+                        d >= need,
+                        "{} seed {seed}: {} and {} overlap",
+                        task.id(),
+                        a.name,
+                        b.name
+                    );
+                }
+            }
+            assert!(task.file.instructions.contains(&layout.instruction));
+        }
+        assert!(
+            distinct.len() > 90,
+            "{}: seeds give the same scene",
+            task.id()
+        );
+    }
+}
+
+fn error_of(text: &str) -> String {
+    Task::from_toml(text, "tasks/broken.toml")
+        .unwrap_err()
+        .to_string()
+}
+
+#[test]
+fn bad_files_name_the_file_and_the_field() {
+    assert!(Task::from_toml(GOOD, "good.toml").is_ok());
+    let cases: &[(&str, &str, &str)] = &[
+        (
+            "time_limit_s = 20",
+            "time_limit_s = 20\ncolour = \"red\"",
+            "colour",
+        ),
+        (
+            "kind = \"bowl\"",
+            "kind = \"vase\"",
+            "objects[1] (bowl).kind",
+        ),
+        (
+            "size_m = [0.15, 0.05]",
+            "size_m = [0.15]",
+            "objects[1] (bowl).size_m",
+        ),
+        (
+            "color = \"red\"",
+            "color = \"crimson\"",
+            "objects[0] (red_block).color",
+        ),
+        (
+            "container = \"bowl\"",
+            "container = \"red_block\"",
+            "success[0].container",
+        ),
+        (
+            "container = \"bowl\"",
+            "container = \"cup\"",
+            "success[0].container",
+        ),
+        ("target = \"bowl\"", "target = \"red_block\"", "expert"),
+        (
+            "x_m = [0.22, 0.38]\ny_m = [0.03",
+            "x_m = [0.42, 0.5]\ny_m = [0.03",
+            "reachable",
+        ),
+        (
+            "x_m = [0.22, 0.38]\ny_m = [0.03",
+            "x_m = [0.38, 0.22]\ny_m = [0.03",
+            "x_m",
+        ),
+        ("name = \"bowl\"", "name = \"red_block\"", "appears twice"),
+        ("split = \"pretrain\"", "split = \"test\"", "split"),
+        ("skill = \"pick_place\"", "skill = \"juggle\"", "juggle"),
+        ("time_limit_s = 20", "time_limit_s = -1", "time_limit_s"),
+    ];
+    for (from, to, want) in cases {
+        assert!(GOOD.contains(from), "{from}");
+        let err = error_of(&GOOD.replacen(from, to, 1));
+        assert!(err.starts_with("tasks/broken.toml: "), "{err}");
+        assert!(err.contains(want), "{to:?}: {err}");
+    }
+}
+
+#[test]
+fn user_folders_load_and_clashing_ids_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("mine.toml"), GOOD).unwrap();
+    std::fs::write(dir.path().join("notes.txt"), "not a task").unwrap();
+    let mut registry = Registry::embedded().unwrap();
+    registry.load_dir(dir.path()).unwrap();
+    assert!(registry.get("my_task").is_some());
+    let clash = GOOD.replace("my_task", "bowl_red_block");
+    std::fs::write(dir.path().join("z_clash.toml"), clash).unwrap();
+    let err = Registry::embedded()
+        .unwrap()
+        .load_dir(dir.path())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("z_clash.toml") && err.contains("embedded:tasks/eval/bowl_red_block.toml"),
+        "{err}"
+    );
+    let err = Registry::embedded()
+        .unwrap()
+        .task("nope")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("nope") && err.contains("press_red_button"),
+        "{err}"
+    );
+}
+
+#[test]
+fn scene_objects_as_json_refuse_unknown_fields() {
+    let good = r#"{"name": "cube", "kind": "block", "size_m": [0.04, 0.04, 0.04],
+        "rgba": [1, 0, 0, 1], "mass_kg": 0.05, "position_m": [0.3, 0, 0.02], "yaw_rad": 0}"#;
+    let spec: ObjectSpec = serde_json::from_str(good).unwrap();
+    assert_eq!(spec.kind, ObjectKind::Block { size_m: [0.04; 3] });
+    let bad = good.replace("\"yaw_rad\"", "\"yaw_deg\"");
+    let err = serde_json::from_str::<ObjectSpec>(&bad)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("yaw"), "{err}");
+}
