@@ -91,6 +91,17 @@ pub async fn run_expert_on_bus(
     let poses = bus.subscriber(&topics::tcp_pose()).await?;
     let grippers = bus.subscriber(&topics::gripper_state()).await?;
     let targets = bus.publisher(&topics::target()).await?;
+    let no_state = |what| DeviceError::NoState {
+        what,
+        robot: bus.robot().to_owned(),
+        timeout: STATE_TIMEOUT,
+    };
+    // The robot is up (its queryables declared) once it publishes.
+    tokio::time::timeout(STATE_TIMEOUT, poses.recv())
+        .await
+        .ok()
+        .flatten()
+        .ok_or_else(|| no_state("tcp_pose"))?;
     let mut instruction = None;
     if options.reset {
         let request = serde_json::json!({ "task": task.id(), "seed": seed });
@@ -111,11 +122,6 @@ pub async fn run_expert_on_bus(
         let _ = poses.drain()?;
         let _ = grippers.drain()?;
     }
-    let no_state = |what| DeviceError::NoState {
-        what,
-        robot: bus.robot().to_owned(),
-        timeout: STATE_TIMEOUT,
-    };
     let mut expert = Expert::new(task, seed);
     let mut tracker = SuccessTracker::new();
     let mut opening_m = None;
@@ -135,8 +141,9 @@ pub async fn run_expert_on_bus(
             opening_m = Some(g.msg.opening_m);
         }
         let Some(opening) = opening_m else {
-            if grippers.recv_timeout(STATE_TIMEOUT)?.is_none() {
-                return Err(no_state("gripper/state"));
+            match tokio::time::timeout(STATE_TIMEOUT, grippers.recv()).await {
+                Ok(Some(g)) => opening_m = Some(g.msg.opening_m),
+                _ => return Err(no_state("gripper/state")),
             }
             continue;
         };

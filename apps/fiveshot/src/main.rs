@@ -52,6 +52,14 @@ enum Command {
         #[command(flatten)]
         expert: fiveshot_tasks::cli::ExpertArgs,
     },
+    /// Drive the arm from a keyboard, gamepad, SpaceMouse or the task's expert, with recording
+    /// controls (episode events for `fiveshot record`) and a status line.
+    Teleop {
+        #[command(flatten)]
+        bus: BusArgs,
+        #[command(flatten)]
+        teleop: fiveshot_teleop::TeleopArgs,
+    },
     /// The robot description: URDF / MJCF export, forward and inverse kinematics.
     Robot {
         #[command(subcommand)]
@@ -136,6 +144,17 @@ fn main() -> Result<()> {
             if episodes.iter().any(|e| !e.success) {
                 std::process::exit(1);
             }
+            Ok(())
+        }
+        Command::Teleop { bus, teleop } => {
+            let stop = fiveshot_bus::stop_on_signals()?;
+            let runtime = tokio::runtime::Runtime::new()?;
+            let report = runtime.block_on(fiveshot_teleop::run(&bus, &teleop, &stop))?;
+            tracing::info!(
+                "teleop: {} targets sent, {} episode events",
+                report.targets_sent,
+                report.episode_events.len()
+            );
             Ok(())
         }
         Command::Robot { command } => robot(command),

@@ -62,6 +62,10 @@ pub struct SimArgs {
     /// Scene seed for `--task`.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Show the scene in an on-screen MuJoCo window as well (needs a display, and a build with
+    /// `--features viewer`); closing the window stops the simulator.
+    #[arg(long)]
+    pub viewer: bool,
     /// Also load the task files in this folder (ids must not clash with the shipped ones).
     #[arg(long)]
     pub tasks_dir: Option<PathBuf>,
@@ -234,6 +238,7 @@ async fn serve(
         targets_rejected: 0,
     };
     let mut next_status_s = 0.0;
+    let mut viewer = Viewer::open(sim, args.viewer)?;
     loop {
         if stop.load(Ordering::Relaxed) || args.duration_s.is_some_and(|d| sim.time_s() >= d - 1e-9)
         {
@@ -254,6 +259,7 @@ async fn serve(
             let before_s = sim.time_s();
             match reset(sim, &registry, &request.payload()) {
                 Ok(reply) => {
+                    viewer = Viewer::open(sim, args.viewer)?;
                     earlier_episodes_s += before_s;
                     earlier_wall_s += wall_start.elapsed().as_secs_f64();
                     wall_start = Instant::now();
@@ -283,6 +289,9 @@ async fn serve(
         for frame in frames {
             publish_frame(&out, frame).await?;
         }
+        if !viewer.show(sim)? {
+            break;
+        }
         let now_s = sim.time_s();
         let wall_s = wall_start.elapsed().as_secs_f64();
         if now_s >= next_status_s {
@@ -309,6 +318,55 @@ async fn serve(
         report.frames_per_camera
     );
     Ok(report)
+}
+
+/// The optional on-screen window, refreshed at about 60 Hz of simulated time.
+struct Viewer {
+    #[cfg(feature = "viewer")]
+    window: Option<(mujoco_rs::viewer::MjViewer, f64)>,
+}
+
+impl Viewer {
+    #[cfg(feature = "viewer")]
+    fn open(sim: &Sim, wanted: bool) -> Result<Self, DriverError> {
+        let window = if wanted {
+            Some((sim.open_viewer()?, 0.0))
+        } else {
+            None
+        };
+        Ok(Self { window })
+    }
+
+    #[cfg(not(feature = "viewer"))]
+    fn open(_sim: &Sim, wanted: bool) -> Result<Self, DriverError> {
+        if wanted {
+            return Err(DriverError::Sim(SimError::Config(
+                "--viewer needs a build with the viewer feature: cargo build --release -p fiveshot --features viewer".into(),
+            )));
+        }
+        Ok(Self {})
+    }
+
+    /// Refreshes the window; `false` once the user closed it.
+    #[cfg(feature = "viewer")]
+    fn show(&mut self, sim: &mut Sim) -> Result<bool, DriverError> {
+        let Some((window, next_s)) = self.window.as_mut() else {
+            return Ok(true);
+        };
+        if !window.running() {
+            return Ok(false);
+        }
+        if sim.time_s() >= *next_s {
+            *next_s = sim.time_s() + 1.0 / 60.0;
+            sim.show(window)?;
+        }
+        Ok(true)
+    }
+
+    #[cfg(not(feature = "viewer"))]
+    fn show(&mut self, _sim: &mut Sim) -> Result<bool, DriverError> {
+        Ok(true)
+    }
 }
 
 /// A `sim/reset` request (JSON). Either a task and seed (the task's layout for that seed), or

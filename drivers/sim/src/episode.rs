@@ -70,7 +70,17 @@ pub fn run_in(
     layout: &Layout,
     limits: EpisodeLimits,
 ) -> Result<EpisodeOutcome, SimError> {
-    let mut expert = Expert::new(task, layout.seed);
+    run_with(sim, task, layout, Expert::new(task, layout.seed), limits)
+}
+
+/// As [`run_in`], with a given expert (a fixed style, for tests).
+pub fn run_with(
+    sim: &mut Sim,
+    task: &Task,
+    layout: &Layout,
+    mut expert: Expert,
+    limits: EpisodeLimits,
+) -> Result<EpisodeOutcome, SimError> {
     let mut tracker = SuccessTracker::new();
     let period_s = 1.0 / EXPERT_RATE_HZ;
     let mut next_send_s = 0.0;

@@ -387,6 +387,24 @@ impl Sim {
         })
     }
 
+    /// Opens an on-screen viewer window on this scene (must be called on the main thread).
+    #[cfg(feature = "viewer")]
+    pub fn open_viewer(&self) -> Result<mujoco_rs::viewer::MjViewer, SimError> {
+        mujoco_rs::viewer::MjViewer::builder()
+            .window_name("fiveshot sim")
+            .build_passive(self.data.model())
+            .map_err(|e| SimError::Render(format!("viewer window: {e}")))
+    }
+
+    /// Shows the current state in `viewer` and handles its window events.
+    #[cfg(feature = "viewer")]
+    pub fn show(&mut self, viewer: &mut mujoco_rs::viewer::MjViewer) -> Result<(), SimError> {
+        viewer.sync_data(&mut self.data);
+        viewer
+            .render()
+            .map_err(|e| SimError::Render(format!("viewer window: {e}")))
+    }
+
     /// Measured joints, gripper and TCP.
     pub fn state(&self) -> RobotState {
         let mut position_rad = [0.0; 6];

@@ -50,6 +50,7 @@ fn sim_serves_the_bus_like_the_real_robot() {
         mjcf: None,
         task: None,
         seed: 0,
+        viewer: false,
         tasks_dir: None,
     };
     let stop = Arc::new(AtomicBool::new(false));
@@ -275,6 +276,7 @@ fn the_expert_solves_tasks_through_the_bus() {
         mjcf: None,
         task: None,
         seed: 0,
+        viewer: false,
         tasks_dir: None,
     };
     let stop = Arc::new(AtomicBool::new(false));

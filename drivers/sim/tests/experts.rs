@@ -2,8 +2,9 @@
 //! 100-seed table is the `experts` bench), and no task starts out solved.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use fiveshot_sim::episode::run_with;
 use fiveshot_sim::{EpisodeLimits, Sim, SimConfig, run_expert_episode};
-use fiveshot_tasks::{Gripper, Registry, evaluate};
+use fiveshot_tasks::{Expert, Gripper, Registry, Style, evaluate};
 
 fn physics_only() -> SimConfig {
     SimConfig {
@@ -65,4 +66,53 @@ fn no_task_starts_solved() {
             );
         }
     }
+}
+
+/// The pads hold a grasped block without slipping: after the lift and a 1 s hold (plus 0.5 s of
+/// settling) the block hangs where it was gripped, within 1.5 mm, and the pads sink into it by
+/// less than 2 mm.
+#[test]
+fn grasped_blocks_do_not_slip() {
+    let registry = Registry::embedded().unwrap();
+    let task = registry.task("lift_green_block").unwrap();
+    let layout = task.layout(0).unwrap();
+    let mut sim = Sim::new(SimConfig {
+        objects: layout.objects.clone(),
+        ..physics_only()
+    })
+    .unwrap();
+    let out = run_with(
+        &mut sim,
+        task,
+        &layout,
+        Expert::with_style(task, Style::nominal()),
+        EpisodeLimits {
+            stop_at_success: false,
+            settle_s: 0.5,
+        },
+    )
+    .unwrap();
+    assert!(out.success, "{out:?}");
+    let tcp = sim.state().base_link_from_tcp.translation.vector;
+    let block = sim.world().object("green_block").unwrap().position();
+    // Nominal grasp: TCP at 24.5 mm over the table, the 40 mm block's centre at 20 mm.
+    let slip_m = (tcp.z - block.z) - (0.0245 - 0.02);
+    assert!(
+        slip_m.abs() < 0.0015,
+        "block slipped {:.2} mm",
+        slip_m * 1e3
+    );
+    let opening = sim.state().gripper_opening_m;
+    let sink_m = 0.04 - opening;
+    assert!(
+        (0.0..0.002).contains(&sink_m),
+        "pads {:.2} mm into the 40 mm block",
+        sink_m * 1e3
+    );
+    eprintln!(
+        "slip {:.2} mm, pad sink {:.2} mm, block {:.1} mm off the TCP axis",
+        slip_m * 1e3,
+        sink_m * 1e3,
+        (tcp.xy() - block.xy()).norm() * 1e3
+    );
 }

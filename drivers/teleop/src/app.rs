@@ -1,0 +1,423 @@
+//! `fiveshot teleop`: a device on the bus, with recording controls and a status line.
+
+use std::collections::VecDeque;
+use std::io::Write as _;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use fiveshot_bus::{Bus, BusArgs, BusError, Camera, Publisher, control, topics};
+use fiveshot_msgs::fiveshot_msgs::{EpisodeEvent, Target};
+use fiveshot_msgs::std_msgs::Header;
+use fiveshot_tasks::cli::TasksArgs;
+use fiveshot_tasks::{DeviceOptions, Registry, Task, run_expert_on_bus};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+
+use crate::gamepad::Gamepad;
+use crate::input::{DeviceError, InputDevice, InputEvent};
+use crate::keyboard::Keyboard;
+use crate::spacemouse::SpaceMouse;
+use crate::teleop::{Motion, Teleop, TeleopConfig};
+
+/// Which device drives the arm.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum DeviceKind {
+    /// The terminal (raw mode; works over SSH and in tmux).
+    Keyboard,
+    /// The first gamepad (gilrs).
+    Gamepad,
+    /// A 3Dconnexion SpaceMouse (hidraw).
+    Spacemouse,
+    /// The task's scripted expert (needs --task; the simulator's ground truth).
+    Expert,
+}
+
+/// Flags of `fiveshot teleop`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct TeleopArgs {
+    #[arg(long, value_enum, default_value_t = DeviceKind::Keyboard)]
+    pub device: DeviceKind,
+    /// The task being demonstrated (recorded in episode events; the simulator is reset to it
+    /// and the seed at each episode start).
+    #[arg(long)]
+    pub task: Option<String>,
+    /// Scene seed of the first episode; "next task" and each expert episode advance it.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Operator name stored with the episodes (default: $USER).
+    #[arg(long)]
+    pub operator: Option<String>,
+    /// Target send rate, Hz.
+    #[arg(long, default_value_t = 50.0)]
+    pub rate_hz: f64,
+    /// SpaceMouse hidraw node (default: the first 3Dconnexion device).
+    #[arg(long)]
+    pub spacemouse: Option<PathBuf>,
+    /// Expert device: episodes to record, with seeds seed, seed+1, ...
+    #[arg(long, default_value_t = 1)]
+    pub episodes: u64,
+    #[command(flatten)]
+    pub tasks: TasksArgs,
+}
+
+/// Why teleop stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum TeleopError {
+    #[error(transparent)]
+    Device(#[from] DeviceError),
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    #[error(transparent)]
+    Task(#[from] fiveshot_tasks::TaskError),
+    #[error(transparent)]
+    Expert(#[from] fiveshot_tasks::DeviceError),
+    #[error("{0}")]
+    Usage(String),
+}
+
+/// What a session did.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TeleopReport {
+    pub targets_sent: u64,
+    pub episode_events: Vec<(u8, u32)>,
+}
+
+struct Session<'a> {
+    bus: &'a Bus,
+    targets: Publisher<Target>,
+    episodes: Publisher<EpisodeEvent>,
+    task: Option<&'a Task>,
+    seed: u64,
+    operator: String,
+    device_name: String,
+    report: TeleopReport,
+}
+
+impl Session<'_> {
+    async fn episode_event(&mut self, kind: u8, index: u32, stamp_s: f64) -> Result<(), BusError> {
+        let instruction = self
+            .task
+            .and_then(|t| t.layout(self.seed).ok())
+            .map(|l| l.instruction)
+            .unwrap_or_default();
+        self.episodes
+            .put(&EpisodeEvent {
+                header: Header::at_secs(stamp_s, "base_link"),
+                kind,
+                episode_index: index,
+                task_id: self.task.map(|t| t.id().to_owned()).unwrap_or_default(),
+                instruction,
+                seed: self.seed,
+                operator_name: self.operator.clone(),
+                note: self.device_name.clone(),
+            })
+            .await?;
+        self.report.episode_events.push((kind, index));
+        Ok(())
+    }
+
+    /// Resets a simulator to the task and the current seed; a real robot has no `sim/reset` and
+    /// is left as it is.
+    async fn reset_scene(&self) -> Result<bool, BusError> {
+        let Some(task) = self.task else {
+            return Ok(false);
+        };
+        let request = serde_json::json!({ "task": task.id(), "seed": self.seed });
+        match self
+            .bus
+            .request(
+                control::SIM_RESET,
+                request.to_string().into_bytes(),
+                Duration::from_secs(10),
+            )
+            .await
+        {
+            Ok(_) => Ok(true),
+            Err(BusError::NoReply { .. }) => Ok(false),
+            Err(e) => Err(e),
+        }
+    }
+}
+
+fn pose(msg: &fiveshot_msgs::geometry_msgs::PoseStamped) -> Isometry3<f64> {
+    let p = &msg.pose.position;
+    let q = &msg.pose.orientation;
+    Isometry3::from_parts(
+        Translation3::new(p.x, p.y, p.z),
+        UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z)),
+    )
+}
+
+/// Messages per second over the last second.
+#[derive(Default)]
+struct Rate(VecDeque<Instant>);
+
+impl Rate {
+    fn add(&mut self, n: usize, now: Instant) {
+        for _ in 0..n {
+            self.0.push_back(now);
+        }
+        while self
+            .0
+            .front()
+            .is_some_and(|t| now.duration_since(*t) > Duration::from_secs(1))
+        {
+            self.0.pop_front();
+        }
+    }
+
+    fn hz(&self) -> usize {
+        self.0.len()
+    }
+}
+
+fn open_device(args: &TeleopArgs) -> Result<Box<dyn InputDevice>, TeleopError> {
+    Ok(match args.device {
+        DeviceKind::Keyboard => Box::new(Keyboard::open()?),
+        DeviceKind::Gamepad => Box::new(Gamepad::open()?),
+        DeviceKind::Spacemouse => Box::new(SpaceMouse::open(args.spacemouse.as_deref())?),
+        DeviceKind::Expert => {
+            return Err(TeleopError::Usage(
+                "the expert is not an input device".into(),
+            ));
+        }
+    })
+}
+
+/// Runs teleop on `bus_args`' bus until the operator quits, the device is lost, or `stop` is set.
+pub async fn run(
+    bus_args: &BusArgs,
+    args: &TeleopArgs,
+    stop: &AtomicBool,
+) -> Result<TeleopReport, TeleopError> {
+    if !(args.rate_hz.is_finite() && (10.0..=500.0).contains(&args.rate_hz)) {
+        return Err(TeleopError::Usage(format!(
+            "--rate-hz {} must be within 10..500 (the driver's watchdog is 100 ms)",
+            args.rate_hz
+        )));
+    }
+    let registry: Registry = args.tasks.registry()?;
+    let task = match &args.task {
+        Some(id) => Some(registry.task(id)?),
+        None => None,
+    };
+    let bus = bus_args.open().await?;
+    let mut session = Session {
+        bus: &bus,
+        targets: bus.publisher(&topics::target()).await?,
+        episodes: bus.publisher(&topics::episode_events()).await?,
+        task,
+        seed: args.seed,
+        operator: args
+            .operator
+            .clone()
+            .or_else(|| std::env::var("USER").ok())
+            .unwrap_or_default(),
+        device_name: String::new(),
+        report: TeleopReport::default(),
+    };
+    let result = if args.device == DeviceKind::Expert {
+        run_expert(&mut session, args, stop).await
+    } else {
+        run_device(&mut session, args, stop).await
+    };
+    let report = std::mem::take(&mut session.report);
+    drop(session);
+    let _ = bus.close().await;
+    result.map(|()| report)
+}
+
+async fn run_device(
+    session: &mut Session<'_>,
+    args: &TeleopArgs,
+    stop: &AtomicBool,
+) -> Result<(), TeleopError> {
+    let mut device = open_device(args)?;
+    session.device_name = device.name();
+    let bus = session.bus;
+    let poses = bus.subscriber(&topics::tcp_pose()).await?;
+    let joints = bus.subscriber(&topics::joint_states()).await?;
+    let infos = bus.subscriber(&topics::camera_info(Camera::Front)).await?;
+    let mut teleop = Teleop::new(
+        TeleopConfig {
+            rate_hz: args.rate_hz,
+            source: format!("teleop/{}", device.name()),
+            ..TeleopConfig::default()
+        },
+        device.has_deadman(),
+    );
+    let mut out = std::io::stdout();
+    let _ = write!(
+        out,
+        "fiveshot teleop: {} on robot {:?}{}\r\n{}\r\n",
+        device.name(),
+        bus.robot(),
+        session
+            .task
+            .map(|t| format!(", task {} seed {}", t.id(), session.seed))
+            .unwrap_or_default(),
+        device.help()
+    );
+    let start = Instant::now();
+    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / args.rate_hz));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let (mut joint_rate, mut camera_rate) = (Rate::default(), Rate::default());
+    let mut robot_s = 0.0;
+    let mut last_state: Option<Instant> = None;
+    let mut next_draw = Instant::now();
+    loop {
+        tick.tick().await;
+        let now = Instant::now();
+        let wall_s = now.duration_since(start).as_secs_f64();
+        let events = match device.poll() {
+            Ok(events) => events,
+            Err(e) => {
+                // Lost device: stop the arm before anything else.
+                teleop.handle(InputEvent::Stop, wall_s);
+                session.targets.put(&teleop.target(robot_s)).await?;
+                let _ = write!(out, "\r\n");
+                return Err(e.into());
+            }
+        };
+        for event in events {
+            teleop.handle(event, wall_s);
+        }
+        if let Some(p) = poses.drain()?.pop() {
+            teleop.set_measured(pose(&p.msg));
+        }
+        let states = joints.drain()?;
+        joint_rate.add(states.len(), now);
+        if let Some(s) = states.last() {
+            robot_s = s.msg.header.stamp.to_secs_f64();
+            last_state = Some(now);
+        }
+        camera_rate.add(infos.drain()?.len(), now);
+        for (kind, index) in teleop.take_episode_events() {
+            if kind == EpisodeEvent::START && session.reset_scene().await? {
+                // The arm is back at its start pose: wait for it before stepping from it.
+                teleop.reset_motion();
+                if let Ok(Some(p)) =
+                    tokio::time::timeout(Duration::from_secs(2), poses.recv()).await
+                {
+                    teleop.set_measured(pose(&p.msg));
+                    robot_s = p.msg.header.stamp.to_secs_f64();
+                }
+            }
+            if kind == EpisodeEvent::NEXT_TASK {
+                session.seed += 1;
+            }
+            session.episode_event(kind, index, robot_s).await?;
+        }
+        session.targets.put(&teleop.target(robot_s)).await?;
+        session.report.targets_sent += 1;
+        if teleop.quit_requested() || stop.load(Ordering::Relaxed) {
+            break;
+        }
+        if now >= next_draw {
+            next_draw = now + Duration::from_millis(200);
+            let connected =
+                last_state.is_some_and(|t| now.duration_since(t) < Duration::from_millis(500));
+            let e = teleop.episode();
+            let episode = match e.recording_since_s {
+                Some(since) => format!("episode {} RECORDING {:.1} s", e.index, wall_s - since),
+                None => format!("episode {} idle ({} done)", e.index, e.completed),
+            };
+            let motion = match teleop.motion() {
+                _ if !teleop.deadman_held() => "deadman released",
+                Motion::Hold => "holding",
+                Motion::Twist { .. } => "moving (twist)",
+                Motion::Pose(_) => "moving (pose)",
+            };
+            let _ = write!(
+                out,
+                "\r\x1b[2K{} | joint_states {} Hz, cameras {} Hz | {episode} | {motion} | {:.3} m/s | gripper {:.0} mm",
+                if connected {
+                    "robot connected"
+                } else {
+                    "NO ROBOT"
+                },
+                joint_rate.hz(),
+                camera_rate.hz(),
+                teleop.speed_m_s(),
+                teleop.gripper_opening_m() * 1e3
+            );
+            let _ = out.flush();
+        }
+    }
+    let _ = write!(out, "\r\n");
+    Ok(())
+}
+
+/// The expert as a device: per episode, reset the scene to the task and seed, announce START,
+/// let the expert drive, and end with its verdict.
+async fn run_expert(
+    session: &mut Session<'_>,
+    args: &TeleopArgs,
+    stop: &AtomicBool,
+) -> Result<(), TeleopError> {
+    let task = session.task.ok_or_else(|| {
+        TeleopError::Usage("--device expert needs --task (fiveshot tasks list)".into())
+    })?;
+    session.device_name = "expert".into();
+    // Wait for the robot: its `sim/reset` exists once it publishes.
+    let joints = session.bus.subscriber(&topics::joint_states()).await?;
+    if tokio::time::timeout(Duration::from_secs(5), joints.recv())
+        .await
+        .ok()
+        .flatten()
+        .is_none()
+    {
+        return Err(TeleopError::Usage(format!(
+            "no joint_states from robot {:?} within 5 s: is `fiveshot sim --robot {0}` running?",
+            session.bus.robot()
+        )));
+    }
+    drop(joints);
+    for (index, seed) in (args.seed..args.seed + args.episodes).enumerate() {
+        session.seed = seed;
+        if !session.reset_scene().await? {
+            return Err(TeleopError::Usage(format!(
+                "robot {:?} does not answer sim/reset: the expert needs the simulator",
+                session.bus.robot()
+            )));
+        }
+        let index = index as u32;
+        session
+            .episode_event(EpisodeEvent::START, index, 0.0)
+            .await?;
+        let episode = run_expert_on_bus(
+            session.bus,
+            task,
+            seed,
+            DeviceOptions {
+                reset: false,
+                stop_at_success: false,
+            },
+            stop,
+        )
+        .await?;
+        session.report.targets_sent += episode.targets_sent;
+        let kind = if episode.success {
+            EpisodeEvent::END_SUCCESS
+        } else {
+            EpisodeEvent::END_FAILURE
+        };
+        session
+            .episode_event(kind, index, episode.duration_s)
+            .await?;
+        println!(
+            "{} seed {seed}: {} in {:.1} s",
+            task.id(),
+            if episode.success {
+                "success"
+            } else {
+                "failure"
+            },
+            episode.duration_s
+        );
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+    }
+    Ok(())
+}
