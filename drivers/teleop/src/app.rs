@@ -184,10 +184,29 @@ fn open_device(args: &TeleopArgs) -> Result<Box<dyn InputDevice>, TeleopError> {
     })
 }
 
+/// How often devices are polled, s: events go out at once (not at the next send tick), so a
+/// key press reaches the bus within a poll period.
+const POLL_PERIOD: Duration = Duration::from_millis(2);
+
 /// Runs teleop on `bus_args`' bus until the operator quits, the device is lost, or `stop` is set.
 pub async fn run(
     bus_args: &BusArgs,
     args: &TeleopArgs,
+    stop: &AtomicBool,
+) -> Result<TeleopReport, TeleopError> {
+    let device = if args.device == DeviceKind::Expert {
+        None
+    } else {
+        Some(open_device(args)?)
+    };
+    run_with(bus_args, args, device, stop).await
+}
+
+/// As [`run`], with a device the caller opened (`None` for the expert).
+pub async fn run_with(
+    bus_args: &BusArgs,
+    args: &TeleopArgs,
+    device: Option<Box<dyn InputDevice>>,
     stop: &AtomicBool,
 ) -> Result<TeleopReport, TeleopError> {
     if !(args.rate_hz.is_finite() && (10.0..=500.0).contains(&args.rate_hz)) {
@@ -216,10 +235,9 @@ pub async fn run(
         device_name: String::new(),
         report: TeleopReport::default(),
     };
-    let result = if args.device == DeviceKind::Expert {
-        run_expert(&mut session, args, stop).await
-    } else {
-        run_device(&mut session, args, stop).await
+    let result = match device {
+        None => run_expert(&mut session, args, stop).await,
+        Some(device) => run_device(&mut session, device, args, stop).await,
     };
     let report = std::mem::take(&mut session.report);
     drop(session);
@@ -229,10 +247,10 @@ pub async fn run(
 
 async fn run_device(
     session: &mut Session<'_>,
+    mut device: Box<dyn InputDevice>,
     args: &TeleopArgs,
     stop: &AtomicBool,
 ) -> Result<(), TeleopError> {
-    let mut device = open_device(args)?;
     session.device_name = device.name();
     let bus = session.bus;
     let poses = bus.subscriber(&topics::tcp_pose()).await?;
@@ -247,6 +265,11 @@ async fn run_device(
         device.has_deadman(),
     );
     let mut out = std::io::stdout();
+    // The status line redraws in place: only on a terminal (not into logs or pipes).
+    let show_status = {
+        use std::io::IsTerminal as _;
+        out.is_terminal()
+    };
     let _ = write!(
         out,
         "fiveshot teleop: {} on robot {:?}{}\r\n{}\r\n",
@@ -259,8 +282,11 @@ async fn run_device(
         device.help()
     );
     let start = Instant::now();
-    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / args.rate_hz));
+    let send_period = Duration::from_secs_f64(1.0 / args.rate_hz);
+    let mut tick = tokio::time::interval(POLL_PERIOD);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut last_send: Option<Instant> = None;
+    let mut last_target: Option<Target> = None;
     let (mut joint_rate, mut camera_rate) = (Rate::default(), Rate::default());
     let mut robot_s = 0.0;
     let mut last_state: Option<Instant> = None;
@@ -279,6 +305,7 @@ async fn run_device(
                 return Err(e.into());
             }
         };
+        let new_input = !events.is_empty();
         for event in events {
             teleop.handle(event, wall_s);
         }
@@ -308,12 +335,25 @@ async fn run_device(
             }
             session.episode_event(kind, index, robot_s).await?;
         }
-        session.targets.put(&teleop.target(robot_s)).await?;
-        session.report.targets_sent += 1;
+        // At the send rate, and at once when input changed the target (a twist device reports
+        // its axes every poll; an unchanged twist waits for the next send tick).
+        let target = teleop.target(robot_s);
+        let changed = new_input
+            && last_target.as_ref().is_none_or(|last: &Target| {
+                let mut last = last.clone();
+                last.header = target.header.clone();
+                last != target
+            });
+        if changed || last_send.is_none_or(|t| now.duration_since(t) >= send_period) {
+            session.targets.put(&target).await?;
+            session.report.targets_sent += 1;
+            last_send = Some(now);
+            last_target = Some(target);
+        }
         if teleop.quit_requested() || stop.load(Ordering::Relaxed) {
             break;
         }
-        if now >= next_draw {
+        if show_status && now >= next_draw {
             next_draw = now + Duration::from_millis(200);
             let connected =
                 last_state.is_some_and(|t| now.duration_since(t) < Duration::from_millis(500));

@@ -13,6 +13,6 @@ pub mod keyboard;
 pub mod spacemouse;
 mod teleop;
 
-pub use app::{DeviceKind, TeleopArgs, TeleopError, TeleopReport, run};
+pub use app::{DeviceKind, TeleopArgs, TeleopError, TeleopReport, run, run_with};
 pub use input::{DeviceError, EpisodeCommand, GripperCommand, InputDevice, InputEvent};
 pub use teleop::{EpisodeStatus, Motion, Teleop, TeleopConfig};
