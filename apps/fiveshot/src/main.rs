@@ -37,6 +37,10 @@ enum Command {
         #[command(flatten)]
         sim: fiveshot_sim::SimArgs,
     },
+    /// Record episodes: one MCAP file per demonstration, started and stopped by episode events.
+    Record(fiveshot_recordings::RecordArgs),
+    /// Recorded episodes: list, info, verify, recover.
+    Episodes(fiveshot_recordings::EpisodesArgs),
     /// The robot description: URDF / MJCF export, forward and inverse kinematics.
     Robot {
         #[command(subcommand)]
@@ -112,6 +116,8 @@ fn main() -> Result<()> {
             );
             Ok(())
         }
+        Command::Record(args) => fiveshot_recordings::record(&args).map(drop),
+        Command::Episodes(args) => fiveshot_recordings::episodes(&args),
         Command::Robot { command } => robot(command),
     }
 }

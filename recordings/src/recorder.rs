@@ -1,0 +1,756 @@
+//! `fiveshot record`: subscribes to one robot's topics and writes one episode file per
+//! demonstration, started and stopped by `episode/events` (teleop, expert) or terminal keys.
+//!
+//! Threads: one per topic receives from its zenoh subscriber, stamps the receive time (the MCAP
+//! log time) and, for cameras stored compressed, encodes the frame, so the two cameras compress
+//! in parallel; all of them feed one bounded channel read by the writer loop, which owns the
+//! episode file. The channel and the subscribers' FIFOs are bounded and the publishers block on
+//! congestion, so a slow disk back-pressures the driver instead of dropping messages.
+
+use std::collections::HashMap;
+use std::io::{BufRead, IsTerminal};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, sync_channel};
+use std::time::Duration;
+
+use anyhow::Context;
+use fiveshot_bus::{Bus, BusArgs, Camera, Subscriber, Topic, topics};
+use fiveshot_msgs::fiveshot_msgs::{EpisodeEvent, RobotStatus};
+use fiveshot_msgs::sensor_msgs::{CameraInfo, CompressedImage, Image};
+use fiveshot_msgs::{Message, MsgDef};
+use fiveshot_robot::{RobotDescription, RobotModel};
+
+use crate::format::{self, EpisodeMeta, Label};
+use crate::images::{self, ImageFormat};
+use crate::writer::{Attachment, EpisodeWriter, FinishedEpisode, WriterOptions};
+
+/// Flags of `fiveshot record`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct RecordArgs {
+    #[command(flatten)]
+    pub bus: BusArgs,
+    /// Folder for the episode files (created if missing).
+    #[arg(long, default_value = "episodes")]
+    pub out: PathBuf,
+    /// How front camera frames are stored.
+    #[arg(long, value_enum, default_value_t = ImageFormat::Jpeg)]
+    pub front_format: ImageFormat,
+    /// How wrist camera frames are stored.
+    #[arg(long, value_enum, default_value_t = ImageFormat::Jpeg)]
+    pub wrist_format: ImageFormat,
+    /// JPEG quality (1-100).
+    #[arg(long, default_value_t = 90)]
+    pub jpeg_quality: u8,
+    /// Task id for episodes started from the keyboard or by events without one.
+    #[arg(long, default_value = "task")]
+    pub task: String,
+    /// Instruction for episodes started from the keyboard or by events without one.
+    #[arg(long, default_value = "")]
+    pub instruction: String,
+    /// Operator name for events without one.
+    #[arg(long, env = "USER", default_value = "")]
+    pub operator: String,
+    /// Robot model for the metadata and URDF (default: from the driver's status, else ur3).
+    #[arg(long)]
+    pub robot_model: Option<RobotModel>,
+    /// Controller serial number for the metadata (default: `sim` with the simulator).
+    #[arg(long, default_value = "")]
+    pub robot_serial: String,
+    /// Longest time a message waits in an open chunk: what a crash can lose.
+    #[arg(long, default_value_t = 500)]
+    pub flush_interval_ms: u64,
+    /// zstd level of the chunks.
+    #[arg(long, default_value_t = 1)]
+    pub zstd_level: u32,
+    /// Do not read episode keys from the terminal.
+    #[arg(long)]
+    pub no_keys: bool,
+}
+
+impl Default for RecordArgs {
+    fn default() -> Self {
+        Self {
+            bus: BusArgs::default(),
+            out: "episodes".into(),
+            front_format: ImageFormat::Jpeg,
+            wrist_format: ImageFormat::Jpeg,
+            jpeg_quality: 90,
+            task: "task".into(),
+            instruction: String::new(),
+            operator: String::new(),
+            robot_model: None,
+            robot_serial: String::new(),
+            flush_interval_ms: 500,
+            zstd_level: 1,
+            no_keys: true,
+        }
+    }
+}
+
+impl RecordArgs {
+    fn format_of(&self, camera: Camera) -> ImageFormat {
+        match camera {
+            Camera::Front => self.front_format,
+            Camera::Wrist => self.wrist_format,
+        }
+    }
+}
+
+/// What a recording session produced.
+#[derive(Debug, Default)]
+pub struct RecordSummary {
+    pub saved: Vec<FinishedEpisode>,
+    pub discarded: Vec<PathBuf>,
+    /// Episodes stopped by an error (disk full, permissions), with the message shown.
+    pub errors: Vec<String>,
+}
+
+/// One received message, ready to write.
+struct Data {
+    topic: String,
+    def: &'static MsgDef,
+    log_ns: i64,
+    stamp_ns: Option<i64>,
+    cdr: Vec<u8>,
+}
+
+enum Item {
+    Data(Data),
+    Event(EpisodeEvent, Data),
+    Key(char),
+    Warn(String),
+}
+
+/// Runs `fiveshot record` until QUIT, Ctrl-C or SIGTERM.
+pub fn record(args: &RecordArgs) -> anyhow::Result<RecordSummary> {
+    let stop = fiveshot_bus::stop_on_signals().context("installing signal handlers")?;
+    record_with_stop(args, &stop)
+}
+
+/// Runs the recorder until a QUIT event or until `stop` is set.
+pub fn record_with_stop(
+    args: &RecordArgs,
+    stop: &Arc<AtomicBool>,
+) -> anyhow::Result<RecordSummary> {
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating the episode folder {}", args.out.display()))?;
+    for path in crate::episode_paths(&args.out)? {
+        if format::final_path_of_part(&path).is_some() {
+            tracing::warn!(
+                "{} is an interrupted episode: `fiveshot episodes recover {}` rebuilds it",
+                path.display(),
+                path.display()
+            );
+        }
+    }
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    let bus = runtime.block_on(args.bus.open())?;
+    let recording = Arc::new(AtomicBool::new(false));
+    let threads_stop = Arc::new(AtomicBool::new(false));
+    let (tx, rx) = sync_channel::<Item>(512);
+    let ctx = Forward {
+        tx: tx.clone(),
+        recording: recording.clone(),
+        stop: threads_stop.clone(),
+    };
+    let mut handles = Vec::new();
+    {
+        let mut spawn = |h: anyhow::Result<std::thread::JoinHandle<()>>| -> anyhow::Result<()> {
+            handles.push(h?);
+            Ok(())
+        };
+        spawn(ctx.state(&runtime, &bus, topics::joint_states(), false))?;
+        spawn(ctx.state(&runtime, &bus, topics::gripper_state(), false))?;
+        spawn(ctx.state(&runtime, &bus, topics::tcp_pose(), false))?;
+        spawn(ctx.state(&runtime, &bus, topics::tf(), false))?;
+        spawn(ctx.state(&runtime, &bus, topics::clock(), false))?;
+        spawn(ctx.state(&runtime, &bus, topics::safety_events(), false))?;
+        spawn(ctx.state(&runtime, &bus, topics::target(), false))?;
+        spawn(ctx.state(&runtime, &bus, topics::action_chunk(), false))?;
+        // Latched by the writer loop between episodes.
+        spawn(ctx.state(&runtime, &bus, topics::status(), true))?;
+        for camera in Camera::ALL {
+            spawn(ctx.state(&runtime, &bus, topics::camera_info(camera), true))?;
+            spawn(ctx.state(&runtime, &bus, topics::compressed_image(camera), false))?;
+            spawn(ctx.camera(
+                &runtime,
+                &bus,
+                camera,
+                args.format_of(camera),
+                args.jpeg_quality,
+            ))?;
+        }
+        spawn(ctx.events(&runtime, &bus))?;
+    }
+    drop(ctx);
+    if !args.no_keys && std::io::stdin().is_terminal() {
+        spawn_keys(tx.clone());
+        println!(
+            "keys (then Enter): s start, g end as success, f end as failure, d discard, q quit"
+        );
+    }
+    drop(tx);
+    println!(
+        "recording robot {:?} into {} (front {}, wrist {}); waiting for episode events",
+        bus.robot(),
+        args.out.display(),
+        args.front_format,
+        args.wrist_format
+    );
+    let mut session = Session::new(args, bus.robot().to_owned(), recording.clone());
+    session.run(&rx, stop);
+    session.end_current(Label::Unlabeled, "recorder stopped");
+    threads_stop.store(true, Ordering::Relaxed);
+    recording.store(false, Ordering::Relaxed);
+    // Unblock forwarders waiting on a full channel, then wait for them.
+    drop(rx);
+    for h in handles {
+        let _ = h.join();
+    }
+    let _ = runtime.block_on(bus.close());
+    Ok(session.summary)
+}
+
+/// What the forwarding threads share.
+struct Forward {
+    tx: SyncSender<Item>,
+    recording: Arc<AtomicBool>,
+    stop: Arc<AtomicBool>,
+}
+
+const POLL: Duration = Duration::from_millis(100);
+
+impl Forward {
+    fn subscribe<M: Message>(
+        runtime: &tokio::runtime::Runtime,
+        bus: &Bus,
+        topic: &Topic<M>,
+    ) -> anyhow::Result<Subscriber<M>> {
+        Ok(runtime.block_on(bus.subscriber(topic))?)
+    }
+
+    fn spawn_thread(
+        name: String,
+        body: impl FnOnce() + Send + 'static,
+    ) -> anyhow::Result<std::thread::JoinHandle<()>> {
+        std::thread::Builder::new()
+            .name(name.clone())
+            .spawn(body)
+            .with_context(|| format!("starting thread {name}"))
+    }
+
+    /// Forwards a topic's raw CDR (always, or only while an episode is being recorded).
+    fn state<M: Message>(
+        &self,
+        runtime: &tokio::runtime::Runtime,
+        bus: &Bus,
+        topic: Topic<M>,
+        always: bool,
+    ) -> anyhow::Result<std::thread::JoinHandle<()>> {
+        let sub = Self::subscribe(runtime, bus, &topic)?;
+        let mcap_topic = format::mcap_topic(topic.suffix());
+        let (tx, recording, stop) = (self.tx.clone(), self.recording.clone(), self.stop.clone());
+        Self::spawn_thread(format!("rec {}", topic.suffix()), move || {
+            while !stop.load(Ordering::Relaxed) {
+                let received = match sub.recv_timeout(POLL) {
+                    Ok(Some(r)) => r,
+                    Ok(None) => continue,
+                    Err(_) => return,
+                };
+                if !always && !recording.load(Ordering::Relaxed) {
+                    continue;
+                }
+                let data = Data {
+                    topic: mcap_topic.clone(),
+                    def: M::DEF,
+                    log_ns: format::unix_now_ns(),
+                    stamp_ns: format::cdr_stamp_ns(M::DEF, &received.cdr),
+                    cdr: received.cdr,
+                };
+                if tx.send(Item::Data(data)).is_err() {
+                    return;
+                }
+            }
+        })
+    }
+
+    /// Forwards a camera's raw frames, compressing them first unless stored raw.
+    fn camera(
+        &self,
+        runtime: &tokio::runtime::Runtime,
+        bus: &Bus,
+        camera: Camera,
+        format: ImageFormat,
+        jpeg_quality: u8,
+    ) -> anyhow::Result<std::thread::JoinHandle<()>> {
+        let topic = topics::image(camera);
+        let sub = Self::subscribe(runtime, bus, &topic)?;
+        let (tx, recording, stop) = (self.tx.clone(), self.recording.clone(), self.stop.clone());
+        let mcap_topic = crate::camera_topic(camera.name(), format != ImageFormat::Raw);
+        Self::spawn_thread(format!("rec camera {camera}"), move || {
+            while !stop.load(Ordering::Relaxed) {
+                let received = match sub.recv_timeout(POLL) {
+                    Ok(Some(r)) => r,
+                    Ok(None) => continue,
+                    Err(_) => return,
+                };
+                if !recording.load(Ordering::Relaxed) {
+                    continue;
+                }
+                let log_ns = format::unix_now_ns();
+                let stamp_ns = Some(received.msg.header.stamp.to_nanos());
+                let item = if format == ImageFormat::Raw {
+                    Item::Data(Data {
+                        topic: mcap_topic.clone(),
+                        def: Image::DEF,
+                        log_ns,
+                        stamp_ns,
+                        cdr: received.cdr,
+                    })
+                } else {
+                    match images::compress(&received.msg, format, jpeg_quality)
+                        .and_then(|c| fiveshot_msgs::encode(&c).map_err(|e| e.to_string()))
+                    {
+                        Ok(cdr) => Item::Data(Data {
+                            topic: mcap_topic.clone(),
+                            def: CompressedImage::DEF,
+                            log_ns,
+                            stamp_ns,
+                            cdr,
+                        }),
+                        Err(e) => Item::Warn(format!("camera {camera}: frame not recorded: {e}")),
+                    }
+                };
+                if tx.send(item).is_err() {
+                    return;
+                }
+            }
+        })
+    }
+
+    fn events(
+        &self,
+        runtime: &tokio::runtime::Runtime,
+        bus: &Bus,
+    ) -> anyhow::Result<std::thread::JoinHandle<()>> {
+        let topic = topics::episode_events();
+        let sub = Self::subscribe(runtime, bus, &topic)?;
+        let mcap_topic = format::mcap_topic(topic.suffix());
+        let (tx, stop) = (self.tx.clone(), self.stop.clone());
+        Self::spawn_thread("rec episode events".into(), move || {
+            while !stop.load(Ordering::Relaxed) {
+                let received = match sub.recv_timeout(POLL) {
+                    Ok(Some(r)) => r,
+                    Ok(None) => continue,
+                    Err(_) => return,
+                };
+                let data = Data {
+                    topic: mcap_topic.clone(),
+                    def: EpisodeEvent::DEF,
+                    log_ns: format::unix_now_ns(),
+                    stamp_ns: Some(received.msg.header.stamp.to_nanos()),
+                    cdr: received.cdr,
+                };
+                if tx.send(Item::Event(received.msg, data)).is_err() {
+                    return;
+                }
+            }
+        })
+    }
+}
+
+/// Reads terminal lines and forwards their first letter (kept small: line mode, no raw tty).
+fn spawn_keys(tx: SyncSender<Item>) {
+    let _ = std::thread::Builder::new()
+        .name("rec keys".into())
+        .spawn(move || {
+            for line in std::io::stdin().lock().lines() {
+                let Ok(line) = line else { return };
+                if let Some(c) = line.trim().chars().next()
+                    && tx.send(Item::Key(c.to_ascii_lowercase())).is_err()
+                {
+                    return;
+                }
+            }
+        });
+}
+
+/// The writer loop's state.
+struct Session<'a> {
+    args: &'a RecordArgs,
+    robot: String,
+    recording: Arc<AtomicBool>,
+    current: Option<EpisodeWriter>,
+    /// Latest camera info per camera topic, and the driver status: written at each episode
+    /// start, since they are published rarely.
+    latched: HashMap<String, Data>,
+    camera_info: HashMap<String, CameraInfo>,
+    status: Option<RobotStatus>,
+    last_saved: Option<PathBuf>,
+    summary: RecordSummary,
+}
+
+impl<'a> Session<'a> {
+    fn new(args: &'a RecordArgs, robot: String, recording: Arc<AtomicBool>) -> Self {
+        Self {
+            args,
+            robot,
+            recording,
+            current: None,
+            latched: HashMap::new(),
+            camera_info: HashMap::new(),
+            status: None,
+            last_saved: None,
+            summary: RecordSummary::default(),
+        }
+    }
+
+    fn run(&mut self, rx: &Receiver<Item>, stop: &AtomicBool) {
+        while !stop.load(Ordering::Relaxed) {
+            match rx.recv_timeout(Duration::from_millis(50)) {
+                Ok(item) => {
+                    if self.handle(item) {
+                        return;
+                    }
+                }
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => return,
+            }
+            if let Some(w) = self.current.as_mut()
+                && let Err(e) = w.flush_if_due()
+            {
+                self.fail(&e.to_string());
+            }
+        }
+    }
+
+    /// Handles one item; `true` to quit.
+    fn handle(&mut self, item: Item) -> bool {
+        match item {
+            Item::Data(data) => {
+                self.latch(&data);
+                self.write(&data);
+                false
+            }
+            Item::Event(event, data) => {
+                if event.kind != EpisodeEvent::START {
+                    self.write(&data);
+                }
+                self.on_event(&event, Some(data))
+            }
+            Item::Key(key) => self.on_key(key),
+            Item::Warn(w) => {
+                tracing::warn!("{w}");
+                false
+            }
+        }
+    }
+
+    fn latch(&mut self, data: &Data) {
+        if data.def.name == CameraInfo::DEF.name {
+            if let Ok(info) = fiveshot_msgs::decode::<CameraInfo>(&data.cdr) {
+                self.camera_info.insert(data.topic.clone(), info);
+            }
+        } else if data.def.name == RobotStatus::DEF.name {
+            if let Ok(status) = fiveshot_msgs::decode::<RobotStatus>(&data.cdr) {
+                self.status = Some(status);
+            }
+        } else {
+            return;
+        }
+        self.latched.insert(
+            data.topic.clone(),
+            Data {
+                topic: data.topic.clone(),
+                def: data.def,
+                log_ns: data.log_ns,
+                stamp_ns: data.stamp_ns,
+                cdr: data.cdr.clone(),
+            },
+        );
+    }
+
+    fn write(&mut self, data: &Data) {
+        let Some(w) = self.current.as_mut() else {
+            return;
+        };
+        if let Err(e) = w.write_cdr(&data.topic, data.def, data.log_ns, data.stamp_ns, &data.cdr) {
+            self.fail(&e.to_string());
+        }
+    }
+
+    /// An episode stopped by a write error: the part stays recoverable, the recorder goes on.
+    fn fail(&mut self, message: &str) {
+        self.recording.store(false, Ordering::Relaxed);
+        if let Some(w) = self.current.take() {
+            w.abandon();
+        }
+        eprintln!("ERROR: {message}");
+        tracing::error!("{message}");
+        self.summary.errors.push(message.to_owned());
+    }
+
+    fn on_key(&mut self, key: char) -> bool {
+        let event = |kind| EpisodeEvent {
+            kind,
+            ..EpisodeEvent::default()
+        };
+        match key {
+            's' => {
+                let index = next_free_index(&self.args.out, &self.args.task);
+                let mut e = event(EpisodeEvent::START);
+                e.episode_index = index;
+                self.on_event(&e, None)
+            }
+            'g' => self.on_event(&event(EpisodeEvent::END_SUCCESS), None),
+            'f' => self.on_event(&event(EpisodeEvent::END_FAILURE), None),
+            'd' => self.on_event(&event(EpisodeEvent::DISCARD), None),
+            'q' => self.on_event(&event(EpisodeEvent::QUIT), None),
+            other => {
+                println!("unknown key {other:?}: s start, g success, f failure, d discard, q quit");
+                false
+            }
+        }
+    }
+
+    /// Acts on an episode event; `true` to quit.
+    fn on_event(&mut self, event: &EpisodeEvent, data: Option<Data>) -> bool {
+        match event.kind {
+            EpisodeEvent::START => {
+                if self.current.is_some() {
+                    tracing::warn!("START while recording: ending the current episode unlabeled");
+                    self.end_current(Label::Unlabeled, "a new episode started");
+                }
+                self.start(event);
+                if let Some(d) = data {
+                    self.write(&d);
+                }
+            }
+            EpisodeEvent::END_SUCCESS => self.end_or_warn(Label::Success, &event.note),
+            EpisodeEvent::END_FAILURE => self.end_or_warn(Label::Failure, &event.note),
+            EpisodeEvent::DISCARD => self.discard(),
+            EpisodeEvent::NEXT_TASK => {
+                println!("next task: {} {:?}", event.task_id, event.instruction);
+            }
+            EpisodeEvent::QUIT => {
+                self.end_current(Label::Unlabeled, "recorder quit");
+                return true;
+            }
+            other => tracing::warn!("ignoring episode event of unknown kind {other}"),
+        }
+        false
+    }
+
+    fn start(&mut self, event: &EpisodeEvent) {
+        let pick = |a: &str, b: &str| {
+            if a.is_empty() {
+                b.to_owned()
+            } else {
+                a.to_owned()
+            }
+        };
+        let task_id = pick(&event.task_id, &self.args.task);
+        let model = self
+            .args
+            .robot_model
+            .or_else(|| {
+                self.status
+                    .as_ref()
+                    .and_then(|s| s.robot_model.parse().ok())
+            })
+            .unwrap_or(RobotModel::Ur3);
+        let driver = self
+            .status
+            .as_ref()
+            .map(|s| s.driver.clone())
+            .unwrap_or_default();
+        let serial = if self.args.robot_serial.is_empty() && driver == "sim" {
+            "sim".to_owned()
+        } else {
+            self.args.robot_serial.clone()
+        };
+        let meta = EpisodeMeta {
+            task_id: task_id.clone(),
+            instruction: pick(&event.instruction, &self.args.instruction),
+            episode_index: event.episode_index,
+            robot: self.robot.clone(),
+            robot_model: model.name().to_owned(),
+            robot_serial: serial,
+            driver,
+            operator: pick(&event.operator_name, &self.args.operator),
+            seed: event.seed,
+            software_version: format!("fiveshot {}", env!("CARGO_PKG_VERSION")),
+            start_time_ns: format::unix_now_ns(),
+            image_formats: Camera::ALL
+                .iter()
+                .map(|&c| {
+                    (
+                        c.name().to_owned(),
+                        self.args.format_of(c).name().to_owned(),
+                    )
+                })
+                .collect(),
+        };
+        let path = self
+            .args
+            .out
+            .join(format::episode_file_name(&task_id, event.episode_index));
+        let replaces = path.exists();
+        let urdf = Attachment {
+            name: format::ATTACHMENT_URDF.into(),
+            media_type: "application/xml".into(),
+            data: RobotDescription::new(model).urdf().into_bytes(),
+        };
+        let options = WriterOptions {
+            flush_interval: Duration::from_millis(self.args.flush_interval_ms.max(1)),
+            zstd_level: self.args.zstd_level,
+            ..WriterOptions::default()
+        };
+        match EpisodeWriter::create(&path, meta, &[urdf], options) {
+            Ok(w) => {
+                self.current = Some(w);
+                let latched: Vec<Data> = self.latched.drain().map(|(_, d)| d).collect();
+                let now = format::unix_now_ns();
+                for mut d in latched {
+                    d.log_ns = now;
+                    self.write(&d);
+                    self.latched.insert(d.topic.clone(), d);
+                }
+                self.recording.store(true, Ordering::Relaxed);
+                println!(
+                    "recording episode {} of {task_id} -> {}{}",
+                    event.episode_index,
+                    path.display(),
+                    if replaces {
+                        " (re-record: replaces the saved take when saved)"
+                    } else {
+                        ""
+                    }
+                );
+            }
+            Err(e) => {
+                let message = format!("episode not started: {e}");
+                eprintln!("ERROR: {message}");
+                tracing::error!("{message}");
+                self.summary.errors.push(message);
+            }
+        }
+    }
+
+    fn end_or_warn(&mut self, label: Label, note: &str) {
+        if self.current.is_none() {
+            tracing::warn!("episode end ({label}) while not recording: ignored");
+            return;
+        }
+        self.end_current(label, note);
+    }
+
+    fn calibration(&self) -> Vec<Attachment> {
+        let mut out = Vec::new();
+        for camera in Camera::ALL {
+            let topic = format::mcap_topic(topics::camera_info(camera).suffix());
+            if let Some(info) = self.camera_info.get(&topic) {
+                out.push(Attachment {
+                    name: format::calibration_attachment(camera.name()),
+                    media_type: "application/yaml".into(),
+                    data: calibration_yaml(camera.name(), info).into_bytes(),
+                });
+            }
+        }
+        out
+    }
+
+    fn end_current(&mut self, label: Label, note: &str) {
+        let Some(w) = self.current.take() else {
+            return;
+        };
+        self.recording.store(false, Ordering::Relaxed);
+        let attachments = self.calibration();
+        match w.finish(label, note, format::unix_now_ns(), &attachments) {
+            Ok(done) => {
+                print!("{}", done.report);
+                println!(
+                    "saved {} ({label}, {} messages, {:.1} MB, saved in {:.0} ms)",
+                    done.path.display(),
+                    done.messages,
+                    done.bytes as f64 / 1e6,
+                    done.save_time.as_secs_f64() * 1e3
+                );
+                self.last_saved = Some(done.path.clone());
+                self.summary.saved.push(done);
+            }
+            Err(e) => self.fail(&e.to_string()),
+        }
+    }
+
+    fn discard(&mut self) {
+        self.recording.store(false, Ordering::Relaxed);
+        if let Some(w) = self.current.take() {
+            match w.discard() {
+                Ok(path) => {
+                    println!("discarded the episode in progress ({})", path.display());
+                    self.summary.discarded.push(path);
+                }
+                Err(e) => self.fail(&e.to_string()),
+            }
+        } else if let Some(path) = self.last_saved.take() {
+            match std::fs::remove_file(&path) {
+                Ok(()) => {
+                    println!("discarded the last saved episode {}", path.display());
+                    self.summary.saved.retain(|s| s.path != path);
+                    self.summary.discarded.push(path);
+                }
+                Err(e) => self.fail(&format!("discarding {}: {e}", path.display())),
+            }
+        } else {
+            println!("discard: nothing to discard");
+        }
+    }
+}
+
+/// One more than the highest episode index of `task` in `dir` (0 if none).
+fn next_free_index(dir: &Path, task: &str) -> u32 {
+    let prefix = format!("{}_", format::file_stem_chunk(task));
+    crate::episode_paths(dir)
+        .unwrap_or_default()
+        .iter()
+        .filter_map(|p| {
+            let name = p.file_name()?.to_str()?;
+            let rest = name.strip_prefix(&prefix)?;
+            rest.split('.').next()?.parse::<u32>().ok()
+        })
+        .max()
+        .map_or(0, |m| m + 1)
+}
+
+/// The ROS `camera_calibration` YAML for `info` (what camera_info_manager reads).
+pub fn calibration_yaml(camera: &str, info: &CameraInfo) -> String {
+    let list = |v: &[f64]| {
+        v.iter()
+            .map(|x| format!("{x}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    format!(
+        "image_width: {}\nimage_height: {}\ncamera_name: {camera}\nframe_id: {}\n\
+camera_matrix:\n  rows: 3\n  cols: 3\n  data: [{}]\n\
+distortion_model: {}\ndistortion_coefficients:\n  rows: 1\n  cols: {}\n  data: [{}]\n\
+rectification_matrix:\n  rows: 3\n  cols: 3\n  data: [{}]\n\
+projection_matrix:\n  rows: 3\n  cols: 4\n  data: [{}]\n",
+        info.width,
+        info.height,
+        info.header.frame_id,
+        list(&info.k),
+        info.distortion_model,
+        info.d.len(),
+        list(&info.d),
+        list(&info.r),
+        list(&info.p),
+    )
+}

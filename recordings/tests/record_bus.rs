@@ -1,0 +1,281 @@
+//! The recorder end to end over real zenoh sessions on loopback: a test driver publishes joint
+//! states, two cameras, camera info and status; episode events start, end, discard and
+//! re-record episodes; the files that come out are checked message by message.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic
+
+use std::net::TcpListener;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+use fiveshot_bus::{Bus, BusArgs, Camera, Publisher, topics};
+use fiveshot_msgs::fiveshot_msgs::{EpisodeEvent, RobotStatus};
+use fiveshot_msgs::sensor_msgs::{CameraInfo, Image, JointState};
+use fiveshot_msgs::std_msgs::Header;
+use fiveshot_recordings::{
+    EpisodeFile, ImageFormat, Label, RecordArgs, list_table, record_with_stop, verify_dir,
+};
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .unwrap()
+}
+
+struct Driver {
+    joints: Publisher<JointState>,
+    front: Publisher<Image>,
+    wrist: Publisher<Image>,
+    events: Publisher<EpisodeEvent>,
+    tick: i64,
+}
+
+const MS: i64 = 1_000_000;
+
+impl Driver {
+    async fn new(bus: &Bus) -> Self {
+        let d = Self {
+            joints: bus.publisher(&topics::joint_states()).await.unwrap(),
+            front: bus.publisher(&topics::image(Camera::Front)).await.unwrap(),
+            wrist: bus.publisher(&topics::image(Camera::Wrist)).await.unwrap(),
+            events: bus.publisher(&topics::episode_events()).await.unwrap(),
+            tick: 0,
+        };
+        for ok in [
+            d.joints
+                .wait_for_subscribers(Duration::from_secs(10))
+                .await
+                .unwrap(),
+            d.front
+                .wait_for_subscribers(Duration::from_secs(10))
+                .await
+                .unwrap(),
+            d.wrist
+                .wait_for_subscribers(Duration::from_secs(10))
+                .await
+                .unwrap(),
+            d.events
+                .wait_for_subscribers(Duration::from_secs(10))
+                .await
+                .unwrap(),
+        ] {
+            assert!(ok, "the recorder did not subscribe within 10 s");
+        }
+        d
+    }
+
+    /// Streams `ms` of joint states at 100 Hz and both cameras at ~33 Hz (every 3rd tick);
+    /// returns (joint states, frames per camera) published.
+    async fn stream(&mut self, ms: i64) -> (u64, u64) {
+        let (mut js, mut frames) = (0, 0);
+        let mut interval = tokio::time::interval(Duration::from_millis(10));
+        for _ in 0..ms / 10 {
+            interval.tick().await;
+            let stamp = self.tick * 10 * MS;
+            let msg = JointState {
+                header: Header::new(stamp, "base_link"),
+                name: vec!["shoulder_pan_joint".into()],
+                position: vec![self.tick as f64],
+                velocity: vec![0.0],
+                effort: vec![0.0],
+            };
+            self.joints.put(&msg).await.unwrap();
+            js += 1;
+            if self.tick % 3 == 0 {
+                let data: Vec<u8> = (0..64 * 48 * 3)
+                    .map(|i| ((i + self.tick) % 256) as u8)
+                    .collect();
+                let f = Image::rgb8(Header::new(stamp, "front_camera"), 64, 48, data.clone());
+                self.front.put(&f).await.unwrap();
+                let w = Image::rgb8(Header::new(stamp, "wrist_camera"), 64, 48, data);
+                self.wrist.put(&w).await.unwrap();
+                frames += 1;
+            }
+            self.tick += 1;
+        }
+        (js, frames)
+    }
+
+    /// Sends an event and gives the recorder time to act on it before data follows (events and
+    /// data travel on different subscriptions, so their relative order is not guaranteed).
+    async fn event(&self, kind: u8, index: u32, note: &str) {
+        let e = EpisodeEvent {
+            header: Header::new(self.tick * 10 * MS, ""),
+            kind,
+            episode_index: index,
+            task_id: "stack".into(),
+            instruction: "stack the blocks".into(),
+            seed: 11,
+            operator_name: "grace".into(),
+            note: note.into(),
+        };
+        self.events.put(&e).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
+}
+
+fn count(ep: &EpisodeFile, topic: &str) -> u64 {
+    ep.channels
+        .iter()
+        .find(|c| c.topic == topic)
+        .and_then(|c| c.messages)
+        .unwrap_or(0)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn episode_events_make_discard_and_replace_files() {
+    let out = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let bus = BusArgs::loopback("rec_e2e", Some(port), &[])
+        .open()
+        .await
+        .unwrap();
+    let args = RecordArgs {
+        bus: BusArgs::loopback("rec_e2e", None, &[port]),
+        out: out.path().to_owned(),
+        front_format: ImageFormat::Raw,
+        wrist_format: ImageFormat::Jpeg,
+        flush_interval_ms: 100,
+        ..RecordArgs::default()
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let recorder = {
+        let stop = stop.clone();
+        std::thread::spawn(move || record_with_stop(&args, &stop))
+    };
+    let status = bus.publisher(&topics::status()).await.unwrap();
+    let front_info = bus
+        .publisher(&topics::camera_info(Camera::Front))
+        .await
+        .unwrap();
+    let wrist_info = bus
+        .publisher(&topics::camera_info(Camera::Wrist))
+        .await
+        .unwrap();
+    let mut d = Driver::new(&bus).await;
+    status
+        .put(&RobotStatus {
+            robot_model: "ur3e".into(),
+            driver: "sim".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    let info = CameraInfo::pinhole(Header::new(0, "front_camera"), 64, 48, 1.0);
+    front_info.put(&info).await.unwrap();
+    wrist_info.put(&info).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(200)).await;
+
+    d.event(EpisodeEvent::START, 0, "").await;
+    let first = d.stream(1000).await;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    d.event(EpisodeEvent::END_SUCCESS, 0, "first take").await;
+
+    d.event(EpisodeEvent::START, 1, "").await;
+    d.stream(300).await;
+    d.event(EpisodeEvent::DISCARD, 1, "").await;
+    assert!(!out.path().join("stack_0001.mcap").exists());
+    assert!(!out.path().join("stack_0001.mcap.part").exists());
+
+    d.event(EpisodeEvent::START, 1, "").await;
+    let second = d.stream(600).await;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    d.event(EpisodeEvent::END_FAILURE, 1, "dropped it").await;
+
+    // Re-record episode 0: the new take replaces the first.
+    d.event(EpisodeEvent::START, 0, "").await;
+    let retake = d.stream(600).await;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    d.event(EpisodeEvent::END_SUCCESS, 0, "retake").await;
+    d.event(EpisodeEvent::QUIT, 0, "").await;
+
+    let summary = tokio::task::spawn_blocking(move || recorder.join().unwrap())
+        .await
+        .unwrap()
+        .unwrap();
+    assert!(summary.errors.is_empty(), "{:?}", summary.errors);
+    assert_eq!(summary.saved.len(), 3, "first take, episode 1, retake");
+    assert_eq!(summary.discarded.len(), 1);
+    for s in &summary.saved {
+        assert!(
+            s.save_time < Duration::from_secs(1),
+            "save took {:?}",
+            s.save_time
+        );
+    }
+    assert!(first.0 > 90);
+
+    let names: Vec<_> = fiveshot_recordings::episode_paths(out.path())
+        .unwrap()
+        .into_iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(names, ["stack_0000.mcap", "stack_0001.mcap"]);
+
+    let check = |name: &str, label: Label, note: &str, (js, frames): (u64, u64)| {
+        let ep = EpisodeFile::open(&out.path().join(name)).unwrap();
+        let result = ep.result.clone().unwrap();
+        assert_eq!(
+            (result.label, result.note.as_str()),
+            (label, note),
+            "{name}"
+        );
+        // Nothing dropped: every message published during the episode is in the file.
+        assert_eq!(count(&ep, "/joint_states"), js, "{name}");
+        assert_eq!(count(&ep, "/camera/front/image"), frames, "{name}");
+        assert_eq!(
+            count(&ep, "/camera/wrist/image/compressed"),
+            frames,
+            "{name}"
+        );
+        assert_eq!(
+            count(&ep, "/camera/front/camera_info"),
+            1,
+            "{name}: latched info"
+        );
+        assert_eq!(count(&ep, "/status"), 1, "{name}: latched status");
+        assert!(
+            count(&ep, "/episode/events") >= 2,
+            "{name}: start and end events"
+        );
+        assert_eq!(ep.meta.task_id, "stack");
+        assert_eq!(ep.meta.instruction, "stack the blocks");
+        assert_eq!(ep.meta.operator, "grace");
+        assert_eq!(ep.meta.seed, 11);
+        assert_eq!(ep.meta.robot, "rec_e2e");
+        assert_eq!(ep.meta.robot_model, "ur3e");
+        assert_eq!(ep.meta.robot_serial, "sim");
+        assert_eq!(ep.meta.image_formats["wrist"], "jpeg");
+        let attachments: Vec<_> = ep.attachments.iter().map(|a| a.name.as_str()).collect();
+        assert_eq!(
+            attachments,
+            [
+                "robot.urdf",
+                "camera/front/calibration.yaml",
+                "camera/wrist/calibration.yaml"
+            ]
+        );
+        let sync = ep.sync.unwrap();
+        let rate = sync.topic("/joint_states").unwrap().rate_hz;
+        assert!((rate - 100.0).abs() < 1.0, "{name}: {rate} Hz");
+        let skew = sync
+            .skews
+            .iter()
+            .find(|s| s.a == "front" && s.b == "wrist")
+            .unwrap();
+        assert_eq!(skew.max_ms, 0.0, "same stamps on both cameras");
+    };
+    check("stack_0000.mcap", Label::Success, "retake", retake);
+    check("stack_0001.mcap", Label::Failure, "dropped it", second);
+
+    let (text, bad) = verify_dir(out.path()).unwrap();
+    assert_eq!(bad, 0, "{text}");
+    let table = list_table(out.path()).unwrap();
+    assert!(
+        table.contains("stack_0001.mcap") && table.contains("failure"),
+        "{table}"
+    );
+    drop(bus);
+}
