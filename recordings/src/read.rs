@@ -197,6 +197,8 @@ impl EpisodeFile {
         }
         let summary = match read_summary(&mut file) {
             Ok(s) => s,
+            // No end magic or footer: the writer never finished (an interrupted recording).
+            Err(mcap::McapError::BadMagic | mcap::McapError::BadFooter) => None,
             Err(e) => {
                 out.damage = Some(format!(
                     "summary unreadable: {}",

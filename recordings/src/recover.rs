@@ -110,7 +110,9 @@ pub fn recover(
         ..WriterOptions::default()
     };
     let late: Vec<Attachment> = Vec::new();
-    let mut writer = EpisodeWriter::create(&output, meta, &attachments, options)?;
+    // Written under a temporary name: the output's own `.part` may be the input.
+    let staging = output.with_extension(format!("recovering.{}", format::EXTENSION));
+    let mut writer = EpisodeWriter::create(&staging, meta, &attachments, options)?;
     let mut source = BufReader::with_capacity(
         1 << 20,
         std::fs::File::open(input).map_err(|e| RecordingError::io(input, e))?,
@@ -169,6 +171,7 @@ pub fn recover(
     );
     let end = last_log_ns.unwrap_or_else(format::unix_now_ns);
     let finished = writer.finish(Label::Interrupted, &note, end, &late)?;
+    std::fs::rename(&finished.path, &output).map_err(|e| RecordingError::io(&output, e))?;
     let mut input_removed = false;
     if !keep_input && format::final_path_of_part(input).is_some() {
         std::fs::remove_file(input).map_err(|e| RecordingError::io(input, e))?;
@@ -176,7 +179,7 @@ pub fn recover(
     }
     Ok(Recovered {
         input: input.to_owned(),
-        output: finished.path,
+        output,
         messages,
         skipped,
         last_log_ns,
