@@ -100,12 +100,18 @@ pub fn compress(
     let name = match format {
         ImageFormat::Raw => return Err("raw is not a compressed format".into()),
         ImageFormat::Jpeg => {
-            image::codecs::jpeg::JpegEncoder::new_with_quality(
-                &mut out,
-                jpeg_quality.clamp(1, 100),
-            )
-            .write_image(&bytes, img.width, img.height, color)
-            .map_err(|e| format!("JPEG encoding failed: {e}"))?;
+            let (w, h) = (
+                u16::try_from(img.width).map_err(|_| "JPEG: image wider than 65535")?,
+                u16::try_from(img.height).map_err(|_| "JPEG: image taller than 65535")?,
+            );
+            let kind = if mono {
+                jpeg_encoder::ColorType::Luma
+            } else {
+                jpeg_encoder::ColorType::Rgb
+            };
+            jpeg_encoder::Encoder::new(&mut out, jpeg_quality.clamp(1, 100))
+                .encode(&bytes, w, h, kind)
+                .map_err(|e| format!("JPEG encoding failed: {e}"))?;
             "jpeg"
         }
         ImageFormat::Png => {

@@ -7,13 +7,13 @@
 //! episode file. The channel and the subscribers' FIFOs are bounded and the publishers block on
 //! congestion, so a slow disk back-pressures the driver instead of dropping messages.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::io::{BufRead, IsTerminal};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, sync_channel};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use fiveshot_bus::{Bus, BusArgs, Camera, Subscriber, Topic, topics};
@@ -123,10 +123,24 @@ enum Item {
     Warn(String),
 }
 
-/// Runs `fiveshot record` until QUIT, Ctrl-C or SIGTERM.
+/// Runs `fiveshot record` until QUIT, Ctrl-C or SIGTERM. Fails (after stopping cleanly) if an
+/// episode was stopped by a write error, so scripts notice a full disk.
 pub fn record(args: &RecordArgs) -> anyhow::Result<RecordSummary> {
     let stop = fiveshot_bus::stop_on_signals().context("installing signal handlers")?;
-    record_with_stop(args, &stop)
+    let summary = record_with_stop(args, &stop)?;
+    println!(
+        "recorder stopped: {} episodes saved, {} discarded, {} stopped by errors",
+        summary.saved.len(),
+        summary.discarded.len(),
+        summary.errors.len()
+    );
+    if let Some(first) = summary.errors.first() {
+        anyhow::bail!(
+            "{} episode(s) stopped by errors; the first: {first}",
+            summary.errors.len()
+        );
+    }
+    Ok(summary)
 }
 
 /// Runs the recorder until a QUIT event or until `stop` is set.
@@ -154,10 +168,12 @@ pub fn record_with_stop(
     let recording = Arc::new(AtomicBool::new(false));
     let threads_stop = Arc::new(AtomicBool::new(false));
     let (tx, rx) = sync_channel::<Item>(512);
+    let drain = Arc::new(Drain::default());
     let ctx = Forward {
         tx: tx.clone(),
         recording: recording.clone(),
         stop: threads_stop.clone(),
+        drain: drain.clone(),
     };
     let mut handles = Vec::new();
     {
@@ -203,8 +219,10 @@ pub fn record_with_stop(
         args.front_format,
         args.wrist_format
     );
-    let mut session = Session::new(args, bus.robot().to_owned(), recording.clone());
+    let mut session = Session::new(args, bus.robot().to_owned(), recording.clone(), drain);
     session.run(&rx, stop);
+    // An END received just before the stop keeps its label.
+    let _ = session.complete_close(&rx);
     session.end_current(Label::Unlabeled, "recorder stopped");
     threads_stop.store(true, Ordering::Relaxed);
     recording.store(false, Ordering::Relaxed);
@@ -222,9 +240,46 @@ struct Forward {
     tx: SyncSender<Item>,
     recording: Arc<AtomicBool>,
     stop: Arc<AtomicBool>,
+    drain: Arc<Drain>,
 }
 
-const POLL: Duration = Duration::from_millis(100);
+/// Ending an episode waits until every forwarder has emptied its subscriber queue, so the
+/// messages received before END (a backlog while cameras compress) end up in the episode.
+#[derive(Debug, Default)]
+struct Drain {
+    /// Incremented by the writer loop at each END.
+    request: AtomicU64,
+    /// One per forwarder: the last request it saw with an empty queue.
+    acks: std::sync::Mutex<Vec<Arc<AtomicU64>>>,
+}
+
+impl Drain {
+    fn register(&self) -> Arc<AtomicU64> {
+        let ack = Arc::new(AtomicU64::new(0));
+        if let Ok(mut acks) = self.acks.lock() {
+            acks.push(ack.clone());
+        }
+        ack
+    }
+
+    /// Called by a forwarder after each message or idle poll.
+    fn ack_if_empty(&self, ack: &AtomicU64, queued: usize) {
+        let request = self.request.load(Ordering::Acquire);
+        if queued == 0 && ack.load(Ordering::Relaxed) != request {
+            ack.store(request, Ordering::Release);
+        }
+    }
+
+    fn all_acked(&self, request: u64) -> bool {
+        self.acks
+            .lock()
+            .is_ok_and(|acks| acks.iter().all(|a| a.load(Ordering::Acquire) >= request))
+    }
+}
+
+const POLL: Duration = Duration::from_millis(50);
+/// Longest wait for the forwarders' queues to empty at the end of an episode.
+const DRAIN_TIMEOUT: Duration = Duration::from_secs(3);
 
 impl Forward {
     fn subscribe<M: Message>(
@@ -256,14 +311,19 @@ impl Forward {
         let sub = Self::subscribe(runtime, bus, &topic)?;
         let mcap_topic = format::mcap_topic(topic.suffix());
         let (tx, recording, stop) = (self.tx.clone(), self.recording.clone(), self.stop.clone());
+        let (drain, ack) = (self.drain.clone(), self.drain.register());
         Self::spawn_thread(format!("rec {}", topic.suffix()), move || {
             while !stop.load(Ordering::Relaxed) {
                 let received = match sub.recv_timeout(POLL) {
                     Ok(Some(r)) => r,
-                    Ok(None) => continue,
+                    Ok(None) => {
+                        drain.ack_if_empty(&ack, sub.queued());
+                        continue;
+                    }
                     Err(_) => return,
                 };
                 if !always && !recording.load(Ordering::Relaxed) {
+                    drain.ack_if_empty(&ack, sub.queued());
                     continue;
                 }
                 let data = Data {
@@ -276,6 +336,7 @@ impl Forward {
                 if tx.send(Item::Data(data)).is_err() {
                     return;
                 }
+                drain.ack_if_empty(&ack, sub.queued());
             }
         })
     }
@@ -293,14 +354,19 @@ impl Forward {
         let sub = Self::subscribe(runtime, bus, &topic)?;
         let (tx, recording, stop) = (self.tx.clone(), self.recording.clone(), self.stop.clone());
         let mcap_topic = crate::camera_topic(camera.name(), format != ImageFormat::Raw);
+        let (drain, ack) = (self.drain.clone(), self.drain.register());
         Self::spawn_thread(format!("rec camera {camera}"), move || {
             while !stop.load(Ordering::Relaxed) {
                 let received = match sub.recv_timeout(POLL) {
                     Ok(Some(r)) => r,
-                    Ok(None) => continue,
+                    Ok(None) => {
+                        drain.ack_if_empty(&ack, sub.queued());
+                        continue;
+                    }
                     Err(_) => return,
                 };
                 if !recording.load(Ordering::Relaxed) {
+                    drain.ack_if_empty(&ack, sub.queued());
                     continue;
                 }
                 let log_ns = format::unix_now_ns();
@@ -330,6 +396,8 @@ impl Forward {
                 if tx.send(item).is_err() {
                     return;
                 }
+                // Only after the frame is in the channel: the writer may then close the episode.
+                drain.ack_if_empty(&ack, sub.queued());
             }
         })
     }
@@ -381,12 +449,22 @@ fn spawn_keys(tx: SyncSender<Item>) {
         });
 }
 
+/// An END received: the episode is saved once the forwarders have emptied their queues.
+struct Closing {
+    label: Label,
+    note: String,
+    request: u64,
+    deadline: Instant,
+}
+
 /// The writer loop's state.
 struct Session<'a> {
     args: &'a RecordArgs,
     robot: String,
     recording: Arc<AtomicBool>,
+    drain: Arc<Drain>,
     current: Option<EpisodeWriter>,
+    closing: Option<Closing>,
     /// Latest camera info per camera topic, and the driver status: written at each episode
     /// start, since they are published rarely.
     latched: HashMap<String, Data>,
@@ -397,12 +475,19 @@ struct Session<'a> {
 }
 
 impl<'a> Session<'a> {
-    fn new(args: &'a RecordArgs, robot: String, recording: Arc<AtomicBool>) -> Self {
+    fn new(
+        args: &'a RecordArgs,
+        robot: String,
+        recording: Arc<AtomicBool>,
+        drain: Arc<Drain>,
+    ) -> Self {
         Self {
             args,
             robot,
             recording,
+            drain,
             current: None,
+            closing: None,
             latched: HashMap::new(),
             camera_info: HashMap::new(),
             status: None,
@@ -412,15 +497,34 @@ impl<'a> Session<'a> {
     }
 
     fn run(&mut self, rx: &Receiver<Item>, stop: &AtomicBool) {
+        let mut pending: VecDeque<Item> = VecDeque::new();
         while !stop.load(Ordering::Relaxed) {
-            match rx.recv_timeout(Duration::from_millis(50)) {
-                Ok(item) => {
-                    if self.handle(item) {
-                        return;
-                    }
+            let item = match pending.pop_front() {
+                Some(item) => Some(item),
+                None => match rx.recv_timeout(Duration::from_millis(20)) {
+                    Ok(item) => Some(item),
+                    Err(RecvTimeoutError::Timeout) => None,
+                    Err(RecvTimeoutError::Disconnected) => return,
+                },
+            };
+            if let Some(item) = item {
+                if self.closing.is_some() && !matches!(item, Item::Data(_)) {
+                    // A control arrived while closing: close first, then act on it in order.
+                    let mut later = self.complete_close(rx);
+                    later.push_front(item);
+                    later.extend(pending.drain(..));
+                    pending = later;
+                    continue;
                 }
-                Err(RecvTimeoutError::Timeout) => {}
-                Err(RecvTimeoutError::Disconnected) => return,
+                if self.handle(item) {
+                    return;
+                }
+            }
+            if let Some(c) = &self.closing
+                && (self.drain.all_acked(c.request) || Instant::now() >= c.deadline)
+            {
+                let later = self.complete_close(rx);
+                pending.extend(later);
             }
             if let Some(w) = self.current.as_mut()
                 && let Err(e) = w.flush_if_due()
@@ -428,6 +532,46 @@ impl<'a> Session<'a> {
                 self.fail(&e.to_string());
             }
         }
+    }
+
+    /// Starts closing the episode: it is saved once every forwarder has emptied its queue.
+    fn begin_close(&mut self, label: Label, note: &str) {
+        if self.current.is_none() {
+            tracing::warn!("episode end ({label}) while not recording: ignored");
+            return;
+        }
+        let request = self.drain.request.fetch_add(1, Ordering::AcqRel) + 1;
+        self.closing = Some(Closing {
+            label,
+            note: note.to_owned(),
+            request,
+            deadline: Instant::now() + DRAIN_TIMEOUT,
+        });
+    }
+
+    /// Writes what the forwarders sent before they acknowledged, saves the episode, and returns
+    /// the controls that arrived meanwhile.
+    fn complete_close(&mut self, rx: &Receiver<Item>) -> VecDeque<Item> {
+        let mut later = VecDeque::new();
+        while let Ok(item) = rx.try_recv() {
+            match item {
+                Item::Data(data) => {
+                    self.latch(&data);
+                    self.write(&data);
+                }
+                other => later.push_back(other),
+            }
+        }
+        if let Some(c) = self.closing.take() {
+            if Instant::now() >= c.deadline && !self.drain.all_acked(c.request) {
+                tracing::warn!(
+                    "saving after {} s without every subscriber queue emptied (recorder overloaded?)",
+                    DRAIN_TIMEOUT.as_secs()
+                );
+            }
+            self.end_current(c.label, &c.note);
+        }
+        later
     }
 
     /// Handles one item; `true` to quit.
@@ -532,8 +676,8 @@ impl<'a> Session<'a> {
                     self.write(&d);
                 }
             }
-            EpisodeEvent::END_SUCCESS => self.end_or_warn(Label::Success, &event.note),
-            EpisodeEvent::END_FAILURE => self.end_or_warn(Label::Failure, &event.note),
+            EpisodeEvent::END_SUCCESS => self.begin_close(Label::Success, &event.note),
+            EpisodeEvent::END_FAILURE => self.begin_close(Label::Failure, &event.note),
             EpisodeEvent::DISCARD => self.discard(),
             EpisodeEvent::NEXT_TASK => {
                 println!("next task: {} {:?}", event.task_id, event.instruction);
@@ -641,14 +785,6 @@ impl<'a> Session<'a> {
                 self.summary.errors.push(message);
             }
         }
-    }
-
-    fn end_or_warn(&mut self, label: Label, note: &str) {
-        if self.current.is_none() {
-            tracing::warn!("episode end ({label}) while not recording: ignored");
-            return;
-        }
-        self.end_current(label, note);
     }
 
     fn calibration(&self) -> Vec<Attachment> {

@@ -4,7 +4,7 @@
 //! Frames are rendered by the simulator (front and wrist cameras, arm moving), so compression
 //! sees realistic content. Writes its section of docs/BENCHMARKS.md.
 //!
-//! `cargo bench --profile dev -p fiveshot --bench recorder` (60 s sustained runs; without
+//! `cargo bench --profile dev --workspace --bench recorder` (60 s sustained runs; without
 //! `--bench`, as `cargo test --all-targets` runs it, a short smoke that writes nothing)
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a bench binary: failures should be loud
@@ -308,7 +308,7 @@ async fn main() -> Result<()> {
 
     let mut body = format!(
         "## Recorder: image formats, save time, sustained recording (issue 7)\n\n\
-`cargo bench --profile dev -p fiveshot --bench recorder` — {}; frames rendered by the simulator \
+`cargo bench --profile dev --workspace --bench recorder` — {}; frames rendered by the simulator \
 (640x480 rgb8, front and wrist cameras, arm moving), zstd level 1 chunks, fdatasync every 500 ms.\n\n\
 Writer alone, one thread compressing and writing {pairs} frame pairs + 500 Hz joint states:\n\n\
 | frames | format | camera frames/s written | MB per minute (2 x 30 Hz) | size vs raw | speed vs raw | save time |\n\

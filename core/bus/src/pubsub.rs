@@ -150,6 +150,11 @@ impl<M: Message> Subscriber<M> {
         &self.key
     }
 
+    /// Samples received and waiting in the queue (a recorder drains to 0 before closing).
+    pub fn queued(&self) -> usize {
+        self.inner.len()
+    }
+
     /// Payloads that did not decode so far (each was logged and skipped).
     pub fn decode_errors(&self) -> u64 {
         self.decode_errors
