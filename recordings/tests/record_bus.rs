@@ -30,6 +30,8 @@ struct Driver {
     wrist: Publisher<Image>,
     events: Publisher<EpisodeEvent>,
     tick: i64,
+    /// Incompressible frames (to fill a disk).
+    noise: bool,
 }
 
 const MS: i64 = 1_000_000;
@@ -42,6 +44,7 @@ impl Driver {
             wrist: bus.publisher(&topics::image(Camera::Wrist)).await.unwrap(),
             events: bus.publisher(&topics::episode_events()).await.unwrap(),
             tick: 0,
+            noise: false,
         };
         for ok in [
             d.joints
@@ -84,8 +87,18 @@ impl Driver {
             self.joints.put(&msg).await.unwrap();
             js += 1;
             if self.tick % 3 == 0 {
+                let mut x = (self.tick as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15);
                 let data: Vec<u8> = (0..64 * 48 * 3)
-                    .map(|i| ((i + self.tick) % 256) as u8)
+                    .map(|i| {
+                        if self.noise {
+                            x ^= x << 13;
+                            x ^= x >> 7;
+                            x ^= x << 17;
+                            (x >> 24) as u8
+                        } else {
+                            ((i + self.tick) % 256) as u8
+                        }
+                    })
                     .collect();
                 let f = Image::rgb8(Header::new(stamp, "front_camera"), 64, 48, data.clone());
                 self.front.put(&f).await.unwrap();
@@ -277,5 +290,86 @@ async fn episode_events_make_discard_and_replace_files() {
         table.contains("stack_0001.mcap") && table.contains("failure"),
         "{table}"
     );
+    drop(bus);
+}
+
+/// A tmpfs mounted at a fresh temp dir (needs root), unmounted on drop.
+struct Tmpfs(tempfile::TempDir);
+
+impl Tmpfs {
+    fn mount(options: &str) -> Option<Self> {
+        let dir = tempfile::tempdir().ok()?;
+        std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", options, "tmpfs"])
+            .arg(dir.path())
+            .status()
+            .is_ok_and(|s| s.success())
+            .then_some(Self(dir))
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount")
+            .arg(self.0.path())
+            .status();
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_disk_stops_the_episode_and_the_recorder_goes_on() {
+    let Some(fs) = Tmpfs::mount("size=512k") else {
+        eprintln!("needs root to mount a tmpfs; skipped");
+        return;
+    };
+    let port = free_port();
+    let bus = BusArgs::loopback("rec_full", Some(port), &[])
+        .open()
+        .await
+        .unwrap();
+    let args = RecordArgs {
+        bus: BusArgs::loopback("rec_full", None, &[port]),
+        out: fs.0.path().to_owned(),
+        front_format: ImageFormat::Raw,
+        wrist_format: ImageFormat::Raw,
+        flush_interval_ms: 50,
+        ..RecordArgs::default()
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let recorder = {
+        let stop = stop.clone();
+        std::thread::spawn(move || record_with_stop(&args, &stop))
+    };
+    let mut d = Driver::new(&bus).await;
+    d.noise = true;
+    d.event(EpisodeEvent::START, 0, "").await;
+    // 9 KiB incompressible frames (the same on both cameras) every 30 ms: 512 KiB fills in ~2 s.
+    d.stream(3000).await;
+    d.event(EpisodeEvent::END_SUCCESS, 0, "").await;
+    // The recorder is still there: it takes the next episode (as far as the space left allows),
+    // and QUIT.
+    d.event(EpisodeEvent::START, 1, "").await;
+    d.event(EpisodeEvent::QUIT, 0, "").await;
+    let summary = tokio::task::spawn_blocking(move || recorder.join().unwrap())
+        .await
+        .unwrap()
+        .unwrap();
+    // Episode 0 was stopped; episode 1 may fit in what is left (it holds no frames) or not.
+    assert!(
+        summary
+            .saved
+            .iter()
+            .all(|s| s.path.ends_with("stack_0001.mcap")),
+        "{:?}",
+        summary.saved
+    );
+    let first = summary.errors.first().expect("the full disk was reported");
+    assert!(first.contains("stack_0000.mcap.part"), "{first}");
+    assert!(first.contains("No space left on device"), "{first}");
+    let part = fs.0.path().join("stack_0000.mcap.part");
+    let ep = EpisodeFile::open(&part).unwrap();
+    assert!(!ep.complete);
+    assert_eq!(ep.meta.task_id, "stack");
+    assert!(ep.chunk_count > 0, "flushed chunks before the disk filled");
     drop(bus);
 }

@@ -355,7 +355,10 @@ Writer alone, one thread compressing and writing {pairs} frame pairs + 500 Hz jo
     }
     println!("{body}");
     if full {
-        report::write_section(&report::benchmarks_md(), "recorder", &body)?;
+        // This crate's checkout (not fiveshot-integration's, which a shared target dir may have
+        // built from another worktree).
+        let doc = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/BENCHMARKS.md");
+        report::write_section(&doc, "recorder", &body)?;
     }
     Ok(())
 }
