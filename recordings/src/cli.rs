@@ -81,8 +81,8 @@ pub fn list(dir: &Path) -> anyhow::Result<String> {
     let mut out = String::new();
     let _ = writeln!(
         out,
-        "{:<28} {:<16} {:>9} {:>7} {:>7}  {:<11} {}",
-        "episode", "task", "duration", "front", "wrist", "label", "started"
+        "{:<28} {:<16} {:>9} {:>7} {:>7}  {:<11} started",
+        "episode", "task", "duration", "front", "wrist", "label"
     );
     let paths = episode_paths(dir)?;
     if paths.is_empty() {

@@ -508,12 +508,14 @@ pub fn verify(path: &Path) -> Verification {
                     .get(&channel.schema_id)
                     .map(|s| s.0.clone())
                     .unwrap_or_default();
-                if !schema_checked.contains_key(&channel.id) {
+                if let std::collections::hash_map::Entry::Vacant(entry) =
+                    schema_checked.entry(channel.id)
+                {
                     let problem = check_channel(channel, schemas.get(&channel.schema_id));
                     if let Some(p) = &problem {
                         v.problems.push(format!("{}: {p}", path.display()));
                     }
-                    schema_checked.insert(channel.id, problem.is_none());
+                    entry.insert(problem.is_none());
                 }
                 match checks.get(type_name.as_str()) {
                     Some(check) => {
@@ -536,11 +538,12 @@ pub fn verify(path: &Path) -> Verification {
         }
         Ok(())
     });
-    if let Err(e) = result {
-        if episode.complete {
-            v.problems
-                .push(RecordingError::from_mcap(path, &e).to_string());
-        }
+    // An interrupted file ends in an unreadable record by nature; that was reported above.
+    if let Err(e) = result
+        && episode.complete
+    {
+        v.problems
+            .push(RecordingError::from_mcap(path, &e).to_string());
     }
     for (topic, (n, first)) in decode_errors {
         v.problems.push(format!(

@@ -181,19 +181,19 @@ pub fn record_with_stop(
             handles.push(h?);
             Ok(())
         };
-        spawn(ctx.state(&runtime, &bus, topics::joint_states(), false))?;
-        spawn(ctx.state(&runtime, &bus, topics::gripper_state(), false))?;
-        spawn(ctx.state(&runtime, &bus, topics::tcp_pose(), false))?;
-        spawn(ctx.state(&runtime, &bus, topics::tf(), false))?;
-        spawn(ctx.state(&runtime, &bus, topics::clock(), false))?;
-        spawn(ctx.state(&runtime, &bus, topics::safety_events(), false))?;
-        spawn(ctx.state(&runtime, &bus, topics::target(), false))?;
-        spawn(ctx.state(&runtime, &bus, topics::action_chunk(), false))?;
+        spawn(ctx.state(&runtime, &bus, &topics::joint_states(), false))?;
+        spawn(ctx.state(&runtime, &bus, &topics::gripper_state(), false))?;
+        spawn(ctx.state(&runtime, &bus, &topics::tcp_pose(), false))?;
+        spawn(ctx.state(&runtime, &bus, &topics::tf(), false))?;
+        spawn(ctx.state(&runtime, &bus, &topics::clock(), false))?;
+        spawn(ctx.state(&runtime, &bus, &topics::safety_events(), false))?;
+        spawn(ctx.state(&runtime, &bus, &topics::target(), false))?;
+        spawn(ctx.state(&runtime, &bus, &topics::action_chunk(), false))?;
         // Latched by the writer loop between episodes.
-        spawn(ctx.state(&runtime, &bus, topics::status(), true))?;
+        spawn(ctx.state(&runtime, &bus, &topics::status(), true))?;
         for camera in Camera::ALL {
-            spawn(ctx.state(&runtime, &bus, topics::camera_info(camera), true))?;
-            spawn(ctx.state(&runtime, &bus, topics::compressed_image(camera), false))?;
+            spawn(ctx.state(&runtime, &bus, &topics::camera_info(camera), true))?;
+            spawn(ctx.state(&runtime, &bus, &topics::compressed_image(camera), false))?;
             spawn(ctx.camera(
                 &runtime,
                 &bus,
@@ -291,11 +291,11 @@ impl Forward {
     }
 
     fn spawn_thread(
-        name: String,
+        name: &str,
         body: impl FnOnce() + Send + 'static,
     ) -> anyhow::Result<std::thread::JoinHandle<()>> {
         std::thread::Builder::new()
-            .name(name.clone())
+            .name(name.to_owned())
             .spawn(body)
             .with_context(|| format!("starting thread {name}"))
     }
@@ -305,14 +305,14 @@ impl Forward {
         &self,
         runtime: &tokio::runtime::Runtime,
         bus: &Bus,
-        topic: Topic<M>,
+        topic: &Topic<M>,
         always: bool,
     ) -> anyhow::Result<std::thread::JoinHandle<()>> {
-        let sub = Self::subscribe(runtime, bus, &topic)?;
+        let sub = Self::subscribe(runtime, bus, topic)?;
         let mcap_topic = format::mcap_topic(topic.suffix());
         let (tx, recording, stop) = (self.tx.clone(), self.recording.clone(), self.stop.clone());
         let (drain, ack) = (self.drain.clone(), self.drain.register());
-        Self::spawn_thread(format!("rec {}", topic.suffix()), move || {
+        Self::spawn_thread(&format!("rec {}", topic.suffix()), move || {
             while !stop.load(Ordering::Relaxed) {
                 let received = match sub.recv_timeout(POLL) {
                     Ok(Some(r)) => r,
@@ -355,7 +355,7 @@ impl Forward {
         let (tx, recording, stop) = (self.tx.clone(), self.recording.clone(), self.stop.clone());
         let mcap_topic = crate::camera_topic(camera.name(), format != ImageFormat::Raw);
         let (drain, ack) = (self.drain.clone(), self.drain.register());
-        Self::spawn_thread(format!("rec camera {camera}"), move || {
+        Self::spawn_thread(&format!("rec camera {camera}"), move || {
             while !stop.load(Ordering::Relaxed) {
                 let received = match sub.recv_timeout(POLL) {
                     Ok(Some(r)) => r,
@@ -411,7 +411,7 @@ impl Forward {
         let sub = Self::subscribe(runtime, bus, &topic)?;
         let mcap_topic = format::mcap_topic(topic.suffix());
         let (tx, stop) = (self.tx.clone(), self.stop.clone());
-        Self::spawn_thread("rec episode events".into(), move || {
+        Self::spawn_thread("rec episode events", move || {
             while !stop.load(Ordering::Relaxed) {
                 let received = match sub.recv_timeout(POLL) {
                     Ok(Some(r)) => r,

@@ -44,7 +44,7 @@ fn meta() -> EpisodeMeta {
 fn frame(i: i64, camera: &str) -> Image {
     let (w, h) = (32u32, 24u32);
     let data = (0..w * h * 3)
-        .map(|p| ((p as i64 + i * 7) % 251) as u8)
+        .map(|p| ((i64::from(p) + i * 7) % 251) as u8)
         .collect();
     Image::rgb8(
         Header::new(i * 33 * MS, format!("{camera}_camera")),
