@@ -360,6 +360,46 @@ impl EpisodeFile {
         out
     }
 
+    /// The bytes of the attachment `name` (the URDF, a camera calibration), or `None` if the
+    /// file has none of that name. A complete file is read through its attachment index; an
+    /// interrupted one is scanned (chunks are skipped, not decompressed).
+    pub fn attachment(&self, name: &str) -> Result<Option<Vec<u8>>, RecordingError> {
+        let path = &self.path;
+        let mut file = open_file(path)?;
+        if self.complete {
+            let summary =
+                read_summary(&mut file).map_err(|e| RecordingError::from_mcap(path, &e))?;
+            let Some(index) = summary
+                .as_ref()
+                .and_then(|s| s.attachment_indexes.iter().find(|a| a.name == name))
+            else {
+                return Ok(None);
+            };
+            return match read_record_at(&mut file, index.offset)
+                .map_err(|e| RecordingError::from_mcap(path, &e))?
+            {
+                Record::Attachment { data, .. } => Ok(Some(data.into_owned())),
+                _ => Err(RecordingError::from_mcap(path, &mcap::McapError::BadIndex)),
+            };
+        }
+        let mut found = None;
+        let mut source = BufReader::new(file);
+        let options = reader_options()
+            .with_emit_chunks(true)
+            .with_skip_end_magic(true);
+        // An interrupted file ends in an unreadable record; what was found before it counts.
+        let _ = scan(&mut source, options, |r| {
+            if let Record::Attachment { header, data, .. } = r
+                && found.is_none()
+                && header.name == name
+            {
+                found = Some(data.into_owned());
+            }
+            Ok(())
+        });
+        Ok(found)
+    }
+
     /// Every message in file order (for an incomplete file, up to the first unreadable record,
     /// which ends the iteration with its error).
     pub fn messages(

@@ -64,6 +64,8 @@ enum Command {
     Record(fiveshot_recordings::RecordArgs),
     /// Recorded episodes: list, info, verify, recover.
     Episodes(fiveshot_recordings::EpisodesArgs),
+    /// Review episodes in the Rerun viewer (or save them as .rrd).
+    Review(fiveshot_review::ReviewArgs),
     /// The robot description: URDF / MJCF export, forward and inverse kinematics.
     Robot {
         #[command(subcommand)]
@@ -163,6 +165,7 @@ fn main() -> Result<()> {
         }
         Command::Record(args) => fiveshot_recordings::record(&args).map(drop),
         Command::Episodes(args) => fiveshot_recordings::episodes(&args),
+        Command::Review(args) => fiveshot_review::run(&args),
         Command::Robot { command } => robot(command),
     }
 }

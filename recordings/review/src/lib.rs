@@ -1,0 +1,241 @@
+//! Session review in Rerun: `fiveshot review EPISODE.mcap|DIR`.
+//!
+//! - [`review`] is the subcommand: it opens each episode with `fiveshot-recordings`
+//!   ([`EpisodeFile`]), logs it into one Rerun recording per episode with [`log_episode`], sends
+//!   the [`blueprint::layout`], and saves an `.rrd` (`--save`), spawns a local viewer (`--spawn`,
+//!   the default) or streams to a viewer over gRPC (`--connect`).
+//! - [`log_episode`] logs the camera streams, joint states, gripper, TCP path (fiveshot-robot
+//!   kinematics), commanded targets and policy actions, the URDF model animated per joint
+//!   (Rerun's URDF importer tree and joint transforms), events, metadata and the sync report, on
+//!   the `capture_time` and `frame` timelines.
+//! - [`paths`] names every entity and timeline; docs/REVIEW.md describes the layout.
+
+pub mod blueprint;
+mod episode;
+pub mod paths;
+
+use std::path::{Path, PathBuf};
+
+use fiveshot_recordings::{EpisodeFile, RecordingError};
+
+pub use episode::{Logged, log_episode};
+
+/// Rerun application id of reviewed episodes (one recording per episode).
+pub const APPLICATION_ID: &str = "fiveshot_review";
+
+/// The default viewer address for `--connect` without a value.
+pub const DEFAULT_CONNECT_URL: &str = "rerun+http://127.0.0.1:9876/proxy";
+
+/// What went wrong reviewing an episode: every variant names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum ReviewError {
+    /// The episode could not be read (not MCAP, damaged, foreign, unreadable).
+    #[error(transparent)]
+    Recording(#[from] RecordingError),
+    /// The robot model could not be loaded.
+    #[error("{}: robot model: {reason}", path.display())]
+    Urdf { path: PathBuf, reason: String },
+    /// Rerun refused the data or the sink could not be opened.
+    #[error("{}: rerun: {source}", path.display())]
+    Rerun {
+        path: PathBuf,
+        #[source]
+        source: rerun::RecordingStreamError,
+    },
+    /// The recording could not be written out to its sink.
+    #[error("{}: rerun: flushing the recording: {reason}", path.display())]
+    Flush { path: PathBuf, reason: String },
+    /// The command line asked for something inconsistent.
+    #[error("{0}")]
+    Usage(String),
+}
+
+/// `fiveshot review`: episodes into the Rerun viewer or an `.rrd` file.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ReviewArgs {
+    /// Episode files (`.mcap`, interrupted `.mcap.part`) or folders of them.
+    #[arg(required = true, value_name = "EPISODE.mcap|DIR")]
+    pub inputs: Vec<PathBuf>,
+    /// Save to an .rrd file instead of showing (one episode), or into this folder as
+    /// `<episode>.rrd` (several episodes).
+    #[arg(long, value_name = "OUT.rrd", conflicts_with_all = ["spawn", "connect"])]
+    pub save: Option<PathBuf>,
+    /// Spawn a local viewer (the `rerun` binary on PATH, 0.36) and stream to it (the default).
+    #[arg(long, conflicts_with = "connect")]
+    pub spawn: bool,
+    /// Stream to a running viewer over gRPC.
+    #[arg(long, value_name = "URL", num_args = 0..=1, default_missing_value = DEFAULT_CONNECT_URL)]
+    pub connect: Option<String>,
+}
+
+/// Where the recordings go.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Output {
+    Save(PathBuf),
+    Spawn,
+    Connect(String),
+}
+
+impl ReviewArgs {
+    pub fn output(&self) -> Output {
+        match (&self.save, &self.connect) {
+            (Some(path), _) => Output::Save(path.clone()),
+            (None, Some(url)) => Output::Connect(url.clone()),
+            (None, None) => Output::Spawn,
+        }
+    }
+}
+
+/// One reviewed episode: the file, where it went, what was logged.
+#[derive(Debug, Clone)]
+pub struct Reviewed {
+    pub episode: PathBuf,
+    /// The .rrd written (for `--save`).
+    pub rrd: Option<PathBuf>,
+    pub logged: Logged,
+}
+
+/// The episode files named by `inputs` (folders expanded, sorted by name).
+pub fn episode_inputs(inputs: &[PathBuf]) -> Result<Vec<PathBuf>, ReviewError> {
+    let mut out = Vec::new();
+    for input in inputs {
+        if input.is_dir() {
+            let found = fiveshot_recordings::episode_paths(input)?;
+            if found.is_empty() {
+                return Err(ReviewError::Usage(format!(
+                    "{}: no episode files (*.mcap, *.mcap.part) in this folder",
+                    input.display()
+                )));
+            }
+            out.extend(found);
+        } else {
+            out.push(input.clone());
+        }
+    }
+    Ok(out)
+}
+
+/// Opens every episode first (so a bad file fails before anything is written or shown), then
+/// logs each into its own recording.
+pub fn review(args: &ReviewArgs) -> Result<Vec<Reviewed>, ReviewError> {
+    let paths = episode_inputs(&args.inputs)?;
+    let episodes = paths
+        .iter()
+        .map(|p| EpisodeFile::open(p))
+        .collect::<Result<Vec<_>, _>>()?;
+    let output = args.output();
+    let save_dir = match &output {
+        Output::Save(path) if episodes.len() > 1 || path.is_dir() => {
+            std::fs::create_dir_all(path).map_err(|e| RecordingError::Io {
+                path: path.clone(),
+                source: e,
+            })?;
+            Some(path.clone())
+        }
+        _ => None,
+    };
+    let mut out = Vec::new();
+    for episode in &episodes {
+        let rrd = match (&output, &save_dir) {
+            (Output::Save(_), Some(dir)) => Some(dir.join(rrd_name(&episode.path))),
+            (Output::Save(path), None) => Some(path.clone()),
+            _ => None,
+        };
+        let logged = review_one(episode, &output, rrd.as_deref())?;
+        out.push(Reviewed {
+            episode: episode.path.clone(),
+            rrd,
+            logged,
+        });
+    }
+    Ok(out)
+}
+
+/// `pick_cube_0003.mcap` (or `.mcap.part`) to `pick_cube_0003.rrd`.
+fn rrd_name(episode: &Path) -> String {
+    let name = episode
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let stem = name
+        .strip_suffix(".mcap.part")
+        .or_else(|| name.strip_suffix(".mcap"))
+        .unwrap_or(&name);
+    format!("{stem}.rrd")
+}
+
+fn review_one(
+    episode: &EpisodeFile,
+    output: &Output,
+    rrd: Option<&Path>,
+) -> Result<Logged, ReviewError> {
+    let rerun_err = |source| ReviewError::Rerun {
+        path: episode.path.clone(),
+        source,
+    };
+    let name = rrd_name(&episode.path);
+    let builder = rerun::RecordingStreamBuilder::new(APPLICATION_ID)
+        .recording_name(name.trim_end_matches(".rrd"));
+    let rec = match (output, rrd) {
+        (Output::Save(_), Some(path)) => builder.save(path),
+        (Output::Connect(url), _) => builder.connect_grpc_opts(url.clone()),
+        _ => builder.spawn(),
+    }
+    .map_err(rerun_err)?;
+    let cameras: Vec<String> = episode.frames_per_camera().keys().cloned().collect();
+    let cameras = if cameras.is_empty() {
+        vec!["front".to_owned(), "wrist".to_owned()]
+    } else {
+        cameras
+    };
+    blueprint::layout(&cameras)
+        .send(
+            &rec,
+            rerun::blueprint::BlueprintActivation {
+                make_active: true,
+                make_default: true,
+            },
+        )
+        .map_err(rerun_err)?;
+    let logged = log_episode(&rec, episode)?;
+    rec.flush_blocking().map_err(|e| ReviewError::Flush {
+        path: episode.path.clone(),
+        reason: e.to_string(),
+    })?;
+    Ok(logged)
+}
+
+/// `fiveshot review`: reviews, then prints one line per episode.
+pub fn run(args: &ReviewArgs) -> anyhow::Result<()> {
+    for r in review(args)? {
+        let frames: Vec<String> = r
+            .logged
+            .camera_frames
+            .iter()
+            .map(|(camera, n)| format!("{camera} {n}"))
+            .collect();
+        let target = match &r.rrd {
+            Some(rrd) => format!("saved {}", rrd.display()),
+            None => "sent to the viewer".to_owned(),
+        };
+        println!(
+            "{}: {target}: frames {}, {} joint states, {} targets, {} events; URDF {}{}",
+            r.episode.display(),
+            if frames.is_empty() {
+                "none".to_owned()
+            } else {
+                frames.join(", ")
+            },
+            r.logged.joint_states,
+            r.logged.targets,
+            r.logged.events,
+            r.logged.urdf_source,
+            r.logged
+                .truncated
+                .as_ref()
+                .map(|t| format!("; data cut short: {t}"))
+                .unwrap_or_default(),
+        );
+    }
+    Ok(())
+}

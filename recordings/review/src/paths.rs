@@ -1,0 +1,72 @@
+//! Entity paths and timelines of a reviewed episode: one place, shared by the logger, the
+//! blueprint, the tests and docs/REVIEW.md.
+
+/// Capture time: the header stamp of each message (the driver's clock; simulation time in the
+/// simulator, so a duration from 0; Unix time on hardware, so a timestamp).
+pub const TIMELINE_CAPTURE: &str = "capture_time";
+/// Frame index: the number of primary-camera frames (front, else the first camera) seen so far,
+/// set on every message, so stepping the frame timeline steps camera frame by camera frame.
+pub const TIMELINE_FRAME: &str = "frame";
+
+/// Camera images: `cameras/<name>` (raw `Image` or JPEG/PNG `EncodedImage`).
+pub fn camera(name: &str) -> String {
+    format!("cameras/{name}")
+}
+
+/// Measured joint positions, rad: `plots/joints/position/<joint>`.
+pub fn joint_position(joint: &str) -> String {
+    format!("plots/joints/position/{joint}")
+}
+
+/// Measured joint velocities, rad/s: `plots/joints/velocity/<joint>`.
+pub fn joint_velocity(joint: &str) -> String {
+    format!("plots/joints/velocity/{joint}")
+}
+
+/// Commanded joint positions (MODE_JOINTS targets), rad: beside the measured ones.
+pub fn joint_command(joint: &str) -> String {
+    format!("plots/joints/position/{joint}_commanded")
+}
+
+/// Measured gripper opening, m.
+pub const GRIPPER_OPENING: &str = "plots/gripper/opening_m";
+/// Gripper opening the driver was told to reach (`GripperState.commanded_opening_m`), m.
+pub const GRIPPER_COMMANDED: &str = "plots/gripper/commanded_m";
+/// Gripper opening in the targets (`Target.gripper_opening_m` where `has_gripper`), m.
+pub const GRIPPER_TARGET: &str = "plots/gripper/target_m";
+/// Measured TCP position, m, per axis: `plots/tcp/<x|y|z>`.
+pub fn tcp_axis(axis: &str) -> String {
+    format!("plots/tcp/{axis}")
+}
+/// Commanded TCP position (MODE_TCP_POSE targets), m, per axis, beside the measured one.
+pub fn tcp_target_axis(axis: &str) -> String {
+    format!("plots/tcp/{axis}_commanded")
+}
+/// The first action of each policy action chunk, per action dimension.
+pub fn policy_action(name: &str) -> String {
+    format!("plots/policy/{name}")
+}
+
+/// The 3D scene. The URDF goes under `world/<robot name>` (Rerun's URDF importer layout).
+pub const WORLD: &str = "world";
+/// Per-joint transforms of the URDF, one entity per joint, animated by the joint states.
+pub fn joint_transform(joint: &str) -> String {
+    format!("world/joint_transforms/{joint}")
+}
+/// The measured TCP path (FK of the joint states), in `base_link`: a growing line strip.
+pub const TCP_PATH: &str = "world/tcp/measured";
+/// The current measured TCP position, in `base_link`.
+pub const TCP_NOW: &str = "world/tcp/now";
+/// Commanded TCP poses (MODE_TCP_POSE targets), in `base_link`: points.
+pub const TCP_TARGETS: &str = "world/tcp/commanded";
+
+/// Episode events, safety events, driver status changes: a text log.
+pub const EVENTS: &str = "events";
+/// Episode metadata (`fiveshot.episode` + `fiveshot.result`) as a markdown document.
+pub const METADATA: &str = "episode/metadata";
+/// The sync report (`fiveshot.sync`) as a markdown document.
+pub const SYNC: &str = "episode/sync";
+
+/// Reserved for later issues: the model's skill codes and attention maps
+/// (`policy/skill_codes`, `policy/attention/<camera>`); the blueprint keeps a tab for them.
+pub const POLICY: &str = "policy";

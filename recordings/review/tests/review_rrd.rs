@@ -1,0 +1,389 @@
+//! `fiveshot review` end to end at the library level: an episode written with the recorder's
+//! writer, reviewed into an .rrd, read back with Rerun's own decoder; and bad inputs.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
+
+use fiveshot_msgs::fiveshot_msgs::{EpisodeEvent, GripperState, SafetyEvent, Target};
+use fiveshot_msgs::geometry_msgs::{Point, Pose};
+use fiveshot_msgs::sensor_msgs::{Image, JointState};
+use fiveshot_msgs::std_msgs::Header;
+use fiveshot_recordings::format;
+use fiveshot_recordings::images::{self, ImageFormat};
+use fiveshot_recordings::{Attachment, EpisodeMeta, EpisodeWriter, Label, WriterOptions};
+use fiveshot_review::{ReviewArgs, ReviewError, paths};
+use fiveshot_robot::{JOINT_NAMES, RobotDescription, RobotModel};
+use rerun::external::re_log_encoding::DecoderApp;
+use rerun::log::{Chunk, LogMsg};
+
+const MS: i64 = 1_000_000;
+const T0: i64 = 1_797_216_540_000_000_000;
+const JOINT_STATES: i64 = 125; // 1 s at 125 Hz, 8 ms apart
+const FRAMES: i64 = 30;
+const JOINT_TARGETS: i64 = 20;
+const TCP_TARGETS: i64 = 15;
+
+fn meta() -> EpisodeMeta {
+    EpisodeMeta {
+        task_id: "pick_cube".into(),
+        instruction: "pick up the red cube".into(),
+        episode_index: 3,
+        robot: "ur3".into(),
+        robot_model: "ur3".into(),
+        robot_serial: "sim".into(),
+        driver: "sim".into(),
+        operator: "ada".into(),
+        seed: 7,
+        software_version: "fiveshot test".into(),
+        start_time_ns: T0,
+        image_formats: BTreeMap::from([
+            ("front".into(), "raw".into()),
+            ("wrist".into(), "jpeg".into()),
+        ]),
+    }
+}
+
+fn frame(i: i64, camera: &str) -> Image {
+    let (w, h) = (32u32, 24u32);
+    let data = (0..w * h * 3)
+        .map(|p| ((i64::from(p) + i * 7) % 251) as u8)
+        .collect();
+    Image::rgb8(
+        Header::new(i * 33 * MS, format!("{camera}_camera")),
+        w,
+        h,
+        data,
+    )
+}
+
+/// An episode as the recorder writes it, with the real UR3 URDF attached.
+fn write_episode(dir: &Path) -> PathBuf {
+    let path = dir.join(format::episode_file_name("pick_cube", 3));
+    let urdf = Attachment {
+        name: format::ATTACHMENT_URDF.into(),
+        media_type: "application/xml".into(),
+        data: RobotDescription::new(RobotModel::Ur3).urdf().into_bytes(),
+    };
+    let mut w = EpisodeWriter::create(&path, meta(), &[urdf], WriterOptions::default()).unwrap();
+    let start = EpisodeEvent {
+        header: Header::new(0, ""),
+        kind: EpisodeEvent::START,
+        episode_index: 3,
+        task_id: "pick_cube".into(),
+        instruction: "pick up the red cube".into(),
+        ..Default::default()
+    };
+    w.write("/episode/events", T0, Some(0), &start).unwrap();
+    for i in 0..JOINT_STATES {
+        let stamp = i * 8 * MS;
+        let js = JointState {
+            header: Header::new(stamp, "base_link"),
+            name: JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect(),
+            position: (0..6)
+                .map(|j: i32| -1.0 + f64::from(j) * 0.3 + i as f64 * 1e-3)
+                .collect(),
+            velocity: vec![0.125; 6],
+            effort: vec![0.0; 6],
+        };
+        w.write("/joint_states", T0 + stamp, Some(stamp), &js)
+            .unwrap();
+        let g = GripperState {
+            header: js.header.clone(),
+            opening_m: 0.085 - i as f64 * 1e-4,
+            commanded_opening_m: 0.04,
+            ..Default::default()
+        };
+        w.write("/gripper/state", T0 + stamp, Some(stamp), &g)
+            .unwrap();
+    }
+    for i in 0..JOINT_TARGETS {
+        let stamp = i * 40 * MS;
+        let t = Target {
+            header: Header::new(stamp, "base_link"),
+            mode: Target::MODE_JOINTS,
+            joint_positions: vec![0.5; 6],
+            source: "expert".into(),
+            ..Default::default()
+        };
+        w.write("/target", T0 + stamp, Some(stamp), &t).unwrap();
+    }
+    for i in 0..TCP_TARGETS {
+        let stamp = 800 * MS + i * 10 * MS;
+        let t = Target {
+            header: Header::new(stamp, "base_link"),
+            mode: Target::MODE_TCP_POSE,
+            tcp_pose: Pose {
+                position: Point {
+                    x: 0.3,
+                    y: 0.01 * i as f64,
+                    z: 0.2,
+                },
+                ..Default::default()
+            },
+            has_gripper: true,
+            gripper_opening_m: 0.02,
+            source: "teleop/keyboard".into(),
+            ..Default::default()
+        };
+        w.write("/target", T0 + stamp, Some(stamp), &t).unwrap();
+    }
+    let safety = SafetyEvent {
+        header: Header::new(500 * MS, "base_link"),
+        rule: "workspace".into(),
+        message: "target outside the workspace".into(),
+        ..Default::default()
+    };
+    w.write("/safety/events", T0 + 500 * MS, Some(500 * MS), &safety)
+        .unwrap();
+    for i in 0..FRAMES {
+        let log = T0 + i * 33 * MS + MS;
+        let front = frame(i, "front");
+        let stamp = front.header.stamp.to_nanos();
+        w.write("/camera/front/image", log, Some(stamp), &front)
+            .unwrap();
+        let wrist = images::compress(&frame(i, "wrist"), ImageFormat::Jpeg, 90).unwrap();
+        w.write("/camera/wrist/image/compressed", log, Some(stamp), &wrist)
+            .unwrap();
+    }
+    let end = EpisodeEvent {
+        header: Header::new(999 * MS, ""),
+        kind: EpisodeEvent::END_SUCCESS,
+        episode_index: 3,
+        note: "clean grasp".into(),
+        ..Default::default()
+    };
+    w.write("/episode/events", T0 + 999 * MS, Some(999 * MS), &end)
+        .unwrap();
+    w.finish(Label::Success, "clean grasp", T0 + 1000 * MS, &[])
+        .unwrap()
+        .path
+}
+
+/// Per entity path of the recording store: temporal rows, static rows, timelines (with the
+/// largest value seen on each).
+#[derive(Debug, Default)]
+struct Entity {
+    rows: usize,
+    static_rows: usize,
+    timelines: BTreeMap<String, i64>,
+}
+
+fn read_rrd(path: &Path) -> (BTreeMap<String, Entity>, usize) {
+    let file = std::fs::File::open(path).unwrap();
+    let mut entities: BTreeMap<String, Entity> = BTreeMap::new();
+    let mut blueprint_msgs = 0;
+    for msg in DecoderApp::decode_lazy(BufReader::new(file)) {
+        let LogMsg::ArrowMsg(store, arrow) = msg.unwrap() else {
+            continue;
+        };
+        if store.kind() != rerun::StoreKind::Recording {
+            blueprint_msgs += 1;
+            continue;
+        }
+        let chunk = Chunk::from_arrow_msg(&arrow).unwrap();
+        let e = entities.entry(chunk.entity_path().to_string()).or_default();
+        if chunk.is_static() {
+            e.static_rows += chunk.num_rows();
+        } else {
+            e.rows += chunk.num_rows();
+        }
+        for (name, column) in chunk.timelines() {
+            let max = column.times_raw().iter().copied().max().unwrap_or(0);
+            let seen = e.timelines.entry(name.as_str().to_owned()).or_insert(max);
+            *seen = (*seen).max(max);
+        }
+    }
+    (entities, blueprint_msgs)
+}
+
+fn args(inputs: Vec<PathBuf>, save: PathBuf) -> ReviewArgs {
+    ReviewArgs {
+        inputs,
+        save: Some(save),
+        spawn: false,
+        connect: None,
+    }
+}
+
+#[test]
+fn an_episode_becomes_an_rrd_with_every_stream_on_both_timelines() {
+    let dir = tempfile::tempdir().unwrap();
+    let episode = write_episode(dir.path());
+    let rrd = dir.path().join("out.rrd");
+    let reviewed = fiveshot_review::review(&args(vec![episode.clone()], rrd.clone())).unwrap();
+    assert_eq!(reviewed.len(), 1);
+    let logged = &reviewed[0].logged;
+    assert_eq!(reviewed[0].rrd.as_deref(), Some(rrd.as_path()));
+    assert_eq!(logged.urdf_source, "attachment robot.urdf");
+    assert_eq!(logged.truncated, None);
+
+    let (entities, blueprint_msgs) = read_rrd(&rrd);
+    assert!(blueprint_msgs > 0, "no blueprint in the .rrd");
+    let get = |path: &str| {
+        entities
+            .get(&format!("/{path}"))
+            .unwrap_or_else(|| panic!("no entity /{path} in {:?}", entities.keys()))
+    };
+    let both = BTreeSet::from([paths::TIMELINE_CAPTURE, paths::TIMELINE_FRAME]);
+    let temporal = |path: &str, rows: i64| {
+        let e = get(path);
+        assert_eq!(e.rows as i64, rows, "{path}: {e:?}");
+        let timelines: BTreeSet<&str> = e.timelines.keys().map(String::as_str).collect();
+        assert_eq!(timelines, both, "{path}");
+    };
+
+    // Cameras: raw and JPEG, one row per frame; the frame timeline counts front frames.
+    temporal(&paths::camera("front"), FRAMES);
+    temporal(&paths::camera("wrist"), FRAMES);
+    assert_eq!(
+        get(&paths::camera("front")).timelines[paths::TIMELINE_FRAME],
+        FRAMES
+    );
+    // Capture time is the header stamp (simulation time: a duration from 0), in ns.
+    assert_eq!(
+        get(&paths::camera("front")).timelines[paths::TIMELINE_CAPTURE],
+        (FRAMES - 1) * 33 * MS
+    );
+    assert_eq!(logged.camera_frames["front"], FRAMES as u64);
+
+    // Joint states, gripper, commands.
+    for joint in JOINT_NAMES {
+        temporal(&paths::joint_position(joint), JOINT_STATES);
+        temporal(&paths::joint_velocity(joint), JOINT_STATES);
+        temporal(&paths::joint_command(joint), JOINT_TARGETS);
+    }
+    temporal(paths::GRIPPER_OPENING, JOINT_STATES);
+    temporal(paths::GRIPPER_COMMANDED, JOINT_STATES);
+    temporal(paths::GRIPPER_TARGET, TCP_TARGETS);
+    for axis in ["x", "y", "z"] {
+        temporal(&paths::tcp_target_axis(axis), TCP_TARGETS);
+    }
+
+    // The 3D model: joint states 8 ms apart animate at most every 10 ms, so every other one.
+    let animated = (JOINT_STATES + 1) / 2;
+    assert_eq!(logged.animated_states as i64, animated);
+    for joint in JOINT_NAMES {
+        temporal(&paths::joint_transform(joint), animated);
+    }
+    temporal(paths::TCP_NOW, animated);
+    for axis in ["x", "y", "z"] {
+        temporal(&paths::tcp_axis(axis), animated);
+    }
+    // Fingers follow every gripper state; fixed joints are static.
+    temporal(
+        &paths::joint_transform("gripper_finger_joint"),
+        JOINT_STATES,
+    );
+    let robot = RobotDescription::new(RobotModel::Ur3).urdf();
+    let fixed: Vec<&str> = robot
+        .lines()
+        .filter(|l| l.contains("type=\"fixed\""))
+        .filter_map(|l| l.split('"').nth(1))
+        .collect();
+    assert!(!fixed.is_empty());
+    for joint in fixed {
+        assert_eq!(
+            get(&paths::joint_transform(joint)).static_rows,
+            1,
+            "{joint}"
+        );
+    }
+    // URDF geometry from Rerun's importer under world/ur3, static.
+    let geometry = entities
+        .iter()
+        .filter(|(p, e)| p.starts_with("/world/ur3/") && e.static_rows > 0)
+        .count();
+    assert!(geometry >= 6, "URDF entities: {geometry}");
+    assert!(get(paths::TCP_PATH).static_rows >= 2); // frame + strip
+    assert!(get(paths::TCP_TARGETS).static_rows >= 2);
+
+    // Events: START, the safety event, END_SUCCESS, the end label line, one per sync warning.
+    let reviewed_sync_warnings = fiveshot_recordings::EpisodeFile::open(&episode)
+        .unwrap()
+        .sync
+        .unwrap()
+        .warnings
+        .len() as i64;
+    temporal(paths::EVENTS, 4 + reviewed_sync_warnings);
+    assert_eq!(get(paths::METADATA).static_rows, 1);
+    assert_eq!(get(paths::SYNC).static_rows, 1);
+}
+
+#[test]
+fn a_folder_gives_one_rrd_per_episode_and_a_generated_urdf_without_attachment() {
+    let dir = tempfile::tempdir().unwrap();
+    let episodes = dir.path().join("episodes");
+    std::fs::create_dir(&episodes).unwrap();
+    // No URDF attachment: the model comes from fiveshot-robot.
+    let path = episodes.join(format::episode_file_name("stack", 0));
+    let mut w = EpisodeWriter::create(&path, meta(), &[], WriterOptions::default()).unwrap();
+    let js = JointState {
+        header: Header::new(0, "base_link"),
+        name: JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect(),
+        position: vec![0.0; 6],
+        ..Default::default()
+    };
+    w.write("/joint_states", T0, Some(0), &js).unwrap();
+    w.finish(Label::Failure, "", T0 + MS, &[]).unwrap();
+    write_episode(&episodes);
+    let out = dir.path().join("rrd");
+    let reviewed = fiveshot_review::review(&args(vec![episodes], out.clone())).unwrap();
+    let names: Vec<String> = reviewed
+        .iter()
+        .map(|r| {
+            r.rrd
+                .as_ref()
+                .unwrap()
+                .file_name()
+                .unwrap()
+                .to_string_lossy()
+                .into_owned()
+        })
+        .collect();
+    assert_eq!(names, ["pick_cube_0003.rrd", "stack_0000.rrd"]);
+    assert_eq!(
+        reviewed[1].logged.urdf_source,
+        "generated by fiveshot-robot for ur3"
+    );
+    let (entities, _) = read_rrd(&out.join("stack_0000.rrd"));
+    assert_eq!(
+        entities[&format!("/{}", paths::joint_position("elbow_joint"))].rows,
+        1
+    );
+}
+
+#[test]
+fn a_corrupt_or_foreign_file_is_an_error_naming_it_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let corrupt = dir.path().join("corrupt.mcap");
+    std::fs::write(&corrupt, b"this is not an episode at all").unwrap();
+    let rrd = dir.path().join("out.rrd");
+    let err = fiveshot_review::review(&args(vec![corrupt.clone()], rrd.clone())).unwrap_err();
+    assert!(matches!(err, ReviewError::Recording(_)), "{err:?}");
+    let text = err.to_string();
+    assert!(text.contains(&corrupt.display().to_string()), "{text}");
+    assert!(text.contains("not an MCAP file"), "{text}");
+    assert!(!rrd.exists());
+
+    // Valid MCAP, but not ours: no ROS 2 profile, no episode metadata.
+    let foreign = dir.path().join("foreign.mcap");
+    {
+        let file = std::io::BufWriter::new(std::fs::File::create(&foreign).unwrap());
+        let mut w = mcap::Writer::new(file).unwrap();
+        w.finish().unwrap();
+    }
+    let err = fiveshot_review::review(&args(vec![foreign.clone()], rrd.clone())).unwrap_err();
+    let text = err.to_string();
+    assert!(text.contains(&foreign.display().to_string()), "{text}");
+    assert!(text.contains("not a fiveshot episode"), "{text}");
+    assert!(!rrd.exists());
+
+    // A folder with nothing to review.
+    let empty = dir.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let err = fiveshot_review::review(&args(vec![empty.clone()], rrd.clone())).unwrap_err();
+    assert!(err.to_string().contains("no episode files"), "{err}");
+}
