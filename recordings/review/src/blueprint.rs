@@ -3,7 +3,7 @@
 
 use rerun::blueprint::{
     Blueprint, ContainerLike, Horizontal, Spatial2DView, Spatial3DView, Tabs, TextDocumentView,
-    TextLogView, TimeSeriesView, Vertical,
+    TextLogView, TimePanel, TimeSeriesView, Vertical,
 };
 
 use crate::paths;
@@ -54,4 +54,5 @@ pub fn layout(cameras: &[String]) -> Blueprint {
         .into(),
     ]);
     Blueprint::new(Horizontal::new([left.into(), plots.into()]).with_column_shares([0.55, 0.45]))
+        .with_time_panel(TimePanel::new().with_timeline(paths::TIMELINE_CAPTURE))
 }

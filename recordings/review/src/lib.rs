@@ -63,8 +63,16 @@ pub struct ReviewArgs {
     /// Spawn a local viewer (the `rerun` binary on PATH, 0.36) and stream to it (the default).
     #[arg(long, conflicts_with = "connect")]
     pub spawn: bool,
-    /// Stream to a running viewer over gRPC.
-    #[arg(long, value_name = "URL", num_args = 0..=1, default_missing_value = DEFAULT_CONNECT_URL)]
+    /// Stream to a running viewer over gRPC: `--connect` for the local default
+    /// (rerun+http://127.0.0.1:9876/proxy), `--connect=URL` for another (the `=` keeps a URL
+    /// apart from the episode paths).
+    #[arg(
+        long,
+        value_name = "URL",
+        num_args = 0..=1,
+        require_equals = true,
+        default_missing_value = DEFAULT_CONNECT_URL
+    )]
     pub connect: Option<String>,
 }
 
@@ -238,4 +246,49 @@ pub fn run(args: &ReviewArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Debug, Parser)]
+    struct Cli {
+        #[command(flatten)]
+        review: ReviewArgs,
+    }
+
+    fn parse(args: &[&str]) -> Result<ReviewArgs, clap::Error> {
+        Cli::try_parse_from(std::iter::once("review").chain(args.iter().copied())).map(|c| c.review)
+    }
+
+    #[test]
+    fn outputs_parse_and_conflict() {
+        let a = parse(&["a.mcap"]).unwrap();
+        assert_eq!(a.output(), Output::Spawn);
+        let a = parse(&["a.mcap", "--connect"]).unwrap();
+        assert_eq!(a.output(), Output::Connect(DEFAULT_CONNECT_URL.into()));
+        // Without `=`, a following path stays an input, not the URL.
+        let a = parse(&["--connect", "a.mcap", "b.mcap"]).unwrap();
+        assert_eq!(a.inputs, [PathBuf::from("a.mcap"), PathBuf::from("b.mcap")]);
+        assert_eq!(a.output(), Output::Connect(DEFAULT_CONNECT_URL.into()));
+        let a = parse(&["--connect=rerun+http://10.0.0.2:9876/proxy", "a.mcap"]).unwrap();
+        assert_eq!(
+            a.output(),
+            Output::Connect("rerun+http://10.0.0.2:9876/proxy".into())
+        );
+        let a = parse(&["a.mcap", "--save", "out.rrd"]).unwrap();
+        assert_eq!(a.output(), Output::Save("out.rrd".into()));
+        assert!(parse(&["a.mcap", "--save", "out.rrd", "--spawn"]).is_err());
+        assert!(parse(&["a.mcap", "--spawn", "--connect"]).is_err());
+        assert!(parse(&[]).is_err());
+    }
+
+    #[test]
+    fn rrd_names_drop_the_episode_extensions() {
+        assert_eq!(rrd_name(Path::new("d/pick_0003.mcap")), "pick_0003.rrd");
+        assert_eq!(rrd_name(Path::new("pick_0004.mcap.part")), "pick_0004.rrd");
+    }
 }
