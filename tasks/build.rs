@@ -4,7 +4,11 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 fn main() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    // Read at run time: `env!` would bake in the path the build script was compiled at, and
+    // cargo shares build-script binaries between checkouts of the same workspace.
+    let manifest_dir =
+        std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|e| panic!("CARGO_MANIFEST_DIR: {e}"));
+    let root = Path::new(&manifest_dir);
     let mut entries = Vec::new();
     for split in ["eval", "pretrain"] {
         let dir = root.join(split);

@@ -84,3 +84,65 @@ fn review_saves_an_rrd_and_names_a_bad_file() {
     assert!(stderr.contains("not an MCAP file"), "{stderr}");
     assert!(!dir.path().join("bad.rrd").exists());
 }
+
+/// Kills the child on drop.
+struct Proc(std::process::Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// `--live`: a running `fiveshot sim` streamed from the bus into an .rrd for a few seconds.
+#[test]
+fn live_review_streams_a_running_session() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .unwrap();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let robot = format!("live{}", std::process::id());
+    let _sim = Proc(
+        fiveshot()
+            .args(["sim", "--robot", &robot, "--listen", &listen])
+            .args(["--width", "64", "--height", "48", "--duration-s", "60"])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let rrd = dir.path().join("live.rrd");
+    let out = fiveshot()
+        .args(["review", "--live", &robot, "--bus-connect", &listen])
+        .args(["--duration-s", "4", "--save", rrd.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // "live R: frames {"front": N, "wrist": N}, M joint states, ..."
+    let number_before = |what: &str| -> u64 {
+        let end = stdout
+            .find(what)
+            .unwrap_or_else(|| panic!("{what} in {stdout}"));
+        stdout[..end]
+            .trim_end()
+            .rsplit(|c: char| !c.is_ascii_digit())
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    assert!(number_before(" joint states") > 100, "{stdout}");
+    assert!(
+        stdout.contains("\"front\": ") && stdout.contains("\"wrist\": "),
+        "{stdout}"
+    );
+    assert!(std::fs::metadata(&rrd).unwrap().len() > 10_000);
+}

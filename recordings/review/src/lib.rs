@@ -12,6 +12,7 @@
 
 pub mod blueprint;
 mod episode;
+mod live;
 pub mod paths;
 
 use std::path::{Path, PathBuf};
@@ -54,8 +55,24 @@ pub enum ReviewError {
 #[derive(Debug, Clone, clap::Args)]
 pub struct ReviewArgs {
     /// Episode files (`.mcap`, interrupted `.mcap.part`) or folders of them.
-    #[arg(required = true, value_name = "EPISODE.mcap|DIR")]
+    #[arg(required_unless_present = "live", value_name = "EPISODE.mcap|DIR")]
     pub inputs: Vec<PathBuf>,
+    /// Stream robot ROBOT's running session from the bus instead of reviewing files.
+    #[arg(long, value_name = "ROBOT", conflicts_with = "inputs")]
+    pub live: Option<String>,
+    /// `--live`: zenoh endpoints to connect to (default: the loopback hub, as every fiveshot
+    /// process finds it).
+    #[arg(long, value_name = "ENDPOINT", requires = "live")]
+    pub bus_connect: Vec<String>,
+    /// `--live`: the robot model to show (ur3, ur3e).
+    #[arg(long, default_value = "ur3", requires = "live")]
+    pub robot_model: String,
+    /// `--live --spawn`: the viewer drops the oldest data beyond this (Rerun's --memory-limit).
+    #[arg(long, default_value = "2GB")]
+    pub memory_limit: String,
+    /// `--live`: stop after this many seconds (Ctrl-C otherwise).
+    #[arg(long, requires = "live")]
+    pub duration_s: Option<f64>,
     /// Save to an .rrd file instead of showing (one episode), or into this folder as
     /// `<episode>.rrd` (several episodes).
     #[arg(long, value_name = "OUT.rrd", conflicts_with_all = ["spawn", "connect"])]
@@ -215,6 +232,15 @@ fn review_one(
 
 /// `fiveshot review`: reviews, then prints one line per episode.
 pub fn run(args: &ReviewArgs) -> anyhow::Result<()> {
+    if let Some(robot) = &args.live {
+        let stop = fiveshot_bus::stop_on_signals()?;
+        let logged = live::live(robot, args, &stop)?;
+        println!(
+            "live {robot}: frames {:?}, {} joint states, {} targets, {} events",
+            logged.camera_frames, logged.joint_states, logged.targets, logged.events
+        );
+        return Ok(());
+    }
     for r in review(args)? {
         let frames: Vec<String> = r
             .logged

@@ -205,6 +205,11 @@ fn args(inputs: Vec<PathBuf>, save: PathBuf) -> ReviewArgs {
         save: Some(save),
         spawn: false,
         connect: None,
+        live: None,
+        bus_connect: Vec::new(),
+        robot_model: "ur3".into(),
+        memory_limit: "2GB".into(),
+        duration_s: None,
     }
 }
 
