@@ -6,8 +6,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use fiveshot_bus::{Bus, BusError, control, topics};
-use fiveshot_msgs::geometry_msgs::PoseStamped;
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 
 use crate::expert::{EXPERT_RATE_HZ, Expert, Observation, Step};
 use crate::scene::WorldState;
@@ -58,15 +56,6 @@ pub struct DeviceOptions {
     pub reset: bool,
     /// End as soon as success latches instead of when the script is done.
     pub stop_at_success: bool,
-}
-
-fn pose(msg: &PoseStamped) -> Isometry3<f64> {
-    let p = &msg.pose.position;
-    let q = &msg.pose.orientation;
-    Isometry3::from_parts(
-        Translation3::new(p.x, p.y, p.z),
-        UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z)),
-    )
 }
 
 async fn world(bus: &Bus) -> Result<WorldState, DeviceError> {
@@ -154,7 +143,7 @@ pub async fn run_expert_on_bus(
         }
         next_send_s = now_s + 1.0 / EXPERT_RATE_HZ - 1e-6;
         let world = world(bus).await?;
-        let tcp = pose(&received.msg);
+        let tcp = received.msg.pose.to_isometry();
         let succeeded = tracker.update(
             task,
             &world,

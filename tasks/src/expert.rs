@@ -11,7 +11,7 @@ use std::collections::VecDeque;
 use std::f64::consts::{FRAC_PI_2, PI};
 
 use fiveshot_msgs::fiveshot_msgs::Target;
-use fiveshot_msgs::geometry_msgs::{Point, Pose, Quaternion};
+use fiveshot_msgs::geometry_msgs::Pose;
 use fiveshot_msgs::std_msgs::Header;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
@@ -55,24 +55,10 @@ pub struct ExpertCommand {
 impl ExpertCommand {
     /// The bus message for this command (`MODE_TCP_POSE` with a gripper command).
     pub fn to_target(&self, stamp_s: f64, source: &str) -> Target {
-        let p = self.tcp.translation.vector;
-        let q = self.tcp.rotation.quaternion();
         Target {
             header: Header::at_secs(stamp_s, "base_link"),
             mode: Target::MODE_TCP_POSE,
-            tcp_pose: Pose {
-                position: Point {
-                    x: p.x,
-                    y: p.y,
-                    z: p.z,
-                },
-                orientation: Quaternion {
-                    x: q.i,
-                    y: q.j,
-                    z: q.k,
-                    w: q.w,
-                },
-            },
+            tcp_pose: Pose::from_isometry(&self.tcp),
             has_gripper: true,
             gripper_opening_m: self.gripper_opening_m,
             source: source.to_owned(),

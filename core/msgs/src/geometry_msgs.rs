@@ -117,6 +117,38 @@ crate::ros_message!(
     "std_msgs/Header header\nTwist twist\n"
 );
 
+impl Pose {
+    /// The message for a nalgebra pose (`base_link_from_x`).
+    pub fn from_isometry(pose: &nalgebra::Isometry3<f64>) -> Self {
+        let t = pose.translation.vector;
+        let q = pose.rotation.quaternion();
+        Self {
+            position: Point {
+                x: t.x,
+                y: t.y,
+                z: t.z,
+            },
+            orientation: Quaternion {
+                x: q.i,
+                y: q.j,
+                z: q.k,
+                w: q.w,
+            },
+        }
+    }
+
+    /// The nalgebra pose; the quaternion is normalised (a received one may not be unit).
+    pub fn to_isometry(&self) -> nalgebra::Isometry3<f64> {
+        let (p, q) = (&self.position, &self.orientation);
+        nalgebra::Isometry3::from_parts(
+            nalgebra::Translation3::new(p.x, p.y, p.z),
+            nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                q.w, q.x, q.y, q.z,
+            )),
+        )
+    }
+}
+
 /// `geometry_msgs/msg/Transform`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Transform {
@@ -130,6 +162,24 @@ crate::ros_message!(
     [VECTOR3, QUATERNION],
     "Vector3 translation\nQuaternion rotation\n"
 );
+
+impl Transform {
+    /// The message for a nalgebra transform.
+    pub fn from_isometry(pose: &nalgebra::Isometry3<f64>) -> Self {
+        let Pose {
+            position,
+            orientation,
+        } = Pose::from_isometry(pose);
+        Self {
+            translation: Vector3 {
+                x: position.x,
+                y: position.y,
+                z: position.z,
+            },
+            rotation: orientation,
+        }
+    }
+}
 
 /// `geometry_msgs/msg/TransformStamped`: `header.frame_id` from `child_frame_id`.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -145,3 +195,31 @@ crate::ros_message!(
     [HEADER, TRANSFORM],
     "std_msgs/Header header\nstring child_frame_id\nTransform transform\n"
 );
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn poses_convert_to_and_from_nalgebra() {
+        let iso = nalgebra::Isometry3::from_parts(
+            nalgebra::Translation3::new(0.3, -0.1, 0.2),
+            nalgebra::UnitQuaternion::from_euler_angles(3.1, 0.2, -1.5),
+        );
+        let pose = Pose::from_isometry(&iso);
+        assert!((pose.to_isometry().to_homogeneous() - iso.to_homogeneous()).norm() < 1e-12);
+        let t = Transform::from_isometry(&iso);
+        assert_eq!(
+            (t.translation.x, t.translation.y, t.translation.z),
+            (0.3, -0.1, 0.2)
+        );
+        assert_eq!(t.rotation, pose.orientation);
+        // A received quaternion that is not unit is normalised.
+        let mut scaled = pose;
+        scaled.orientation.w *= 2.0;
+        scaled.orientation.x *= 2.0;
+        scaled.orientation.y *= 2.0;
+        scaled.orientation.z *= 2.0;
+        assert!((scaled.to_isometry().rotation.angle_to(&iso.rotation)).abs() < 1e-12);
+    }
+}

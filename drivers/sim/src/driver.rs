@@ -8,9 +8,7 @@ use fiveshot_bus::{Bus, BusArgs, BusError, Camera, Publisher, control, topics};
 use fiveshot_motion::{MotionEvent, MotionState};
 use fiveshot_msgs::builtin_interfaces::Time;
 use fiveshot_msgs::fiveshot_msgs::{GripperState, RobotStatus, SafetyEvent};
-use fiveshot_msgs::geometry_msgs::{
-    Point, Pose, PoseStamped, Quaternion, Transform, TransformStamped, Vector3,
-};
+use fiveshot_msgs::geometry_msgs::{Pose, PoseStamped, Transform, TransformStamped};
 use fiveshot_msgs::rosgraph_msgs::Clock;
 use fiveshot_msgs::sensor_msgs::{CameraInfo, Image, JointState};
 use fiveshot_msgs::std_msgs::Header;
@@ -463,24 +461,10 @@ async fn publish_state(out: &Outputs, sim: &Sim, state: &RobotState) -> Result<(
                 && state.gripper_velocity_m_s.abs() < 1e-3,
         })
         .await?;
-    let p = state.base_link_from_tcp.translation.vector;
-    let q = state.base_link_from_tcp.rotation.quaternion();
     out.tcp_pose
         .put(&PoseStamped {
             header: Header::at_secs(t, "base_link"),
-            pose: Pose {
-                position: Point {
-                    x: p.x,
-                    y: p.y,
-                    z: p.z,
-                },
-                orientation: Quaternion {
-                    x: q.i,
-                    y: q.j,
-                    z: q.k,
-                    w: q.w,
-                },
-            },
+            pose: Pose::from_isometry(&state.base_link_from_tcp),
         })
         .await
 }
@@ -505,24 +489,10 @@ async fn publish_frame(out: &Outputs, frame: Frame) -> Result<(), BusError> {
 }
 
 fn transform(stamp_s: f64, child: String, pose: &nalgebra::Isometry3<f64>) -> TransformStamped {
-    let t = pose.translation.vector;
-    let q = pose.rotation.quaternion();
     TransformStamped {
         header: Header::at_secs(stamp_s, "base_link"),
         child_frame_id: child,
-        transform: Transform {
-            translation: Vector3 {
-                x: t.x,
-                y: t.y,
-                z: t.z,
-            },
-            rotation: Quaternion {
-                x: q.i,
-                y: q.j,
-                z: q.k,
-                w: q.w,
-            },
-        },
+        transform: Transform::from_isometry(pose),
     }
 }
 

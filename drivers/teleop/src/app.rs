@@ -11,7 +11,6 @@ use fiveshot_msgs::fiveshot_msgs::{EpisodeEvent, Target};
 use fiveshot_msgs::std_msgs::Header;
 use fiveshot_tasks::cli::TasksArgs;
 use fiveshot_tasks::{DeviceOptions, Registry, Task, run_expert_on_bus};
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 
 use crate::gamepad::Gamepad;
 use crate::input::{DeviceError, InputDevice, InputEvent};
@@ -137,15 +136,6 @@ impl Session<'_> {
             Err(e) => Err(e),
         }
     }
-}
-
-fn pose(msg: &fiveshot_msgs::geometry_msgs::PoseStamped) -> Isometry3<f64> {
-    let p = &msg.pose.position;
-    let q = &msg.pose.orientation;
-    Isometry3::from_parts(
-        Translation3::new(p.x, p.y, p.z),
-        UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z)),
-    )
 }
 
 /// Messages per second over the last second.
@@ -310,7 +300,7 @@ async fn run_device(
             teleop.handle(event, wall_s);
         }
         if let Some(p) = poses.drain()?.pop() {
-            teleop.set_measured(pose(&p.msg));
+            teleop.set_measured(p.msg.pose.to_isometry());
         }
         let states = joints.drain()?;
         joint_rate.add(states.len(), now);
@@ -326,7 +316,7 @@ async fn run_device(
                 if let Ok(Some(p)) =
                     tokio::time::timeout(Duration::from_secs(2), poses.recv()).await
                 {
-                    teleop.set_measured(pose(&p.msg));
+                    teleop.set_measured(p.msg.pose.to_isometry());
                     robot_s = p.msg.header.stamp.to_secs_f64();
                 }
             }

@@ -3,7 +3,7 @@
 //! the robot's TCP pose, and [`Teleop::target`] at the send rate.
 
 use fiveshot_msgs::fiveshot_msgs::{EpisodeEvent, Target};
-use fiveshot_msgs::geometry_msgs::{Point, Pose, Quaternion, Twist, Vector3 as MsgVector3};
+use fiveshot_msgs::geometry_msgs::{Pose, Twist, Vector3 as MsgVector3};
 use fiveshot_msgs::std_msgs::Header;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
@@ -302,21 +302,7 @@ impl Teleop {
             }
             Motion::Pose(pose) => {
                 target.mode = Target::MODE_TCP_POSE;
-                let p = pose.translation.vector;
-                let q = pose.rotation.quaternion();
-                target.tcp_pose = Pose {
-                    position: Point {
-                        x: p.x,
-                        y: p.y,
-                        z: p.z,
-                    },
-                    orientation: Quaternion {
-                        x: q.i,
-                        y: q.j,
-                        z: q.k,
-                        w: q.w,
-                    },
-                };
+                target.tcp_pose = Pose::from_isometry(&pose);
             }
         }
         target
