@@ -4,19 +4,12 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic
 
-use std::net::TcpListener;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use fiveshot_bus::{BusArgs, topics};
+use fiveshot_integration::free_port;
 use fiveshot_recordings::{EpisodeFile, Label, verify};
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .unwrap()
-}
 
 /// Kills the child on drop (a failing test must not leave a simulator running).
 struct Proc(Child);

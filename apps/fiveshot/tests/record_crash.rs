@@ -5,12 +5,12 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic
 
-use std::net::TcpListener;
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use fiveshot_bus::{BusArgs, Camera, Publisher, topics};
+use fiveshot_integration::free_port;
 use fiveshot_msgs::fiveshot_msgs::EpisodeEvent;
 use fiveshot_msgs::sensor_msgs::{Image, JointState};
 use fiveshot_msgs::std_msgs::Header;
@@ -18,13 +18,6 @@ use fiveshot_recordings::{EpisodeFile, Label, read_messages};
 
 const MS: i64 = 1_000_000;
 const FLUSH_MS: u64 = 100;
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .unwrap()
-}
 
 fn fiveshot(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_fiveshot"))

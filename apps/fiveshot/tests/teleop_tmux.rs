@@ -3,21 +3,14 @@
 //! the episode events must reach the bus.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::net::TcpListener;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use fiveshot_bus::{BusArgs, topics};
+use fiveshot_integration::free_port;
 use fiveshot_msgs::fiveshot_msgs::EpisodeEvent;
 
 const BIN: &str = env!("CARGO_BIN_EXE_fiveshot");
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .unwrap()
-}
 
 /// Kills the process when the test ends, however it ends.
 struct Reaper(Child);
