@@ -1,0 +1,1 @@
+//! UR3 bridge (placeholder until the first module lands).

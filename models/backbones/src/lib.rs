@@ -1,0 +1,1 @@
+//! Backbones (placeholder until the first module lands).

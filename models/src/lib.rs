@@ -1,0 +1,1 @@
+//! BooST models (placeholder until the first module lands).
