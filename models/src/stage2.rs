@@ -1,0 +1,727 @@
+//! Stage II: the skill prior and the low-level policy (paper Sec. III-C, eq. 7).
+//!
+//! Both are small causal transformers over the same observation tokens, each with its own
+//! weights (the stop-gradient between them is then structural):
+//!
+//! `[instruction, (skill), (front, wrist, proprio, readout)_{t-L+1}, ..., (.., readout)_t]`
+//!
+//! - Prior `p_psi(z | O_{t-L:t}, l)`: the last readout predicts the level-1 code; the level-2
+//!   code is predicted from the readout and the level-1 code's embedding, i.e. the factorisation
+//!   `p(z1 | O, l) p(z2 | z1, O, l)` (teacher-forced with the encoder's z1 in training).
+//! - Policy `pi_theta(a_{t:t+H} | sg(z), O_{t-L:t})`: a skill token (the frozen codebook vectors of
+//!   z, projected) after the instruction; the last readout goes through an MLP head to the mean
+//!   of an isotropic Gaussian over the action chunk with a fixed std (BAKU).
+//!
+//! Loss: `CE(prior, z^q) + alpha * NLL(policy | sg(z))`, where z is sampled from the prior
+//! ([`SkillSource::Prior`], the paper's choice) or the encoder's label ([`SkillSource::Encoder`],
+//! teacher forcing). `use_skills = false` gives plain behaviour cloning with the same network.
+
+use candle_core::{D, DType, Device, Module, Result, Tensor};
+use candle_nn::{Embedding, Linear, VarBuilder, embedding, linear};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::nn::{LayerNorm, Mlp, Transformer, mse, param};
+
+/// Where the policy's skill comes from during training.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SkillSource {
+    /// Sampled from the prior under stop-gradient (paper eq. 7).
+    Prior,
+    /// The frozen encoder's label (teacher forcing).
+    Encoder,
+}
+
+/// How execution picks a skill from the prior.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SkillSampling {
+    Argmax,
+    /// Top-k sampling (QueST uses k = 5).
+    TopK {
+        k: usize,
+        temperature: f64,
+    },
+}
+
+/// Stage II model shape and loss settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Stage2Config {
+    pub cameras: usize,
+    /// Visual tokens per camera and their width (from the frozen backbone).
+    pub vision_tokens: usize,
+    pub vision_dim: usize,
+    pub text_dim: usize,
+    pub proprio_dim: usize,
+    pub action_dim: usize,
+    /// Action chunk length H.
+    pub horizon: usize,
+    /// Observation history L (steps, including the current one).
+    pub history: usize,
+    pub width: usize,
+    pub heads: usize,
+    pub prior_layers: usize,
+    pub policy_layers: usize,
+    pub dropout: f32,
+    /// Skill codebook: codes per level, levels, code width (must match the Stage I encoder).
+    pub codes: usize,
+    pub levels: usize,
+    pub code_dim: usize,
+    /// Condition the policy on skills (false = plain behaviour cloning baseline).
+    pub use_skills: bool,
+    pub skill_source: SkillSource,
+    pub sampling: SkillSampling,
+    /// Fixed std of the Gaussian action head.
+    pub policy_std: f64,
+    /// Weight alpha of the policy NLL.
+    pub alpha: f64,
+}
+
+impl Stage2Config {
+    /// The default shape: width 128, 4 heads, a 2-layer prior and a 3-layer policy, two cameras,
+    /// history 2, chunk 10, the paper's codebook (16 codes x 2 levels).
+    pub fn new(
+        vision_tokens: usize,
+        vision_dim: usize,
+        text_dim: usize,
+        proprio_dim: usize,
+        action_dim: usize,
+        code_dim: usize,
+    ) -> Self {
+        Self {
+            cameras: 2,
+            vision_tokens,
+            vision_dim,
+            text_dim,
+            proprio_dim,
+            action_dim,
+            horizon: 10,
+            history: 2,
+            width: 128,
+            heads: 4,
+            prior_layers: 2,
+            policy_layers: 3,
+            dropout: 0.1,
+            codes: 16,
+            levels: 2,
+            code_dim,
+            use_skills: true,
+            skill_source: SkillSource::Prior,
+            sampling: SkillSampling::Argmax,
+            policy_std: 0.1,
+            alpha: 1.0,
+        }
+    }
+
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let positive = [
+            ("cameras", self.cameras),
+            ("vision_tokens", self.vision_tokens),
+            ("vision_dim", self.vision_dim),
+            ("text_dim", self.text_dim),
+            ("proprio_dim", self.proprio_dim),
+            ("action_dim", self.action_dim),
+            ("horizon", self.horizon),
+            ("history", self.history),
+            ("width", self.width),
+            ("heads", self.heads),
+            ("codes", self.codes),
+            ("levels", self.levels),
+            ("code_dim", self.code_dim),
+        ];
+        if let Some((name, _)) = positive.iter().find(|(_, v)| *v == 0) {
+            return Err(format!("{name} must be > 0"));
+        }
+        if !self.width.is_multiple_of(self.heads) {
+            return Err(format!(
+                "width {} is not divisible by heads {}",
+                self.width, self.heads
+            ));
+        }
+        if self.levels != 2 && self.use_skills {
+            return Err(format!(
+                "the prior factorises 2 code levels, got levels = {}",
+                self.levels
+            ));
+        }
+        if self.policy_std.is_nan() || self.policy_std <= 0.0 {
+            return Err(format!("policy_std must be > 0, got {}", self.policy_std));
+        }
+        if let SkillSampling::TopK { k, temperature } = self.sampling
+            && (k == 0 || temperature.is_nan() || temperature <= 0.0)
+        {
+            return Err(format!(
+                "sampling top_k needs k > 0 and temperature > 0, got {k}, {temperature}"
+            ));
+        }
+        Ok(())
+    }
+
+    /// Tokens per observation step: one per camera, proprio, readout.
+    fn step_tokens(&self) -> usize {
+        self.cameras + 2
+    }
+}
+
+/// A batch of observation histories.
+#[derive(Debug, Clone)]
+pub struct Observation {
+    /// `[b, history, cameras, vision_tokens, vision_dim]` frozen backbone tokens.
+    pub vision: Tensor,
+    /// `[b, text_dim]` instruction embeddings.
+    pub text: Tensor,
+    /// `[b, history, proprio_dim]` normalised proprioception.
+    pub proprio: Tensor,
+}
+
+/// A Stage II training batch.
+#[derive(Debug, Clone)]
+pub struct PolicyBatch {
+    pub obs: Observation,
+    /// `[b, horizon, action_dim]` normalised actions.
+    pub actions: Tensor,
+    /// `[b, levels]` u32 skill labels from the frozen encoder (ignored when `use_skills` is off).
+    pub labels: Tensor,
+}
+
+/// Observation tokens for one transformer.
+#[derive(Debug, Clone)]
+struct ObsTokens {
+    vision_proj: Linear,
+    pool_score: Linear,
+    camera: Tensor,
+    proprio: Mlp,
+    text: Linear,
+    readout: Tensor,
+    time: Tensor,
+    cfg: Stage2Config,
+}
+
+impl ObsTokens {
+    fn new(c: &Stage2Config, vb: VarBuilder<'_>) -> Result<Self> {
+        Ok(Self {
+            vision_proj: linear(c.vision_dim, c.width, vb.pp("vision_proj"))?,
+            pool_score: linear(c.width, 1, vb.pp("pool_score"))?,
+            camera: param(&vb, (c.cameras, c.width), "camera")?,
+            proprio: Mlp::new(c.proprio_dim, c.width, c.width, vb.pp("proprio"))?,
+            text: linear(c.text_dim, c.width, vb.pp("text"))?,
+            readout: param(&vb, (1, 1, c.width), "readout")?,
+            time: param(&vb, (c.history, 1, c.width), "time")?,
+            cfg: c.clone(),
+        })
+    }
+
+    /// `(prefix [b, 1, w], steps [b, history * step_tokens, w])`.
+    fn forward(&self, obs: &Observation) -> Result<(Tensor, Tensor)> {
+        let c = &self.cfg;
+        let (b, l, cams, n, dv) = obs.vision.dims5()?;
+        if l != c.history || cams != c.cameras || n != c.vision_tokens || dv != c.vision_dim {
+            candle_core::bail!(
+                "observation vision is [{b}, {l}, {cams}, {n}, {dv}], the model expects [b, {}, {}, {}, {}]",
+                c.history,
+                c.cameras,
+                c.vision_tokens,
+                c.vision_dim
+            );
+        }
+        // Attention pooling per camera: a learned score per spatial token, softmax over tokens.
+        let v = self
+            .vision_proj
+            .forward(&obs.vision.reshape((b * l * cams, n, dv))?)?;
+        let score = candle_nn::ops::softmax(&self.pool_score.forward(&v.gelu()?)?, 1)?;
+        let pooled = v
+            .broadcast_mul(&score)?
+            .sum(1)?
+            .reshape((b, l, cams, c.width))?;
+        let cams_tok = pooled.broadcast_add(&self.camera.unsqueeze(0)?.unsqueeze(0)?)?;
+        let proprio = self.proprio.forward(&obs.proprio)?.unsqueeze(2)?;
+        let readout = self
+            .readout
+            .unsqueeze(0)?
+            .broadcast_as((b, l, 1, c.width))?;
+        let step = Tensor::cat(&[&cams_tok, &proprio, &readout], 2)?;
+        let step = step.broadcast_add(&self.time.unsqueeze(0)?)?;
+        let steps = step.reshape((b, l * c.step_tokens(), c.width))?;
+        let prefix = self.text.forward(&obs.text)?.unsqueeze(1)?;
+        Ok((prefix, steps))
+    }
+}
+
+/// The skill prior.
+#[derive(Debug, Clone)]
+pub struct SkillPrior {
+    obs: ObsTokens,
+    ln_in: LayerNorm,
+    trunk: Transformer,
+    head1: Linear,
+    z1_embed: Embedding,
+    head2: Mlp,
+    cfg: Stage2Config,
+}
+
+impl SkillPrior {
+    fn new(c: &Stage2Config, vb: VarBuilder<'_>) -> Result<Self> {
+        Ok(Self {
+            obs: ObsTokens::new(c, vb.pp("obs"))?,
+            ln_in: LayerNorm::new(c.width, vb.pp("ln_in"))?,
+            trunk: Transformer::new(
+                c.width,
+                c.prior_layers,
+                c.heads,
+                c.dropout,
+                true,
+                vb.pp("trunk"),
+            )?,
+            head1: linear(c.width, c.codes, vb.pp("head1"))?,
+            z1_embed: embedding(c.codes, c.width, vb.pp("z1_embed"))?,
+            head2: Mlp::new(2 * c.width, c.width, c.codes, vb.pp("head2"))?,
+            cfg: c.clone(),
+        })
+    }
+
+    /// The last readout feature `[b, width]`.
+    fn feature(&self, obs: &Observation, train: bool) -> Result<Tensor> {
+        let (prefix, steps) = self.obs.forward(obs)?;
+        let xs = self.ln_in.forward(&Tensor::cat(&[&prefix, &steps], 1)?)?;
+        let ys = self.trunk.forward(&xs, train)?;
+        let last = ys.dim(1)? - 1;
+        ys.narrow(1, last, 1)?.squeeze(1)
+    }
+
+    fn logits2(&self, h: &Tensor, z1: &Tensor) -> Result<Tensor> {
+        self.head2
+            .forward(&Tensor::cat(&[h, &self.z1_embed.forward(z1)?], 1)?)
+    }
+
+    /// Level-1 logits `[b, codes]` and level-2 logits given `z1` (`[b]` u32).
+    pub fn logits(&self, obs: &Observation, z1: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
+        let h = self.feature(obs, train)?;
+        Ok((self.head1.forward(&h)?, self.logits2(&h, z1)?))
+    }
+
+    /// Picks skills `[b, 2]` u32 level by level.
+    pub fn sample(
+        &self,
+        obs: &Observation,
+        sampling: SkillSampling,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Tensor> {
+        let h = self.feature(obs, false)?;
+        let z1 = pick(&self.head1.forward(&h)?, sampling, rng)?;
+        let z2 = pick(&self.logits2(&h, &z1)?, sampling, rng)?;
+        Tensor::stack(&[&z1, &z2], 1)
+    }
+
+    pub fn config(&self) -> &Stage2Config {
+        &self.cfg
+    }
+}
+
+/// Argmax or top-k sampling over `[b, k]` logits -> `[b]` u32.
+pub fn pick(logits: &Tensor, sampling: SkillSampling, rng: &mut ChaCha8Rng) -> Result<Tensor> {
+    match sampling {
+        SkillSampling::Argmax => logits.argmax(D::Minus1),
+        SkillSampling::TopK { k, temperature } => {
+            let rows: Vec<Vec<f32>> = logits.to_dtype(DType::F32)?.to_vec2()?;
+            let picks: Vec<u32> = rows
+                .iter()
+                .map(|row| sample_top_k(row, k, temperature, rng))
+                .collect();
+            Tensor::new(picks, logits.device())
+        }
+    }
+}
+
+fn sample_top_k(row: &[f32], k: usize, temperature: f64, rng: &mut ChaCha8Rng) -> u32 {
+    let mut order: Vec<usize> = (0..row.len()).collect();
+    order.sort_by(|&a, &b| row[b].total_cmp(&row[a]));
+    order.truncate(k.max(1));
+    let max = f64::from(row[order[0]]);
+    let weights: Vec<f64> = order
+        .iter()
+        .map(|&i| ((f64::from(row[i]) - max) / temperature).exp())
+        .collect();
+    let total: f64 = weights.iter().sum();
+    let mut u = rng.random::<f64>() * total;
+    for (&i, w) in order.iter().zip(&weights) {
+        if u < *w {
+            return i as u32;
+        }
+        u -= w;
+    }
+    order[order.len() - 1] as u32
+}
+
+/// The low-level policy.
+#[derive(Debug, Clone)]
+pub struct Policy {
+    obs: ObsTokens,
+    skill: Option<Linear>,
+    ln_in: LayerNorm,
+    trunk: Transformer,
+    head: Mlp,
+    cfg: Stage2Config,
+}
+
+impl Policy {
+    fn new(c: &Stage2Config, vb: VarBuilder<'_>) -> Result<Self> {
+        Ok(Self {
+            obs: ObsTokens::new(c, vb.pp("obs"))?,
+            skill: if c.use_skills {
+                Some(linear(c.code_dim, c.width, vb.pp("skill"))?)
+            } else {
+                None
+            },
+            ln_in: LayerNorm::new(c.width, vb.pp("ln_in"))?,
+            trunk: Transformer::new(
+                c.width,
+                c.policy_layers,
+                c.heads,
+                c.dropout,
+                true,
+                vb.pp("trunk"),
+            )?,
+            head: Mlp::new(
+                c.width,
+                2 * c.width,
+                c.horizon * c.action_dim,
+                vb.pp("head"),
+            )?,
+            cfg: c.clone(),
+        })
+    }
+
+    /// Mean action chunk `[b, horizon, action_dim]`; `skill` is `[b, code_dim]` (the sum of the
+    /// chosen codes), required when the policy uses skills.
+    pub fn forward(
+        &self,
+        obs: &Observation,
+        skill: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
+        let (prefix, steps) = self.obs.forward(obs)?;
+        let mut parts = vec![prefix];
+        match (&self.skill, skill) {
+            (Some(proj), Some(z)) => parts.push(proj.forward(&z.detach())?.unsqueeze(1)?),
+            (Some(_), None) => candle_core::bail!("this policy is skill-conditioned: pass a skill"),
+            (None, _) => {}
+        }
+        parts.push(steps);
+        let xs = self.ln_in.forward(&Tensor::cat(&parts, 1)?)?;
+        let ys = self.trunk.forward(&xs, train)?;
+        let last = ys.dim(1)? - 1;
+        let b = ys.dim(0)?;
+        self.head
+            .forward(&ys.narrow(1, last, 1)?.squeeze(1)?)?
+            .reshape((b, self.cfg.horizon, self.cfg.action_dim))
+    }
+}
+
+/// VarMap prefixes.
+pub mod groups {
+    pub const PRIOR: &str = "prior";
+    pub const POLICY: &str = "policy";
+    /// The frozen Stage I codebooks, copied in so the policy folder is self-contained.
+    pub const CODEBOOK: &str = "codebook";
+}
+
+/// Loss terms of one Stage II step.
+#[derive(Debug, Clone)]
+pub struct Stage2Losses {
+    pub total: Tensor,
+    /// Prior cross-entropy (z1 + z2 | z1); zero without skills.
+    pub prior_ce: Tensor,
+    /// Policy Gaussian NLL (up to the constant).
+    pub policy_nll: Tensor,
+    /// Action MSE (for logs).
+    pub action_mse: Tensor,
+    /// Fraction of samples whose argmax prior skill equals the label (both levels).
+    pub prior_accuracy: f32,
+}
+
+/// The Stage II models and the frozen codebooks they read skills from.
+#[derive(Debug, Clone)]
+pub struct Stage2 {
+    cfg: Stage2Config,
+    prior: Option<SkillPrior>,
+    policy: Policy,
+    /// `[levels, codes, code_dim]`.
+    codebook: Tensor,
+}
+
+impl Stage2 {
+    pub fn new(c: &Stage2Config, vb: VarBuilder<'_>) -> Result<Self> {
+        c.validate()
+            .map_err(|e| candle_core::Error::Msg(format!("stage II config: {e}")))?;
+        let codebook = vb.pp(groups::CODEBOOK).get_with_hints(
+            (c.levels, c.codes, c.code_dim),
+            "codes",
+            candle_nn::Init::Randn {
+                mean: 0.0,
+                stdev: 1.0,
+            },
+        )?;
+        Ok(Self {
+            cfg: c.clone(),
+            prior: if c.use_skills {
+                Some(SkillPrior::new(c, vb.pp(groups::PRIOR))?)
+            } else {
+                None
+            },
+            policy: Policy::new(c, vb.pp(groups::POLICY))?,
+            codebook,
+        })
+    }
+
+    pub fn config(&self) -> &Stage2Config {
+        &self.cfg
+    }
+
+    pub fn prior(&self) -> Option<&SkillPrior> {
+        self.prior.as_ref()
+    }
+
+    /// Code vector sum for `[b, levels]` indices -> `[b, code_dim]` (no gradient).
+    pub fn skill_vector(&self, indices: &Tensor) -> Result<Tensor> {
+        let mut total: Option<Tensor> = None;
+        for level in 0..self.cfg.levels {
+            let idx = indices.narrow(1, level, 1)?.squeeze(1)?.contiguous()?;
+            let code = self.codebook.get(level)?.detach().index_select(&idx, 0)?;
+            total = Some(match total {
+                Some(t) => (t + code)?,
+                None => code,
+            });
+        }
+        total.ok_or_else(|| candle_core::Error::Msg("no code levels".into()))
+    }
+
+    /// The training loss (eq. 7).
+    pub fn losses(
+        &self,
+        batch: &PolicyBatch,
+        train: bool,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Stage2Losses> {
+        let c = &self.cfg;
+        let device = batch.actions.device();
+        let zero = Tensor::zeros((), DType::F32, device)?;
+        let (prior_ce, skill, accuracy) = match &self.prior {
+            None => (zero, None, 0.0),
+            Some(prior) => {
+                let z1 = batch.labels.narrow(1, 0, 1)?.squeeze(1)?.contiguous()?;
+                let z2 = batch.labels.narrow(1, 1, 1)?.squeeze(1)?.contiguous()?;
+                let h = prior.feature(&batch.obs, train)?;
+                let l1 = prior.head1.forward(&h)?;
+                let l2 = prior.logits2(&h, &z1)?;
+                let ce = (candle_nn::loss::cross_entropy(&l1, &z1)?
+                    + candle_nn::loss::cross_entropy(&l2, &z2)?)?;
+                let p1 = l1.argmax(D::Minus1)?;
+                let p2 = prior.logits2(&h, &p1)?.argmax(D::Minus1)?;
+                let hit =
+                    (p1.eq(&z1)?.to_dtype(DType::F32)? * p2.eq(&z2)?.to_dtype(DType::F32)?)?;
+                let accuracy = hit.mean_all()?.to_scalar::<f32>()?;
+                let indices = match c.skill_source {
+                    SkillSource::Encoder => batch.labels.clone(),
+                    SkillSource::Prior => {
+                        let s1 = pick(
+                            &l1.detach(),
+                            SkillSampling::TopK {
+                                k: c.codes,
+                                temperature: 1.0,
+                            },
+                            rng,
+                        )?;
+                        let s2 = pick(
+                            &prior.logits2(&h.detach(), &s1)?.detach(),
+                            SkillSampling::TopK {
+                                k: c.codes,
+                                temperature: 1.0,
+                            },
+                            rng,
+                        )?;
+                        Tensor::stack(&[&s1, &s2], 1)?
+                    }
+                };
+                (ce, Some(self.skill_vector(&indices)?), accuracy)
+            }
+        };
+        let mean = self.policy.forward(&batch.obs, skill.as_ref(), train)?;
+        let action_mse = mse(&mean, &batch.actions)?;
+        let policy_nll = (&action_mse * (0.5 / (c.policy_std * c.policy_std)))?;
+        let total = (&prior_ce + (&policy_nll * c.alpha)?)?;
+        Ok(Stage2Losses {
+            total,
+            prior_ce,
+            policy_nll,
+            action_mse,
+            prior_accuracy: accuracy,
+        })
+    }
+
+    /// Execution: the prior picks a skill, the policy its action chunk. Returns the mean chunk
+    /// `[b, horizon, action_dim]` and the skills `[b, 2]` (None for the BC baseline).
+    pub fn act(&self, obs: &Observation, rng: &mut ChaCha8Rng) -> Result<(Tensor, Option<Tensor>)> {
+        match &self.prior {
+            None => Ok((self.policy.forward(obs, None, false)?, None)),
+            Some(prior) => {
+                let z = prior.sample(obs, self.cfg.sampling, rng)?;
+                let skill = self.skill_vector(&z)?;
+                Ok((self.policy.forward(obs, Some(&skill), false)?, Some(z)))
+            }
+        }
+    }
+}
+
+/// Kind tag of Stage II checkpoints.
+pub const CHECKPOINT_KIND: &str = "boost-stage2";
+
+/// Stage II training: one AdamW over the prior and the policy (disjoint weights).
+pub struct Stage2Trainer {
+    varmap: candle_nn::VarMap,
+    model: Stage2,
+    group: crate::train::Group,
+    optim: crate::train::OptimConfig,
+    total_steps: usize,
+    step: usize,
+    rng: ChaCha8Rng,
+}
+
+/// What one Stage II training step did.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Stage2Step {
+    pub step: usize,
+    pub total: f32,
+    pub prior_ce: f32,
+    pub action_mse: f32,
+    pub prior_accuracy: f32,
+    pub grad_norm: f64,
+    pub lr: f64,
+}
+
+impl Stage2Trainer {
+    /// `codebook`: the frozen Stage I codebooks `[levels, codes, code_dim]` (ignored without skills).
+    pub fn new(
+        config: &Stage2Config,
+        codebook: Option<&Tensor>,
+        optim: &crate::train::OptimConfig,
+        total_steps: usize,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self> {
+        let varmap = candle_nn::VarMap::new();
+        let model = Stage2::new(config, VarBuilder::from_varmap(&varmap, DType::F32, device))?;
+        if let Some(cb) = codebook {
+            let data = varmap
+                .data()
+                .lock()
+                .map_err(|_| candle_core::Error::Msg("varmap poisoned".into()))?;
+            let key = format!("{}.codes", groups::CODEBOOK);
+            if let Some(var) = data.get(&key) {
+                if var.dims() != cb.dims() {
+                    candle_core::bail!(
+                        "codebook shape {:?} does not match the config's {:?}",
+                        cb.dims(),
+                        var.dims()
+                    );
+                }
+                var.set(&cb.to_dtype(DType::F32)?)?;
+            }
+        } else if config.use_skills {
+            candle_core::bail!("a skill-conditioned policy needs the Stage I codebooks");
+        }
+        let group = crate::train::Group::new(&varmap, &[groups::PRIOR, groups::POLICY], optim)?;
+        Ok(Self {
+            varmap,
+            model,
+            group,
+            optim: optim.clone(),
+            total_steps,
+            step: 0,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        })
+    }
+
+    pub fn model(&self) -> &Stage2 {
+        &self.model
+    }
+
+    pub fn varmap(&self) -> &candle_nn::VarMap {
+        &self.varmap
+    }
+
+    pub fn parameter_count(&self) -> usize {
+        crate::train::parameter_count(&self.varmap, &[groups::PRIOR, groups::POLICY])
+    }
+
+    pub fn step(&mut self, batch: &PolicyBatch) -> Result<Stage2Step> {
+        let losses = self.model.losses(batch, true, &mut self.rng)?;
+        let mut grads = losses.total.backward()?;
+        let lr = self.optim.lr_at(self.step, self.total_steps);
+        let grad_norm = self.group.step(&mut grads, lr, self.optim.clip_norm)?;
+        let report = Stage2Step {
+            step: self.step,
+            total: crate::nn::scalar(&losses.total)?,
+            prior_ce: crate::nn::scalar(&losses.prior_ce)?,
+            action_mse: crate::nn::scalar(&losses.action_mse)?,
+            prior_accuracy: losses.prior_accuracy,
+            grad_norm,
+            lr,
+        };
+        self.step += 1;
+        Ok(report)
+    }
+
+    pub fn save(
+        &self,
+        dir: &std::path::Path,
+    ) -> std::result::Result<(), crate::checkpoint::CheckpointError> {
+        crate::checkpoint::save(dir, CHECKPOINT_KIND, &self.model.cfg, &self.varmap)
+    }
+}
+
+impl Stage2 {
+    /// Loads a Stage II checkpoint for inference.
+    pub fn load(
+        dir: &std::path::Path,
+        device: &Device,
+    ) -> std::result::Result<Self, crate::checkpoint::CheckpointError> {
+        use crate::checkpoint::CheckpointError;
+        let candle = |source| CheckpointError::Candle {
+            path: dir.into(),
+            source,
+        };
+        let config: Stage2Config = crate::checkpoint::load_config(dir, CHECKPOINT_KIND)?;
+        let expected = candle_nn::VarMap::new();
+        Stage2::new(
+            &config,
+            VarBuilder::from_varmap(&expected, DType::F32, device),
+        )
+        .map_err(candle)?;
+        let tensors = crate::checkpoint::load_weights(dir, &expected, device)?;
+        Stage2::new(
+            &config,
+            crate::checkpoint::inference_builder(tensors, device),
+        )
+        .map_err(candle)
+    }
+}
+
+/// The Stage I codebooks as one `[levels, codes, code_dim]` tensor, for [`Stage2Trainer::new`].
+pub fn codebooks(rvq: &crate::rvq::ResidualVq) -> Result<Tensor> {
+    let levels: Vec<Tensor> = (0..rvq.config().levels)
+        .map(|l| rvq.codebook(l).detach())
+        .collect();
+    Tensor::stack(&levels, 0)
+}
+
+impl std::fmt::Debug for Stage2Trainer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Stage2Trainer")
+            .field("step", &self.step)
+            .field("total_steps", &self.total_steps)
+            .finish_non_exhaustive()
+    }
+}

@@ -1,0 +1,128 @@
+//! Stage I and Stage II learn the synthetic problems: losses fall, codes separate motion types,
+//! the prior predicts the encoder's labels.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::collections::HashMap;
+
+use candle_core::Device;
+use fiveshot_models::stage1::{Pathway, Stage1Trainer};
+use fiveshot_models::stage2::{SkillSource, Stage2Trainer};
+use fiveshot_models::train::OptimConfig;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+fn mean(xs: &[f32]) -> f32 {
+    xs.iter().sum::<f32>() / xs.len() as f32
+}
+
+/// Fraction of samples whose code is dominated by their own motion kind.
+fn purity(codes: &[u32], kinds: &[usize]) -> f64 {
+    let mut table: HashMap<u32, [usize; common::MOTIONS]> = HashMap::new();
+    for (&c, &k) in codes.iter().zip(kinds) {
+        table.entry(c).or_default()[k] += 1;
+    }
+    let majority: usize = table
+        .values()
+        .map(|row| row.iter().copied().max().unwrap_or(0))
+        .sum();
+    majority as f64 / codes.len() as f64
+}
+
+#[test]
+fn stage1_learns_distinct_codes_for_distinct_motions() {
+    let cfg = common::stage1_config();
+    let steps = 400;
+    let optim = OptimConfig {
+        lr: 2e-3,
+        warmup_steps: 20,
+        ..OptimConfig::default()
+    };
+    let mut trainer = Stage1Trainer::new(&cfg, &optim, steps, 0, &Device::Cpu).unwrap();
+    let mut data = common::Synthetic::new(&cfg, 42);
+    let mut vl = Vec::new();
+    let mut act = Vec::new();
+    for _ in 0..steps {
+        let (batch, _) = data.batch(64);
+        let s = trainer.step(&batch).unwrap();
+        match s.pathway {
+            Pathway::VisuoLinguistic => vl.push(s.recon),
+            Pathway::Action => act.push(s.recon),
+        }
+    }
+    let first = |v: &[f32]| mean(&v[..10]);
+    let last = |v: &[f32]| mean(&v[v.len() - 10..]);
+    assert!(
+        last(&vl) < 0.3 * first(&vl),
+        "vl reconstruction {} -> {}",
+        first(&vl),
+        last(&vl)
+    );
+    assert!(
+        last(&act) < 0.3 * first(&act),
+        "action reconstruction {} -> {}",
+        first(&act),
+        last(&act)
+    );
+
+    let (batch, kinds) = data.batch(256);
+    let labels: Vec<Vec<u32>> = trainer
+        .model()
+        .labels(&batch.vision_now, &batch.vision_future, &batch.text)
+        .unwrap()
+        .to_vec2()
+        .unwrap();
+    let level1: Vec<u32> = labels.iter().map(|l| l[0]).collect();
+    let p = purity(&level1, &kinds);
+    assert!(
+        p > 0.9,
+        "visuo-linguistic level-1 codes mix motion kinds: purity {p:.2}"
+    );
+    let used: std::collections::HashSet<u32> = level1.iter().copied().collect();
+    assert!(
+        used.len() >= common::MOTIONS,
+        "only {} level-1 codes for {} motions",
+        used.len(),
+        common::MOTIONS
+    );
+}
+
+#[test]
+fn stage2_prior_learns_labels_and_policy_learns_actions() {
+    for (use_skills, source) in [
+        (true, SkillSource::Prior),
+        (true, SkillSource::Encoder),
+        (false, SkillSource::Prior),
+    ] {
+        let cfg = common::stage2_config(use_skills, source);
+        let steps = 150;
+        let optim = OptimConfig {
+            lr: 2e-3,
+            warmup_steps: 10,
+            ..OptimConfig::default()
+        };
+        let cb = common::codebook(&cfg);
+        let mut trainer =
+            Stage2Trainer::new(&cfg, Some(&cb), &optim, steps, 1, &Device::Cpu).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut mse = Vec::new();
+        let mut acc = Vec::new();
+        for _ in 0..steps {
+            let batch = common::policy_batch(&cfg, 32, &mut rng);
+            let s = trainer.step(&batch).unwrap();
+            mse.push(s.action_mse);
+            acc.push(s.prior_accuracy);
+        }
+        let head = mean(&mse[..10]);
+        let tail = mean(&mse[mse.len() - 10..]);
+        assert!(
+            tail < 0.2 * head,
+            "{use_skills} {source:?}: action mse {head} -> {tail}"
+        );
+        if use_skills {
+            let a = mean(&acc[acc.len() - 10..]);
+            assert!(a > 0.9, "{source:?}: prior accuracy {a}");
+        }
+    }
+}
