@@ -1,0 +1,215 @@
+//! Training batches from encoded episodes.
+//!
+//! - Stage I sample `(episode, k)`: tokens of both cameras at `k` and at `k + H` (the future frame
+//!   `I_{t+H}`), the instruction embedding, and the normalised chunk `a_{k:k+H}`; only samples
+//!   whose whole chunk lies inside the episode.
+//! - Stage II sample `(episode, k)`: an observation history of `L` steps ending at `k` (the first
+//!   step repeated before the episode starts), the chunk at `k` (steps past the end repeat the
+//!   last target: "hold"), and the frozen Stage I encoder's skill label for `(k, k + H)`, the
+//!   future index clamped to the episode's last sample.
+
+use std::collections::HashMap;
+
+use candle_core::{Device, Result, Tensor};
+use fiveshot_models::norm::Normalizer;
+use fiveshot_models::stage1::{SkillBatch, SkillEncoder};
+use fiveshot_models::stage2::{Observation, PolicyBatch};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::features::EpisodeFeatures;
+
+/// Encoded episodes and their instructions' embeddings.
+#[derive(Debug)]
+pub struct Corpus {
+    pub episodes: Vec<EpisodeFeatures>,
+    /// Instruction -> sentence embedding.
+    pub text: HashMap<String, Vec<f32>>,
+}
+
+impl Corpus {
+    fn text_for(&self, e: usize, device: &Device) -> Result<Tensor> {
+        let instruction = &self.episodes[e].instruction;
+        let v = self
+            .text
+            .get(instruction)
+            .ok_or_else(|| candle_core::Error::Msg(format!("no embedding for instruction {instruction:?}")))?;
+        Tensor::new(v.as_slice(), device)
+    }
+
+    /// Tokens of both cameras at sample `k` flattened to `[2 * tokens, dim]`.
+    fn frame(&self, e: usize, k: usize) -> Result<Tensor> {
+        self.episodes[e].vision.get(k)?.flatten(0, 1)
+    }
+
+    /// Normalisation statistics of every action step and proprio vector.
+    pub fn fit_normalizers(&self) -> std::result::Result<(Normalizer, Normalizer), String> {
+        let actions = Normalizer::fit(
+            self.episodes.iter().flat_map(|e| e.actions.iter().flat_map(|chunk| chunk.iter().map(|a| a.as_slice()))),
+        )?;
+        let proprio = Normalizer::fit(self.episodes.iter().flat_map(|e| e.proprio.iter().map(|p| p.as_slice())))?;
+        Ok((actions, proprio))
+    }
+}
+
+fn chunk_tensor(chunk: &[[f64; crate::actions::ACTION_DIM]], norm: &Normalizer, device: &Device) -> Result<Tensor> {
+    let flat: Vec<f32> = chunk.iter().flat_map(|a| norm.normalize(a)).collect();
+    Tensor::from_vec(flat, (chunk.len(), crate::actions::ACTION_DIM), device)
+}
+
+/// Stage I batches.
+#[derive(Debug)]
+pub struct Stage1Sampler<'a> {
+    corpus: &'a Corpus,
+    index: Vec<(usize, usize)>,
+    horizon: usize,
+    actions: Normalizer,
+}
+
+impl<'a> Stage1Sampler<'a> {
+    pub fn new(corpus: &'a Corpus, horizon: usize, actions: Normalizer) -> Self {
+        let mut index = Vec::new();
+        for (e, ep) in corpus.episodes.iter().enumerate() {
+            for k in 0..ep.len() {
+                if k + horizon < ep.len() && ep.action_valid[k].iter().all(|v| *v) && ep.actions[k].len() == horizon {
+                    index.push((e, k));
+                }
+            }
+        }
+        Self { corpus, index, horizon, actions }
+    }
+
+    pub fn len(&self) -> usize {
+        self.index.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.index.is_empty()
+    }
+
+    /// The samples `picks` (indices into this sampler) as one batch.
+    pub fn batch_of(&self, picks: &[usize], device: &Device) -> Result<SkillBatch> {
+        let (mut now, mut fut, mut text, mut act) = (vec![], vec![], vec![], vec![]);
+        for &i in picks {
+            let (e, k) = self.index[i];
+            now.push(self.corpus.frame(e, k)?);
+            fut.push(self.corpus.frame(e, k + self.horizon)?);
+            text.push(self.corpus.text_for(e, device)?);
+            act.push(chunk_tensor(&self.corpus.episodes[e].actions[k], &self.actions, device)?);
+        }
+        Ok(SkillBatch {
+            vision_now: Tensor::stack(&now, 0)?,
+            vision_future: Tensor::stack(&fut, 0)?,
+            text: Tensor::stack(&text, 0)?,
+            actions: Tensor::stack(&act, 0)?,
+        })
+    }
+
+    /// A random batch of `b` samples.
+    pub fn batch(&self, b: usize, rng: &mut ChaCha8Rng, device: &Device) -> Result<SkillBatch> {
+        let picks: Vec<usize> = (0..b).map(|_| rng.random_range(0..self.index.len())).collect();
+        self.batch_of(&picks, device)
+    }
+}
+
+/// Stage II batches, with the frozen encoder's labels computed once.
+#[derive(Debug)]
+pub struct Stage2Sampler<'a> {
+    corpus: &'a Corpus,
+    index: Vec<(usize, usize)>,
+    labels: Vec<[u32; 2]>,
+    history: usize,
+    actions: Normalizer,
+    proprio: Normalizer,
+}
+
+impl<'a> Stage2Sampler<'a> {
+    /// `encoder`: the frozen Stage I encoder (None for the behaviour-cloning baseline: labels 0).
+    pub fn new(
+        corpus: &'a Corpus,
+        encoder: Option<&SkillEncoder>,
+        history: usize,
+        actions: Normalizer,
+        proprio: Normalizer,
+        device: &Device,
+    ) -> Result<Self> {
+        let mut index = Vec::new();
+        for (e, ep) in corpus.episodes.iter().enumerate() {
+            index.extend((0..ep.len()).map(|k| (e, k)));
+        }
+        let mut labels = vec![[0u32; 2]; index.len()];
+        if let Some(enc) = encoder {
+            let horizon = enc.config().horizon;
+            for (chunk_no, chunk) in index.chunks(64).enumerate() {
+                let (mut now, mut fut, mut text) = (vec![], vec![], vec![]);
+                for &(e, k) in chunk {
+                    let last = corpus.episodes[e].len() - 1;
+                    now.push(corpus.frame(e, k)?);
+                    fut.push(corpus.frame(e, (k + horizon).min(last))?);
+                    text.push(corpus.text_for(e, device)?);
+                }
+                let z: Vec<Vec<u32>> =
+                    enc.labels(&Tensor::stack(&now, 0)?, &Tensor::stack(&fut, 0)?, &Tensor::stack(&text, 0)?)?.to_vec2()?;
+                for (j, row) in z.iter().enumerate() {
+                    labels[chunk_no * 64 + j] = [row[0], row.get(1).copied().unwrap_or(0)];
+                }
+            }
+        }
+        Ok(Self { corpus, index, labels, history, actions, proprio })
+    }
+
+    pub fn len(&self) -> usize {
+        self.index.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.index.is_empty()
+    }
+
+    /// Histogram of the labels' level-1 codes (how many skills the demos use).
+    pub fn label_histogram(&self, codes: usize) -> Vec<usize> {
+        let mut h = vec![0; codes];
+        for l in &self.labels {
+            if let Some(slot) = h.get_mut(l[0] as usize) {
+                *slot += 1;
+            }
+        }
+        h
+    }
+
+    /// The observation history ending at sample `k` of episode `e`: `([L, 2, N, C], [L, P])`.
+    pub fn history_at(&self, e: usize, k: usize, device: &Device) -> Result<(Tensor, Tensor)> {
+        let ep = &self.corpus.episodes[e];
+        let mut vision = Vec::with_capacity(self.history);
+        let mut prop = Vec::with_capacity(self.history * crate::actions::PROPRIO_DIM);
+        for j in 0..self.history {
+            let idx = (k + j + 1).saturating_sub(self.history);
+            vision.push(ep.vision.get(idx)?);
+            prop.extend(self.proprio.normalize(&ep.proprio[idx]));
+        }
+        Ok((Tensor::stack(&vision, 0)?, Tensor::from_vec(prop, (self.history, crate::actions::PROPRIO_DIM), device)?))
+    }
+
+    pub fn batch_of(&self, picks: &[usize], device: &Device) -> Result<PolicyBatch> {
+        let (mut vis, mut prop, mut text, mut act, mut lab) = (vec![], vec![], vec![], vec![], vec![]);
+        for &i in picks {
+            let (e, k) = self.index[i];
+            let (v, p) = self.history_at(e, k, device)?;
+            vis.push(v);
+            prop.push(p);
+            text.push(self.corpus.text_for(e, device)?);
+            act.push(chunk_tensor(&self.corpus.episodes[e].actions[k], &self.actions, device)?);
+            lab.extend(self.labels[i]);
+        }
+        Ok(PolicyBatch {
+            obs: Observation { vision: Tensor::stack(&vis, 0)?, text: Tensor::stack(&text, 0)?, proprio: Tensor::stack(&prop, 0)? },
+            actions: Tensor::stack(&act, 0)?,
+            labels: Tensor::from_vec(lab, (picks.len(), 2), device)?,
+        })
+    }
+
+    pub fn batch(&self, b: usize, rng: &mut ChaCha8Rng, device: &Device) -> Result<PolicyBatch> {
+        let picks: Vec<usize> = (0..b).map(|_| rng.random_range(0..self.index.len())).collect();
+        self.batch_of(&picks, device)
+    }
+}

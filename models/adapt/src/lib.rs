@@ -1,0 +1,9 @@
+//! From recorded episodes to BooST training data (issue 11's offline half).
+//!
+//! - [`actions`]: the relative action and proprioception vectors the models see.
+//! - [`features`]: frozen-backbone tokens of every sample's two cameras, cached per episode.
+//! - [`data`]: Stage I and Stage II batches (the latter with the frozen encoder's labels).
+
+pub mod actions;
+pub mod data;
+pub mod features;
