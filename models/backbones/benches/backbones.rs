@@ -1,0 +1,156 @@
+//! Encode latency of the backbones on this machine's CPU.
+//!
+//!     cargo bench -p fiveshot-backbones            # full measurement, a table on stdout
+//!
+//! Under `cargo test --all-targets` (no `--bench` argument) each case runs once, as a smoke
+//! test. The EfficientNet and MiniLM cases need the weights from `.ci/setup`.
+
+#![allow(clippy::print_stdout, clippy::unwrap_used, clippy::expect_used)]
+
+use std::time::{Duration, Instant};
+
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use fiveshot_backbones::depthwise::DepthwiseConv;
+use fiveshot_backbones::weights::Weights;
+use fiveshot_backbones::{
+    DefaultWeights, EfficientNetLite0, Fit, RgbFrame, ScratchCnn, ScratchCnnConfig, TextEncoder,
+    VisionBackbone, frames_to_tensor,
+};
+
+struct Bench {
+    full: bool,
+}
+
+impl Bench {
+    /// Median and 90th percentile of `f` in ms.
+    fn time(&self, label: &str, mut f: impl FnMut()) -> f64 {
+        let (warmup, budget, min_iters) = if self.full {
+            (3, Duration::from_secs(3), 15)
+        } else {
+            (0, Duration::ZERO, 1)
+        };
+        for _ in 0..warmup {
+            f();
+        }
+        let mut samples = Vec::new();
+        let start = Instant::now();
+        while samples.len() < min_iters || start.elapsed() < budget {
+            let t = Instant::now();
+            f();
+            samples.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        samples.sort_by(f64::total_cmp);
+        let median = samples[samples.len() / 2];
+        let p90 = samples[(samples.len() * 9 / 10).min(samples.len() - 1)];
+        println!(
+            "| {label} | {median:.2} | {p90:.2} | {:.0} | {} |",
+            1e3 / median,
+            samples.len()
+        );
+        median
+    }
+}
+
+/// The 16 depthwise convs of EfficientNet-Lite0 at 128 px input: (channels, kernel, stride, side).
+fn depthwise_layers(input: usize) -> Vec<(usize, usize, usize, usize)> {
+    let stages = [
+        (1, 3, 1, 1, 32, 16),
+        (2, 3, 2, 6, 16, 24),
+        (2, 5, 2, 6, 24, 40),
+        (3, 3, 2, 6, 40, 80),
+        (3, 5, 1, 6, 80, 112),
+        (4, 5, 2, 6, 112, 192),
+        (1, 3, 1, 6, 192, 320),
+    ];
+    let mut side = input / 2;
+    let mut out = Vec::new();
+    for (repeats, k, stride, expand, cin, cout) in stages {
+        for r in 0..repeats {
+            let (cin, stride) = if r == 0 { (cin, stride) } else { (cout, 1) };
+            out.push((cin * expand, k, stride, side));
+            side = side.div_ceil(stride);
+        }
+    }
+    out
+}
+
+fn main() {
+    let full = std::env::args().any(|a| a == "--bench");
+    let b = Bench { full };
+    let dev = Device::Cpu;
+    println!(
+        "fiveshot-backbones encode latency ({} mode, {} rayon threads)\n",
+        if full { "bench" } else { "smoke" },
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    );
+    println!("| case | median ms | p90 ms | Hz | runs |\n|---|---|---|---|---|");
+
+    // Depthwise convs: fused NHWC kernel vs candle's grouped conv2d, summed over the network.
+    for batch in [1, 2] {
+        let layers: Vec<(DepthwiseConv, Tensor)> = depthwise_layers(128)
+            .into_iter()
+            .map(|(c, k, s, side)| {
+                let w = Tensor::randn(0f32, 1f32, (c, 1, k, k), &dev).unwrap();
+                let bias = Tensor::zeros(c, DType::F32, &dev).unwrap();
+                let x = Tensor::randn(0f32, 1f32, (batch, side, side, c), &dev).unwrap();
+                (DepthwiseConv::new(w, bias, s, true).unwrap(), x)
+            })
+            .collect();
+        b.time(&format!("16 depthwise convs @128 px, B={batch}, fused NHWC"), || {
+            for (conv, x) in &layers {
+                conv.forward(x).unwrap();
+            }
+        });
+        b.time(&format!("16 depthwise convs @128 px, B={batch}, candle grouped conv2d"), || {
+            for (conv, x) in &layers {
+                conv.forward_grouped(x).unwrap();
+            }
+        });
+    }
+
+    match DefaultWeights::find(None) {
+        Ok(paths) => {
+            let weights = Weights::load(&paths.efficientnet, &dev).unwrap();
+            let sizes: &[usize] = if full { &[96, 128, 160, 224] } else { &[128] };
+            for &size in sizes {
+                let model = EfficientNetLite0::from_weights(&weights, size).unwrap();
+                for batch in [1, 2] {
+                    let x = Tensor::rand(0f32, 1f32, (batch, 3, size, size), &dev).unwrap();
+                    b.time(
+                        &format!("EfficientNet-Lite0 encode {size} px, B={batch} ({} tokens)", model.num_tokens()),
+                        || {
+                            model.encode(&x).unwrap();
+                        },
+                    );
+                }
+            }
+            // Frame preparation: two 640x480 RGB u8 frames -> [2, 3, 128, 128].
+            let frame = vec![127u8; 640 * 480 * 3];
+            let frames = [RgbFrame { data: &frame, width: 640, height: 480 }; 2];
+            b.time("resize 2 x 640x480 RGB u8 -> 128 px", || {
+                frames_to_tensor(&frames, 128, Fit::Stretch, &dev).unwrap();
+            });
+            let small = vec![127u8; 128 * 128 * 3];
+            let small = [RgbFrame { data: &small, width: 128, height: 128 }; 2];
+            b.time("resize 2 x 128x128 RGB u8 -> 128 px", || {
+                frames_to_tensor(&small, 128, Fit::Stretch, &dev).unwrap();
+            });
+            let minilm = fiveshot_backbones::MiniLm::load(&paths.minilm_dir, &dev).unwrap();
+            b.time("MiniLM embed 1 instruction (once per episode)", || {
+                minilm.embed(&["pick up the red cube and place it in the bowl"]).unwrap();
+            });
+        }
+        Err(e) => println!("\n(EfficientNet/MiniLM skipped: {e})"),
+    }
+
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+    let scratch = ScratchCnn::new(vb, ScratchCnnConfig::default()).unwrap();
+    for batch in [1, 2] {
+        let x = Tensor::rand(0f32, 1f32, (batch, 3, 128, 128), &dev).unwrap();
+        b.time(&format!("ScratchCnn (default cfg) forward 128 px, B={batch}"), || {
+            scratch.encode(&x).unwrap();
+        });
+    }
+}
