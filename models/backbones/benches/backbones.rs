@@ -52,8 +52,9 @@ impl Bench {
     }
 }
 
-/// The 16 depthwise convs of EfficientNet-Lite0 at 128 px input: (channels, kernel, stride, side).
-fn depthwise_layers(input: usize) -> Vec<(usize, usize, usize, usize)> {
+/// The 16 blocks of EfficientNet-Lite0 at `input` px: (depthwise channels, kernel, stride,
+/// input side, block input channels, block output channels).
+fn depthwise_layers(input: usize) -> Vec<(usize, usize, usize, usize, usize, usize)> {
     let stages = [
         (1, 3, 1, 1, 32, 16),
         (2, 3, 2, 6, 16, 24),
@@ -68,11 +69,39 @@ fn depthwise_layers(input: usize) -> Vec<(usize, usize, usize, usize)> {
     for (repeats, k, stride, expand, cin, cout) in stages {
         for r in 0..repeats {
             let (cin, stride) = if r == 0 { (cin, stride) } else { (cout, 1) };
-            out.push((cin * expand, k, stride, side));
+            out.push((cin * expand, k, stride, side, cin, cout));
             side = side.div_ceil(stride);
         }
     }
     out
+}
+
+/// Random stand-in for the policy heads, to size a whole step (not a model).
+struct StandInHead {
+    proj: Tensor,
+    queries: Tensor,
+    w1: Tensor,
+    w2: Tensor,
+}
+
+impl StandInHead {
+    fn new(dev: &Device) -> Self {
+        let r = |shape: (usize, usize)| Tensor::randn(0f32, 0.02f32, shape, dev).unwrap();
+        Self {
+            proj: r((1280, 256)),
+            queries: r((8, 256)),
+            w1: r((8 * 256, 256)),
+            w2: r((256, 7)),
+        }
+    }
+
+    fn forward(&self, tokens: &Tensor) -> candle_core::Result<Tensor> {
+        let (b, n, c) = tokens.dims3()?;
+        let kv = tokens.reshape((b * n, c))?.matmul(&self.proj)?; // both cameras' tokens
+        let att = candle_nn::ops::softmax_last_dim(&(self.queries.matmul(&kv.t()?)? / 16.0)?)?;
+        let pooled = att.matmul(&kv)?.reshape((1, 8 * 256))?;
+        pooled.matmul(&self.w1)?.relu()?.matmul(&self.w2)
+    }
 }
 
 fn main() {
@@ -90,7 +119,7 @@ fn main() {
     for batch in [1, 2] {
         let layers: Vec<(DepthwiseConv, Tensor)> = depthwise_layers(128)
             .into_iter()
-            .map(|(c, k, s, side)| {
+            .map(|(c, k, s, side, _, _)| {
                 let w = Tensor::randn(0f32, 1f32, (c, 1, k, k), &dev).unwrap();
                 let bias = Tensor::zeros(c, DType::F32, &dev).unwrap();
                 let x = Tensor::randn(0f32, 1f32, (batch, side, side, c), &dev).unwrap();
@@ -102,9 +131,46 @@ fn main() {
                 conv.forward(x).unwrap();
             }
         });
+        let single: Vec<DepthwiseConv> =
+            layers.iter().map(|(c, _)| c.clone().with_max_threads(1)).collect();
+        b.time(&format!("16 depthwise convs @128 px, B={batch}, fused NHWC, 1 thread"), || {
+            for (conv, (_, x)) in single.iter().zip(&layers) {
+                conv.forward(x).unwrap();
+            }
+        });
         b.time(&format!("16 depthwise convs @128 px, B={batch}, candle grouped conv2d"), || {
             for (conv, x) in &layers {
                 conv.forward_grouped(x).unwrap();
+            }
+        });
+    }
+
+    // The other parts of EfficientNet-Lite0 at 128 px, B=2: the stem conv and the 1x1 convs
+    // (matrix products over [B*H*W, C]), to see where a step's time goes.
+    {
+        let x = Tensor::rand(0f32, 1f32, (2, 3, 129, 129), &dev).unwrap();
+        let w = Tensor::randn(0f32, 1f32, (32, 3, 3, 3), &dev).unwrap();
+        b.time("stem 3x3/2 conv (candle conv2d) @128 px, B=2", || {
+            x.conv2d(&w, 0, 2, 1, 1).unwrap();
+        });
+        let mut mats = Vec::new();
+        let pair = |m: usize, k: usize, n: usize| {
+            (
+                Tensor::rand(0f32, 1f32, (m, k), &dev).unwrap(),
+                Tensor::randn(0f32, 1f32, (k, n), &dev).unwrap(),
+            )
+        };
+        for (mid, _k, s, side, cin, cout) in depthwise_layers(128) {
+            if mid != cin {
+                mats.push(pair(2 * side * side, cin, mid)); // expand
+            }
+            let out_side = side.div_ceil(s);
+            mats.push(pair(2 * out_side * out_side, mid, cout)); // project
+        }
+        mats.push(pair(2 * 16, 320, 1280)); // head
+        b.time(&format!("{} 1x1 convs as matmuls @128 px, B=2", mats.len()), || {
+            for (a, w) in &mats {
+                a.matmul(w).unwrap();
             }
         });
     }
@@ -125,6 +191,18 @@ fn main() {
                     );
                 }
             }
+            // A policy step's vision part: both cameras (B=2) at the default size, then a
+            // stand-in for the Stage II heads (projection to 256, 8-query cross-attention over
+            // the 32 tokens, MLP to a 7-d action). The real heads live in fiveshot-models.
+            let model = EfficientNetLite0::from_weights(&weights, 128).unwrap();
+            let head = StandInHead::new(&dev);
+            let frame = vec![127u8; 128 * 128 * 3];
+            let cams = [RgbFrame { data: &frame, width: 128, height: 128 }; 2];
+            b.time("policy step stand-in: 2 x 128x128 frames -> resize -> encode B=2 -> head", || {
+                let x = frames_to_tensor(&cams, 128, Fit::Stretch, &dev).unwrap();
+                let tokens = model.encode(&x).unwrap();
+                head.forward(&tokens).unwrap();
+            });
             // Frame preparation: two 640x480 RGB u8 frames -> [2, 3, 128, 128].
             let frame = vec![127u8; 640 * 480 * 3];
             let frames = [RgbFrame { data: &frame, width: 640, height: 480 }; 2];

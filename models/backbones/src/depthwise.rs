@@ -29,6 +29,7 @@ pub struct DepthwiseConv {
     kernel: usize,
     stride: usize,
     relu6: bool,
+    max_threads: usize,
 }
 
 impl DepthwiseConv {
@@ -50,7 +51,14 @@ impl DepthwiseConv {
             kernel: k,
             stride,
             relu6,
+            max_threads: usize::MAX,
         })
+    }
+
+    /// Caps the threads the CPU path splits large convs over (default: all cores).
+    pub fn with_max_threads(mut self, max_threads: usize) -> Self {
+        self.max_threads = max_threads.max(1);
+        self
     }
 
     /// Forward through candle's grouped conv (the reference, and the path on GPUs).
@@ -113,43 +121,162 @@ impl CustomOp3 for DepthwiseConv {
         }
         let (oh, top, _) = same_padding(h, k, self.stride);
         let (ow, left, _) = same_padding(w, k, self.stride);
+        let geom = Geometry {
+            h,
+            w,
+            c,
+            k,
+            stride: self.stride,
+            top,
+            left,
+            oh,
+            ow,
+            relu6: self.relu6,
+        };
         let mut out = vec![0f32; b * oh * ow * c];
-        for (bi, out_b) in out.chunks_exact_mut(oh * ow * c).enumerate() {
+        // Output rows (batch x oh) split over the cores when there is enough work: gemm already
+        // uses every core for the 1x1 convs, this keeps the depthwise part from being serial.
+        let rows = b * oh;
+        let threads = if rows * ow * c * k * k >= PARALLEL_MIN_MACS {
+            std::thread::available_parallelism()
+                .map_or(1, |n| n.get())
+                .min(rows)
+                .min(self.max_threads)
+        } else {
+            1
+        };
+        let per = rows.div_ceil(threads.max(1));
+        std::thread::scope(|scope| {
+            let mut rest: &mut [f32] = &mut out;
+            let mut first = 0;
+            let mut handles = Vec::new();
+            while first < rows {
+                let n = per.min(rows - first);
+                let (chunk, tail) = rest.split_at_mut(n * ow * c);
+                rest = tail;
+                let range = first..first + n;
+                if first + n < rows {
+                    handles.push(scope.spawn(move || geom.rows(x, wt, bias, range, chunk)));
+                } else {
+                    geom.rows(x, wt, bias, range, chunk);
+                }
+                first += n;
+            }
+            for handle in handles {
+                // A panic in a worker is a bug in `rows`; surface it here.
+                if let Err(e) = handle.join() {
+                    std::panic::resume_unwind(e);
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, oh, ow, c))))
+    }
+}
+
+/// Below this many multiply-adds one core does the whole depthwise conv (thread start-up would
+/// cost more than it saves).
+const PARALLEL_MIN_MACS: usize = 1 << 18;
+
+#[derive(Debug, Clone, Copy)]
+struct Geometry {
+    h: usize,
+    w: usize,
+    c: usize,
+    k: usize,
+    stride: usize,
+    top: usize,
+    left: usize,
+    oh: usize,
+    ow: usize,
+    relu6: bool,
+}
+
+impl Geometry {
+    /// Computes output rows `rows` (indices over batch x oh) into `out` (those rows only).
+    fn rows(&self, x: &[f32], wt: &[f32], bias: &[f32], rows: std::ops::Range<usize>, out: &mut [f32]) {
+        let Geometry { h, w, c, k, stride, top, left, oh, ow, relu6 } = *self;
+        for (row, out_row) in rows.zip(out.chunks_exact_mut(ow * c)) {
+            let (bi, oy) = (row / oh, row % oh);
             let x_b = &x[bi * h * w * c..(bi + 1) * h * w * c];
-            for oy in 0..oh {
-                for ox in 0..ow {
-                    let acc = &mut out_b[(oy * ow + ox) * c..(oy * ow + ox + 1) * c];
-                    acc.copy_from_slice(bias);
-                    for ky in 0..k {
-                        let Some(iy) = (oy * self.stride + ky).checked_sub(top) else {
+            for (ox, acc) in out_row.chunks_exact_mut(c).enumerate() {
+                acc.copy_from_slice(bias);
+                for ky in 0..k {
+                    let Some(iy) = (oy * stride + ky).checked_sub(top) else {
+                        continue;
+                    };
+                    if iy >= h {
+                        continue;
+                    }
+                    for kx in 0..k {
+                        let Some(ix) = (ox * stride + kx).checked_sub(left) else {
                             continue;
                         };
-                        if iy >= h {
+                        if ix >= w {
                             continue;
                         }
-                        for kx in 0..k {
-                            let Some(ix) = (ox * self.stride + kx).checked_sub(left) else {
-                                continue;
-                            };
-                            if ix >= w {
-                                continue;
-                            }
-                            let xs = &x_b[(iy * w + ix) * c..(iy * w + ix + 1) * c];
-                            let ws = &wt[(ky * k + kx) * c..(ky * k + kx + 1) * c];
-                            for ((a, xv), wv) in acc.iter_mut().zip(xs).zip(ws) {
-                                *a += xv * wv;
-                            }
+                        let xs = &x_b[(iy * w + ix) * c..(iy * w + ix + 1) * c];
+                        let ws = &wt[(ky * k + kx) * c..(ky * k + kx + 1) * c];
+                        for ((a, xv), wv) in acc.iter_mut().zip(xs).zip(ws) {
+                            *a += xv * wv;
                         }
                     }
-                    if self.relu6 {
-                        for a in acc.iter_mut() {
-                            *a = a.clamp(0.0, 6.0);
-                        }
+                }
+                if relu6 {
+                    for a in acc.iter_mut() {
+                        *a = a.clamp(0.0, 6.0);
                     }
                 }
             }
         }
-        Ok((CpuStorage::F32(out), Shape::from((b, oh, ow, c))))
+    }
+}
+
+/// `x + bias` (bias over the last axis), optionally clamped to 0..6, in one pass: after a 1x1
+/// conv as a matrix product this replaces candle's `broadcast_add` + `clamp` (three passes, two
+/// of them over a broadcast scalar).
+#[derive(Debug, Clone, Copy)]
+pub struct BiasAct {
+    pub relu6: bool,
+}
+
+impl BiasAct {
+    /// Applies it; `x`: `[..., C]`, `bias`: `[C]`. Non-CPU devices use candle ops.
+    pub fn forward(self, x: &Tensor, bias: &Tensor) -> Result<Tensor> {
+        if x.device().is_cpu() {
+            x.contiguous()?.apply_op2_no_bwd(&bias.contiguous()?, &self)
+        } else {
+            let y = x.broadcast_add(bias)?;
+            if self.relu6 { y.clamp(0f32, 6f32) } else { Ok(y) }
+        }
+    }
+}
+
+impl candle_core::CustomOp2 for BiasAct {
+    fn name(&self) -> &'static str {
+        "bias-relu6"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(x), CpuStorage::F32(bias)) = (s1, s2) else {
+            bail!("bias-relu6: f32 only")
+        };
+        let (Some((x0, x1)), Some((b0, b1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+            bail!("bias-relu6: inputs must be contiguous")
+        };
+        let (x, bias) = (&x[x0..x1], &bias[b0..b1]);
+        let c = bias.len();
+        if c == 0 || l1.shape().dims().last() != Some(&c) {
+            bail!("bias-relu6: bias of {c} does not match {:?}", l1.shape());
+        }
+        let mut out = Vec::with_capacity(x.len());
+        for row in x.chunks_exact(c) {
+            if self.relu6 {
+                out.extend(row.iter().zip(bias).map(|(v, b)| (v + b).clamp(0.0, 6.0)));
+            } else {
+                out.extend(row.iter().zip(bias).map(|(v, b)| v + b));
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }
 
@@ -169,12 +296,17 @@ mod tests {
     #[test]
     fn fused_cpu_path_equals_candle_grouped_conv() -> Result<()> {
         let dev = Device::Cpu;
-        for (k, stride, h, w) in [(3, 1, 8, 8), (3, 2, 8, 8), (5, 2, 9, 7), (5, 1, 6, 5)] {
-            let c = 13;
+        // The last two are big enough to be split over threads.
+        for (k, stride, h, w, c) in [(3, 1, 8, 8, 13), (3, 2, 8, 8, 13), (5, 2, 9, 7, 13), (5, 1, 6, 5, 13), (3, 1, 32, 32, 96), (5, 2, 33, 31, 40)] {
             let x = Tensor::randn(0f32, 1f32, (2, h, w, c), &dev)?;
             let weight = Tensor::randn(0f32, 1f32, (c, 1, k, k), &dev)?;
             let bias = Tensor::randn(0f32, 1f32, c, &dev)?;
             for relu6 in [false, true] {
+                let act = BiasAct { relu6 }.forward(&x, &bias)?;
+                let want = x.broadcast_add(&bias)?;
+                let want = if relu6 { want.clamp(0f32, 6f32)? } else { want };
+                let diff = (act - want)?.abs()?.max_all()?.to_scalar::<f32>()?;
+                assert!(diff < 1e-6, "bias-relu6: {diff}");
                 let conv = DepthwiseConv::new(weight.clone(), bias.clone(), stride, relu6)?;
                 let fast = conv.forward(&x)?;
                 let slow = conv.forward_grouped(&x)?;

@@ -14,7 +14,7 @@ use std::path::Path;
 
 use candle_core::{Device, Module, Tensor};
 
-use crate::depthwise::{DepthwiseConv, same_padding};
+use crate::depthwise::{BiasAct, DepthwiseConv, same_padding};
 use crate::error::{Error, Result};
 use crate::weights::Weights;
 use crate::{DEFAULT_INPUT_SIZE, VisionBackbone};
@@ -48,12 +48,8 @@ struct Pointwise {
 impl Pointwise {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let (b, h, w, c) = x.dims4()?;
-        let y = x
-            .reshape((b * h * w, c))?
-            .matmul(&self.weight_t)?
-            .broadcast_add(&self.bias)?;
-        let y = if self.relu6 { y.clamp(0f32, 6f32)? } else { y };
-        y.reshape((b, h, w, ()))
+        let y = x.reshape((b * h * w, c))?.matmul(&self.weight_t)?;
+        BiasAct { relu6: self.relu6 }.forward(&y, &self.bias)?.reshape((b, h, w, ()))
     }
 }
 
