@@ -126,15 +126,15 @@ fn main() {
                 (DepthwiseConv::new(w, bias, s, true).unwrap(), x)
             })
             .collect();
-        b.time(&format!("16 depthwise convs @128 px, B={batch}, fused NHWC"), || {
+        b.time(&format!("16 depthwise convs @128 px, B={batch}, fused NHWC (1 thread, default)"), || {
             for (conv, x) in &layers {
                 conv.forward(x).unwrap();
             }
         });
-        let single: Vec<DepthwiseConv> =
-            layers.iter().map(|(c, _)| c.clone().with_max_threads(1)).collect();
-        b.time(&format!("16 depthwise convs @128 px, B={batch}, fused NHWC, 1 thread"), || {
-            for (conv, (_, x)) in single.iter().zip(&layers) {
+        let two: Vec<DepthwiseConv> =
+            layers.iter().map(|(c, _)| c.clone().with_max_threads(2)).collect();
+        b.time(&format!("16 depthwise convs @128 px, B={batch}, fused NHWC, 2 threads"), || {
+            for (conv, (_, x)) in two.iter().zip(&layers) {
                 conv.forward(x).unwrap();
             }
         });
@@ -194,15 +194,20 @@ fn main() {
             // A policy step's vision part: both cameras (B=2) at the default size, then a
             // stand-in for the Stage II heads (projection to 256, 8-query cross-attention over
             // the 32 tokens, MLP to a 7-d action). The real heads live in fiveshot-models.
-            let model = EfficientNetLite0::from_weights(&weights, 128).unwrap();
             let head = StandInHead::new(&dev);
             let frame = vec![127u8; 128 * 128 * 3];
             let cams = [RgbFrame { data: &frame, width: 128, height: 128 }; 2];
-            b.time("policy step stand-in: 2 x 128x128 frames -> resize -> encode B=2 -> head", || {
-                let x = frames_to_tensor(&cams, 128, Fit::Stretch, &dev).unwrap();
-                let tokens = model.encode(&x).unwrap();
-                head.forward(&tokens).unwrap();
-            });
+            for size in [96, 128] {
+                let model = EfficientNetLite0::from_weights(&weights, size).unwrap();
+                b.time(
+                    &format!("policy step stand-in: 2 x 128x128 frames -> {size} px -> encode B=2 -> head"),
+                    || {
+                        let x = frames_to_tensor(&cams, size, Fit::Stretch, &dev).unwrap();
+                        let tokens = model.encode(&x).unwrap();
+                        head.forward(&tokens).unwrap();
+                    },
+                );
+            }
             // Frame preparation: two 640x480 RGB u8 frames -> [2, 3, 128, 128].
             let frame = vec![127u8; 640 * 480 * 3];
             let frames = [RgbFrame { data: &frame, width: 640, height: 480 }; 2];
@@ -225,9 +230,10 @@ fn main() {
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
     let scratch = ScratchCnn::new(vb, ScratchCnnConfig::default()).unwrap();
+    let s = scratch.input_size();
     for batch in [1, 2] {
-        let x = Tensor::rand(0f32, 1f32, (batch, 3, 128, 128), &dev).unwrap();
-        b.time(&format!("ScratchCnn (default cfg) forward 128 px, B={batch}"), || {
+        let x = Tensor::rand(0f32, 1f32, (batch, 3, s, s), &dev).unwrap();
+        b.time(&format!("ScratchCnn (default cfg) forward {s} px, B={batch}"), || {
             scratch.encode(&x).unwrap();
         });
     }

@@ -51,11 +51,13 @@ impl DepthwiseConv {
             kernel: k,
             stride,
             relu6,
-            max_threads: usize::MAX,
+            max_threads: 1,
         })
     }
 
-    /// Caps the threads the CPU path splits large convs over (default: all cores).
+    /// Lets the CPU path split large convs over up to `max_threads` cores (default 1: on our
+    /// shared 2-core machines two threads were 2x slower, competing with gemm's own threads and
+    /// other processes; see docs/BACKBONES.md).
     pub fn with_max_threads(mut self, max_threads: usize) -> Self {
         self.max_threads = max_threads.max(1);
         self
@@ -134,8 +136,7 @@ impl CustomOp3 for DepthwiseConv {
             relu6: self.relu6,
         };
         let mut out = vec![0f32; b * oh * ow * c];
-        // Output rows (batch x oh) split over the cores when there is enough work: gemm already
-        // uses every core for the 1x1 convs, this keeps the depthwise part from being serial.
+        // Output rows (batch x oh) may be split over cores when there is enough work.
         let rows = b * oh;
         let threads = if rows * ow * c * k * k >= PARALLEL_MIN_MACS {
             std::thread::available_parallelism()
@@ -307,7 +308,8 @@ mod tests {
                 let want = if relu6 { want.clamp(0f32, 6f32)? } else { want };
                 let diff = (act - want)?.abs()?.max_all()?.to_scalar::<f32>()?;
                 assert!(diff < 1e-6, "bias-relu6: {diff}");
-                let conv = DepthwiseConv::new(weight.clone(), bias.clone(), stride, relu6)?;
+                let conv = DepthwiseConv::new(weight.clone(), bias.clone(), stride, relu6)?
+                    .with_max_threads(3);
                 let fast = conv.forward(&x)?;
                 let slow = conv.forward_grouped(&x)?;
                 assert_eq!(fast.dims(), slow.dims());

@@ -22,10 +22,11 @@ pub struct ScratchCnnConfig {
 }
 
 impl Default for ScratchCnnConfig {
-    /// 128 px, five stages to 4x4 = 16 tokens of width 256 (the EfficientNet token grid).
+    /// The default input size (96 px), five stages to 3x3 = 9 tokens of width 256: the
+    /// EfficientNet token grid.
     fn default() -> Self {
         Self {
-            input_size: 128,
+            input_size: crate::DEFAULT_INPUT_SIZE,
             channels: vec![32, 64, 128, 256, 256],
             groups: 8,
         }

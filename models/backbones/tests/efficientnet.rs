@@ -50,7 +50,8 @@ fn tokens_at_128_px_match_pytorch_features() {
     let Some(weights) = common::default_weights("tokens_at_128_px_match_pytorch_features") else {
         return;
     };
-    let model = EfficientNetLite0::load(&weights.efficientnet, &Device::Cpu).unwrap();
+    let w = Weights::load(&weights.efficientnet, &Device::Cpu).unwrap();
+    let model = EfficientNetLite0::from_weights(&w, 128).unwrap();
     assert_eq!((model.input_size(), model.num_tokens(), model.token_dim()), (128, 16, 1280));
     let reference = common::read_json("efficientnet_lite0_reference.json");
     let mut worst_input = 0f32;
@@ -90,15 +91,18 @@ fn batch_of_two_equals_two_single_encodes() {
         return;
     };
     let model = EfficientNetLite0::load(&weights.efficientnet, &Device::Cpu).unwrap();
-    let a = image_tensor("chelsea_224.png", 128);
-    let b = image_tensor("coffee_224.png", 128);
+    let s = model.input_size();
+    assert_eq!(s, fiveshot_backbones::DEFAULT_INPUT_SIZE);
+    assert_eq!(model.num_tokens(), (s / 32) * (s / 32));
+    let a = image_tensor("chelsea_224.png", s);
+    let b = image_tensor("coffee_224.png", s);
     let both = model.encode(&Tensor::cat(&[&a, &b], 0).unwrap()).unwrap();
     let single = Tensor::cat(&[model.encode(&a).unwrap(), model.encode(&b).unwrap()], 0).unwrap();
     let diff = (both - single).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
     assert!(diff < 1e-4, "{diff}");
     // Wrong input size is refused rather than giving another number of tokens.
-    let err = model.encode(&image_tensor("coffee_224.png", 96)).unwrap_err().to_string();
-    assert!(err.contains("128x128"), "{err}");
+    let err = model.encode(&image_tensor("coffee_224.png", s + 32)).unwrap_err().to_string();
+    assert!(err.contains(&format!("{s}x{s}")), "{err}");
 }
 
 #[test]
