@@ -22,7 +22,9 @@ pub fn pose_from_array(p: &[f64; 7]) -> Isometry3<f64> {
 
 /// One recorded action step (`[x y z qx qy qz qw gripper]`, absolute) relative to `tcp`.
 pub fn encode_action(tcp: &Isometry3<f64>, step: &[f64; 8]) -> [f64; ACTION_DIM] {
-    let target = pose_from_array(&[step[0], step[1], step[2], step[3], step[4], step[5], step[6]]);
+    let target = pose_from_array(&[
+        step[0], step[1], step[2], step[3], step[4], step[5], step[6],
+    ]);
     let dp = target.translation.vector - tcp.translation.vector;
     let dr = (tcp.rotation.inverse() * target.rotation).scaled_axis();
     [dp.x, dp.y, dp.z, dr.x, dr.y, dr.z, step[7]]
@@ -45,7 +47,14 @@ pub fn proprio(joints: &[f64], tcp: &Isometry3<f64>, gripper_m: f64) -> [f64; PR
     v[6..9].copy_from_slice(&[t.x, t.y, t.z]);
     let m: Rotation3<f64> = tcp.rotation.to_rotation_matrix();
     let m = m.matrix();
-    v[9..15].copy_from_slice(&[m[(0, 0)], m[(1, 0)], m[(2, 0)], m[(0, 1)], m[(1, 1)], m[(2, 1)]]);
+    v[9..15].copy_from_slice(&[
+        m[(0, 0)],
+        m[(1, 0)],
+        m[(2, 0)],
+        m[(0, 1)],
+        m[(1, 1)],
+        m[(2, 1)],
+    ]);
     v[15] = gripper_m;
     v
 }
@@ -85,7 +94,8 @@ mod tests {
 
     #[test]
     fn proprio_layout() {
-        let tcp = Isometry3::from_parts(Translation3::new(0.3, 0.0, 0.2), UnitQuaternion::identity());
+        let tcp =
+            Isometry3::from_parts(Translation3::new(0.3, 0.0, 0.2), UnitQuaternion::identity());
         let p = proprio(&[0.1, 0.2, 0.3, 0.4, 0.5, 0.6], &tcp, 0.05);
         assert_eq!(&p[..6], &[0.1, 0.2, 0.3, 0.4, 0.5, 0.6]);
         assert_eq!(&p[6..9], &[0.3, 0.0, 0.2]);

@@ -30,10 +30,9 @@ pub struct Corpus {
 impl Corpus {
     fn text_for(&self, e: usize, device: &Device) -> Result<Tensor> {
         let instruction = &self.episodes[e].instruction;
-        let v = self
-            .text
-            .get(instruction)
-            .ok_or_else(|| candle_core::Error::Msg(format!("no embedding for instruction {instruction:?}")))?;
+        let v = self.text.get(instruction).ok_or_else(|| {
+            candle_core::Error::Msg(format!("no embedding for instruction {instruction:?}"))
+        })?;
         Tensor::new(v.as_slice(), device)
     }
 
@@ -44,15 +43,25 @@ impl Corpus {
 
     /// Normalisation statistics of every action step and proprio vector.
     pub fn fit_normalizers(&self) -> std::result::Result<(Normalizer, Normalizer), String> {
-        let actions = Normalizer::fit(
-            self.episodes.iter().flat_map(|e| e.actions.iter().flat_map(|chunk| chunk.iter().map(|a| a.as_slice()))),
+        let actions = Normalizer::fit(self.episodes.iter().flat_map(|e| {
+            e.actions
+                .iter()
+                .flat_map(|chunk| chunk.iter().map(|a| a.as_slice()))
+        }))?;
+        let proprio = Normalizer::fit(
+            self.episodes
+                .iter()
+                .flat_map(|e| e.proprio.iter().map(|p| p.as_slice())),
         )?;
-        let proprio = Normalizer::fit(self.episodes.iter().flat_map(|e| e.proprio.iter().map(|p| p.as_slice())))?;
         Ok((actions, proprio))
     }
 }
 
-fn chunk_tensor(chunk: &[[f64; crate::actions::ACTION_DIM]], norm: &Normalizer, device: &Device) -> Result<Tensor> {
+fn chunk_tensor(
+    chunk: &[[f64; crate::actions::ACTION_DIM]],
+    norm: &Normalizer,
+    device: &Device,
+) -> Result<Tensor> {
     let flat: Vec<f32> = chunk.iter().flat_map(|a| norm.normalize(a)).collect();
     Tensor::from_vec(flat, (chunk.len(), crate::actions::ACTION_DIM), device)
 }
@@ -71,12 +80,20 @@ impl<'a> Stage1Sampler<'a> {
         let mut index = Vec::new();
         for (e, ep) in corpus.episodes.iter().enumerate() {
             for k in 0..ep.len() {
-                if k + horizon < ep.len() && ep.action_valid[k].iter().all(|v| *v) && ep.actions[k].len() == horizon {
+                if k + horizon < ep.len()
+                    && ep.action_valid[k].iter().all(|v| *v)
+                    && ep.actions[k].len() == horizon
+                {
                     index.push((e, k));
                 }
             }
         }
-        Self { corpus, index, horizon, actions }
+        Self {
+            corpus,
+            index,
+            horizon,
+            actions,
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -95,7 +112,11 @@ impl<'a> Stage1Sampler<'a> {
             now.push(self.corpus.frame(e, k)?);
             fut.push(self.corpus.frame(e, k + self.horizon)?);
             text.push(self.corpus.text_for(e, device)?);
-            act.push(chunk_tensor(&self.corpus.episodes[e].actions[k], &self.actions, device)?);
+            act.push(chunk_tensor(
+                &self.corpus.episodes[e].actions[k],
+                &self.actions,
+                device,
+            )?);
         }
         Ok(SkillBatch {
             vision_now: Tensor::stack(&now, 0)?,
@@ -107,7 +128,9 @@ impl<'a> Stage1Sampler<'a> {
 
     /// A random batch of `b` samples.
     pub fn batch(&self, b: usize, rng: &mut ChaCha8Rng, device: &Device) -> Result<SkillBatch> {
-        let picks: Vec<usize> = (0..b).map(|_| rng.random_range(0..self.index.len())).collect();
+        let picks: Vec<usize> = (0..b)
+            .map(|_| rng.random_range(0..self.index.len()))
+            .collect();
         self.batch_of(&picks, device)
     }
 }
@@ -148,14 +171,26 @@ impl<'a> Stage2Sampler<'a> {
                     fut.push(corpus.frame(e, (k + horizon).min(last))?);
                     text.push(corpus.text_for(e, device)?);
                 }
-                let z: Vec<Vec<u32>> =
-                    enc.labels(&Tensor::stack(&now, 0)?, &Tensor::stack(&fut, 0)?, &Tensor::stack(&text, 0)?)?.to_vec2()?;
+                let z: Vec<Vec<u32>> = enc
+                    .labels(
+                        &Tensor::stack(&now, 0)?,
+                        &Tensor::stack(&fut, 0)?,
+                        &Tensor::stack(&text, 0)?,
+                    )?
+                    .to_vec2()?;
                 for (j, row) in z.iter().enumerate() {
                     labels[chunk_no * 64 + j] = [row[0], row.get(1).copied().unwrap_or(0)];
                 }
             }
         }
-        Ok(Self { corpus, index, labels, history, actions, proprio })
+        Ok(Self {
+            corpus,
+            index,
+            labels,
+            history,
+            actions,
+            proprio,
+        })
     }
 
     pub fn len(&self) -> usize {
@@ -187,29 +222,43 @@ impl<'a> Stage2Sampler<'a> {
             vision.push(ep.vision.get(idx)?);
             prop.extend(self.proprio.normalize(&ep.proprio[idx]));
         }
-        Ok((Tensor::stack(&vision, 0)?, Tensor::from_vec(prop, (self.history, crate::actions::PROPRIO_DIM), device)?))
+        Ok((
+            Tensor::stack(&vision, 0)?,
+            Tensor::from_vec(prop, (self.history, crate::actions::PROPRIO_DIM), device)?,
+        ))
     }
 
     pub fn batch_of(&self, picks: &[usize], device: &Device) -> Result<PolicyBatch> {
-        let (mut vis, mut prop, mut text, mut act, mut lab) = (vec![], vec![], vec![], vec![], vec![]);
+        let (mut vis, mut prop, mut text, mut act, mut lab) =
+            (vec![], vec![], vec![], vec![], vec![]);
         for &i in picks {
             let (e, k) = self.index[i];
             let (v, p) = self.history_at(e, k, device)?;
             vis.push(v);
             prop.push(p);
             text.push(self.corpus.text_for(e, device)?);
-            act.push(chunk_tensor(&self.corpus.episodes[e].actions[k], &self.actions, device)?);
+            act.push(chunk_tensor(
+                &self.corpus.episodes[e].actions[k],
+                &self.actions,
+                device,
+            )?);
             lab.extend(self.labels[i]);
         }
         Ok(PolicyBatch {
-            obs: Observation { vision: Tensor::stack(&vis, 0)?, text: Tensor::stack(&text, 0)?, proprio: Tensor::stack(&prop, 0)? },
+            obs: Observation {
+                vision: Tensor::stack(&vis, 0)?,
+                text: Tensor::stack(&text, 0)?,
+                proprio: Tensor::stack(&prop, 0)?,
+            },
             actions: Tensor::stack(&act, 0)?,
             labels: Tensor::from_vec(lab, (picks.len(), 2), device)?,
         })
     }
 
     pub fn batch(&self, b: usize, rng: &mut ChaCha8Rng, device: &Device) -> Result<PolicyBatch> {
-        let picks: Vec<usize> = (0..b).map(|_| rng.random_range(0..self.index.len())).collect();
+        let picks: Vec<usize> = (0..b)
+            .map(|_| rng.random_range(0..self.index.len()))
+            .collect();
         self.batch_of(&picks, device)
     }
 }

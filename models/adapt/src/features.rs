@@ -48,9 +48,15 @@ pub enum FeatureError {
     #[error("{path}: {message}")]
     Episode { path: PathBuf, message: String },
     #[error("{path}: {source}")]
-    Candle { path: PathBuf, source: candle_core::Error },
+    Candle {
+        path: PathBuf,
+        source: candle_core::Error,
+    },
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
 }
 
 /// Encodes both cameras of every sample (`batch` frames per backbone call).
@@ -60,19 +66,30 @@ pub fn encode_frames(
     batch: usize,
     device: &Device,
 ) -> Result<Tensor, FeatureError> {
-    let candle = |source| FeatureError::Candle { path: episode.path.clone(), source };
+    let candle = |source| FeatureError::Candle {
+        path: episode.path.clone(),
+        source,
+    };
     let mut frames: Vec<RgbFrame<'_>> = Vec::with_capacity(2 * episode.samples.len());
     for s in &episode.samples {
         for img in [&s.front, &s.wrist] {
-            frames.push(RgbFrame { data: img.as_raw(), width: img.width() as usize, height: img.height() as usize });
+            frames.push(RgbFrame {
+                data: img.as_raw(),
+                width: img.width() as usize,
+                height: img.height() as usize,
+            });
         }
     }
     if frames.is_empty() {
-        return Err(FeatureError::Episode { path: episode.path.clone(), message: "no aligned samples".into() });
+        return Err(FeatureError::Episode {
+            path: episode.path.clone(),
+            message: "no aligned samples".into(),
+        });
     }
     let mut out = Vec::new();
     for chunk in frames.chunks(batch.max(2)) {
-        let x = frames_to_tensor(chunk, backbone.input_size(), Fit::Stretch, device).map_err(candle)?;
+        let x =
+            frames_to_tensor(chunk, backbone.input_size(), Fit::Stretch, device).map_err(candle)?;
         out.push(backbone.encode(&x).map_err(candle)?);
     }
     let tokens = Tensor::cat(&out, 0).map_err(candle)?;
@@ -81,7 +98,14 @@ pub fn encode_frames(
 }
 
 /// Proprioception, actions and the TCP of every sample.
-fn state(episode: &Episode) -> (Vec<[f64; PROPRIO_DIM]>, Vec<Vec<[f64; ACTION_DIM]>>, Vec<Vec<bool>>, Vec<[f64; 7]>) {
+fn state(
+    episode: &Episode,
+) -> (
+    Vec<[f64; PROPRIO_DIM]>,
+    Vec<Vec<[f64; ACTION_DIM]>>,
+    Vec<Vec<bool>>,
+    Vec<[f64; 7]>,
+) {
     let mut p = Vec::new();
     let mut a = Vec::new();
     let mut v = Vec::new();
@@ -89,21 +113,35 @@ fn state(episode: &Episode) -> (Vec<[f64; PROPRIO_DIM]>, Vec<Vec<[f64; ACTION_DI
     for s in &episode.samples {
         let pose = pose_from_array(&s.tcp);
         p.push(proprio(&s.joint_positions, &pose, s.gripper_opening_m));
-        a.push(s.actions.iter().map(|step| encode_action(&pose, step)).collect());
+        a.push(
+            s.actions
+                .iter()
+                .map(|step| encode_action(&pose, step))
+                .collect(),
+        );
         v.push(s.action_valid.clone());
         tcp.push(s.tcp);
     }
     (p, a, v, tcp)
 }
 
-fn cache_path(cache_dir: &Path, episode: &Path, backbone: &dyn VisionBackbone) -> Result<PathBuf, FeatureError> {
-    let meta = std::fs::metadata(episode).map_err(|source| FeatureError::Io { path: episode.into(), source })?;
+fn cache_path(
+    cache_dir: &Path,
+    episode: &Path,
+    backbone: &dyn VisionBackbone,
+) -> Result<PathBuf, FeatureError> {
+    let meta = std::fs::metadata(episode).map_err(|source| FeatureError::Io {
+        path: episode.into(),
+        source,
+    })?;
     let mtime = meta
         .modified()
         .ok()
         .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
         .map_or(0, |d| d.as_secs());
-    let stem = episode.file_name().map_or_else(|| "episode".into(), |n| n.to_string_lossy().into_owned());
+    let stem = episode
+        .file_name()
+        .map_or_else(|| "episode".into(), |n| n.to_string_lossy().into_owned());
     Ok(cache_dir.join(format!(
         "{stem}.{}-{}px.{}-{mtime}.safetensors",
         backbone.name(),
@@ -119,26 +157,51 @@ pub fn episode_features(
     cache_dir: Option<&Path>,
     device: &Device,
 ) -> Result<EpisodeFeatures, FeatureError> {
-    let expected = (episode.samples.len(), 2, backbone.num_tokens(), backbone.token_dim());
+    let expected = (
+        episode.samples.len(),
+        2,
+        backbone.num_tokens(),
+        backbone.token_dim(),
+    );
     let cached = match cache_dir {
         Some(dir) => Some(cache_path(dir, &episode.path, backbone)?),
         None => None,
     };
     let from_cache = cached.as_ref().filter(|p| p.exists()).and_then(|p| {
-        candle_core::safetensors::load(p, device).ok().and_then(|mut m| m.remove("vision")).filter(|t| t.dims4().ok() == Some(expected))
+        candle_core::safetensors::load(p, device)
+            .ok()
+            .and_then(|mut m| m.remove("vision"))
+            .filter(|t| t.dims4().ok() == Some(expected))
     });
     let vision = match from_cache {
         Some(t) => t,
         None => {
-            let t = encode_frames(episode, backbone, 32, device)?.to_dtype(DType::F32).map_err(|source| FeatureError::Candle { path: episode.path.clone(), source })?;
+            let t = encode_frames(episode, backbone, 32, device)?
+                .to_dtype(DType::F32)
+                .map_err(|source| FeatureError::Candle {
+                    path: episode.path.clone(),
+                    source,
+                })?;
             if let Some(p) = &cached {
                 if let Some(dir) = p.parent() {
-                    std::fs::create_dir_all(dir).map_err(|source| FeatureError::Io { path: dir.into(), source })?;
+                    std::fs::create_dir_all(dir).map_err(|source| FeatureError::Io {
+                        path: dir.into(),
+                        source,
+                    })?;
                 }
                 let tmp = p.with_extension("tmp");
-                candle_core::safetensors::save(&std::collections::HashMap::from([("vision".to_string(), t.clone())]), &tmp)
-                    .map_err(|source| FeatureError::Candle { path: tmp.clone(), source })?;
-                std::fs::rename(&tmp, p).map_err(|source| FeatureError::Io { path: p.clone(), source })?;
+                candle_core::safetensors::save(
+                    &std::collections::HashMap::from([("vision".to_string(), t.clone())]),
+                    &tmp,
+                )
+                .map_err(|source| FeatureError::Candle {
+                    path: tmp.clone(),
+                    source,
+                })?;
+                std::fs::rename(&tmp, p).map_err(|source| FeatureError::Io {
+                    path: p.clone(),
+                    source,
+                })?;
             }
             t
         }
