@@ -37,6 +37,14 @@ enum Command {
         #[command(flatten)]
         sim: fiveshot_sim::SimArgs,
     },
+    /// The real UR3 over ROS 2 (Universal_Robots_ROS2_Driver, realsense-ros) on the bus, with
+    /// the same keys and motion layer as `fiveshot sim`.
+    Ur3 {
+        #[command(flatten)]
+        bus: BusArgs,
+        #[command(flatten)]
+        ur3: fiveshot_ur3::cli::Ur3Args,
+    },
     /// The task family: list the tasks, show one with its scene for a seed.
     Tasks {
         #[command(flatten)]
@@ -141,6 +149,7 @@ fn main() -> Result<()> {
             );
             Ok(())
         }
+        Command::Ur3 { bus, ur3 } => fiveshot_ur3::cli::main(&bus, &ur3),
         Command::Tasks { tasks, command } => Ok(fiveshot_tasks::cli::run_tasks(&tasks, &command)?),
         Command::Expert { bus, expert } => {
             let stop = fiveshot_bus::stop_on_signals()?;
