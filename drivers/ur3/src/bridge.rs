@@ -344,7 +344,16 @@ fn control_loop(
         {
             break;
         }
-        poll_robot(cfg, &lc.desc, &ur, &mut gripper, &mut out, &mut side, &last, now_s);
+        poll_robot(
+            cfg,
+            &lc.desc,
+            &ur,
+            &mut gripper,
+            &mut out,
+            &mut side,
+            &last,
+            now_s,
+        );
         let received: Vec<Target> = targets.drain()?.into_iter().map(|r| r.msg).collect();
         let output = control.cycle(now_s, &side.inputs, &received);
         if let Some(q) = output.command_rad
@@ -546,10 +555,7 @@ fn status(cfg: &BridgeConfig, side: &RobotSide, out: &CycleOutput, stamp_s: f64)
         motion_state: motion_state.into(),
         motion_enabled: out.ready.is_ok(),
         program_running: side.inputs.program_running.unwrap_or(false),
-        safety_mode: side
-            .safety_mode
-            .map_or("UNKNOWN", SafetyMode::name)
-            .into(),
+        safety_mode: side.safety_mode.map_or("UNKNOWN", SafetyMode::name).into(),
         speed_scaling: side.inputs.speed_scaling.unwrap_or(0.0),
         real_time_factor: 1.0,
     }
@@ -570,7 +576,11 @@ pub fn to_bus_image(camera: Camera, mut img: Image) -> Result<Image, String> {
             }
             img.encoding = "rgb8".into();
         }
-        other => return Err(format!("encoding {other:?}: set the camera to rgb8 or bgr8")),
+        other => {
+            return Err(format!(
+                "encoding {other:?}: set the camera to rgb8 or bgr8"
+            ));
+        }
     }
     img.header.frame_id = camera_frame_id(camera);
     Ok(img)

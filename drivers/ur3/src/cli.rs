@@ -5,7 +5,7 @@ use std::sync::atomic::AtomicBool;
 
 use fiveshot_bus::BusArgs;
 
-use crate::bridge::{BridgeError, RunReport};
+use crate::bridge::RunReport;
 use crate::config::BridgeConfig;
 
 /// Flags of `fiveshot ur3`.
@@ -28,14 +28,20 @@ pub fn run(
     bus_args: &BusArgs,
     args: &Ur3Args,
     stop: &AtomicBool,
-) -> Result<Option<RunReport>, BridgeError> {
+) -> anyhow::Result<Option<RunReport>> {
     let cfg = BridgeConfig::load(&args.config)?;
     if args.check {
-        let text = toml::to_string_pretty(&cfg).unwrap_or_default();
+        let text = toml::to_string_pretty(&cfg)
+            .map_err(|e| anyhow::anyhow!("printing {}: {e}", args.config.display()))?;
         println!("# {} (valid)\n{text}", args.config.display());
         return Ok(None);
     }
-    crate::bridge::run(bus_args, &cfg, stop, args.duration_s).map(Some)
+    Ok(Some(crate::bridge::run(
+        bus_args,
+        &cfg,
+        stop,
+        args.duration_s,
+    )?))
 }
 
 /// `fiveshot ur3` as the app runs it: stops on Ctrl-C / SIGTERM, prints the run report.

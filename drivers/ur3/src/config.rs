@@ -372,7 +372,9 @@ impl BridgeConfig {
                 if !(0..=17).contains(pin) {
                     return Err(invalid(
                         "gripper.pin",
-                        format!("{pin} is not a UR digital output (0-7 standard, 8-15 configurable, 16-17 tool)"),
+                        format!(
+                            "{pin} is not a UR digital output (0-7 standard, 8-15 configurable, 16-17 tool)"
+                        ),
                     ));
                 }
             }
@@ -423,6 +425,19 @@ mod tests {
         assert_eq!((ur3.model, ur3.rate_hz()), (RobotModel::Ur3, 125.0));
         let ur3e = BridgeConfig::load(&sample("ur3e.toml")).unwrap();
         assert_eq!((ur3e.model, ur3e.rate_hz()), (RobotModel::Ur3e, 500.0));
+    }
+
+    #[test]
+    fn resolved_config_round_trips_through_toml() {
+        for name in ["ur3.toml", "ur3e.toml"] {
+            let cfg = BridgeConfig::load(&sample(name)).unwrap();
+            let text = toml::to_string_pretty(&cfg).unwrap();
+            assert_eq!(
+                BridgeConfig::parse(&text, Path::new(name)).unwrap(),
+                cfg,
+                "{text}"
+            );
+        }
     }
 
     #[test]

@@ -359,11 +359,7 @@ impl Control {
             if now_s - self.last_refusal_event_s >= REFUSAL_EVENT_PERIOD_S {
                 self.last_refusal_event_s = now_s;
                 let mut event = reason.event(self.stamp(now_s), SafetyEvent::REJECTED);
-                event.message = format!(
-                    "{} target(s) refused: {}",
-                    targets.len(),
-                    event.message
-                );
+                event.message = format!("{} target(s) refused: {}", targets.len(), event.message);
                 events.push(event);
             }
         }
@@ -511,7 +507,11 @@ mod tests {
         for _ in 0..150 {
             rig.step_ready(&[moved_target(0.2)]);
         }
-        assert!((rig.q[0] - (HOME_JOINTS[0] + 0.2)).abs() < 1e-6, "{:?}", rig.q);
+        assert!(
+            (rig.q[0] - (HOME_JOINTS[0] + 0.2)).abs() < 1e-6,
+            "{:?}",
+            rig.q
+        );
     }
 
     #[test]
@@ -588,7 +588,10 @@ mod tests {
         let mut q = HOME_JOINTS;
         q[2] = 4.0; // elbow limit is pi
         let out = rig.step_ready(&[joint_target(q, "test")]);
-        assert!(out.events.iter().any(|e| e.rule == "out_of_limit"), "{out:?}");
+        assert!(
+            out.events.iter().any(|e| e.rule == "out_of_limit"),
+            "{out:?}"
+        );
         let mut q = HOME_JOINTS;
         q[1] = f64::NAN;
         let out = rig.step_ready(&[joint_target(q, "test")]);
@@ -606,9 +609,19 @@ mod tests {
         // Someone pushes the arm 0.5 rad.
         rig.q[3] += 0.5;
         let out = rig.step_ready(&[moved_target(0.3)]);
-        assert!(matches!(out.ready, Err(NotReady::TrackingError { joint: "wrist_1_joint", .. })));
+        assert!(matches!(
+            out.ready,
+            Err(NotReady::TrackingError {
+                joint: "wrist_1_joint",
+                ..
+            })
+        ));
         let out = rig.step_ready(&[]);
-        assert!(matches!(out.ready, Err(NotReady::Rearming { .. })), "{:?}", out.ready);
+        assert!(
+            matches!(out.ready, Err(NotReady::Rearming { .. })),
+            "{:?}",
+            out.ready
+        );
         for _ in 0..(TRACKING_ERROR_REARM_S * RATE_HZ) as usize {
             rig.step_ready(&[]);
         }

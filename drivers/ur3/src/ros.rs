@@ -93,12 +93,13 @@ impl std::fmt::Debug for RosNode {
 impl RosNode {
     /// A DDS participant in `domain_id` with one node `/<name>`.
     pub fn new(domain_id: u16, name: &str) -> Result<Self, RosError> {
-        let context = Context::with_options(ContextOptions::new().domain_id(domain_id)).map_err(
-            |e| RosError::Context {
-                domain_id,
-                reason: e.to_string(),
-            },
-        )?;
+        let context =
+            Context::with_options(ContextOptions::new().domain_id(domain_id)).map_err(|e| {
+                RosError::Context {
+                    domain_id,
+                    reason: e.to_string(),
+                }
+            })?;
         let node_err = |reason: String| RosError::Node {
             name: name.to_owned(),
             reason,
@@ -256,9 +257,7 @@ impl CameraTopics {
 }
 
 /// Takes every sample waiting in `sub`; read errors are returned after the good samples.
-pub fn take_all<M: DeserializeOwned + 'static>(
-    sub: &Subscription<M>,
-) -> (Vec<M>, Option<String>) {
+pub fn take_all<M: DeserializeOwned + 'static>(sub: &Subscription<M>) -> (Vec<M>, Option<String>) {
     let mut out = Vec::new();
     // Bounded: a flood cannot keep the control loop here.
     for _ in 0..256 {

@@ -69,7 +69,11 @@ fn assert_only_loopback() {
         .filter_map(|l| l.split(':').next())
         .map(str::trim)
         .collect();
-    assert_eq!(names, ["lo"], "not inside a loopback-only network namespace");
+    assert_eq!(
+        names,
+        ["lo"],
+        "not inside a loopback-only network namespace"
+    );
 }
 
 fn free_port() -> u16 {
@@ -217,16 +221,19 @@ fn fake_driver(controls: &Mutex<FakeControls>, log: &Mutex<FakeLog>, stop: &Atom
         let c = controls.lock().unwrap().clone();
         let state = (c.robot_mode, c.safety_mode, c.program_running);
         if published != Some(state) {
-            robot_mode.publish(RobotMode { mode: c.robot_mode }).unwrap();
+            robot_mode
+                .publish(RobotMode { mode: c.robot_mode })
+                .unwrap();
             safety_mode
                 .publish(SafetyMode {
                     mode: c.safety_mode,
                 })
                 .unwrap();
-            program.publish(Bool {
-                data: c.program_running,
-            })
-            .unwrap();
+            program
+                .publish(Bool {
+                    data: c.program_running,
+                })
+                .unwrap();
             published = Some(state);
         }
         while let Ok(Some((msg, _))) = commands.take() {
@@ -272,10 +279,11 @@ fn fake_driver(controls: &Mutex<FakeControls>, log: &Mutex<FakeLog>, stop: &Atom
                 .unwrap();
         }
         if tick % 10 == 0 {
-            speed.publish(Float64 {
-                data: c.speed_scaling,
-            })
-            .unwrap();
+            speed
+                .publish(Float64 {
+                    data: c.speed_scaling,
+                })
+                .unwrap();
         }
         if tick % 16 == 0 {
             for (image, info) in &cameras {
@@ -292,7 +300,8 @@ fn fake_driver(controls: &Mutex<FakeControls>, log: &Mutex<FakeLog>, stop: &Atom
                         data: vec![7; (w * h * 3) as usize],
                     })
                     .unwrap();
-                info.publish(CameraInfo::pinhole(header, w, h, 1.0)).unwrap();
+                info.publish(CameraInfo::pinhole(header, w, h, 1.0))
+                    .unwrap();
             }
         }
         tick += 1;
@@ -590,11 +599,18 @@ fn holds_when_the_robot_stops_executing_or_inputs_die() {
         std::thread::sleep(Duration::from_millis(600));
         let n = fake.log().commands;
         std::thread::sleep(Duration::from_millis(300));
-        assert_eq!(fake.log().commands, n, "still streaming after the targets died");
+        assert_eq!(
+            fake.log().commands,
+            n,
+            "still streaming after the targets died"
+        );
         assert!(t_last.elapsed() < Duration::from_secs(2));
         let events = client.events();
         assert!(events.iter().any(|e| e.rule == "watchdog"), "{events:?}");
-        assert!(max_diff(&fake.log().q, &far) > 0.1, "reached the target anyway");
+        assert!(
+            max_diff(&fake.log().q, &far) > 0.1,
+            "reached the target anyway"
+        );
     });
 }
 
@@ -616,11 +632,19 @@ fn limits_hold_and_speed_scaling_is_honoured() {
         client.stream(nan, Duration::from_millis(100));
         std::thread::sleep(Duration::from_millis(50));
         let events = client.events();
-        assert!(events.iter().any(|e| e.rule == "out_of_limit" && e.joint == "elbow_joint"), "{events:?}");
+        assert!(
+            events
+                .iter()
+                .any(|e| e.rule == "out_of_limit" && e.joint == "elbow_joint"),
+            "{events:?}"
+        );
         assert!(events.iter().any(|e| e.rule == "non_finite"), "{events:?}");
         let log = fake.log();
         assert_eq!(log.worst_limit_excess_rad, 0.0);
-        assert!(max_diff(&log.q, &HOME_JOINTS) < 1e-9, "moved on refused targets");
+        assert!(
+            max_diff(&log.q, &HOME_JOINTS) < 1e-9,
+            "moved on refused targets"
+        );
 
         // Half speed: the same move takes longer.
         let travel = |scaling: f64, sign: f64| {
@@ -631,7 +655,7 @@ fn limits_hold_and_speed_scaling_is_honoured() {
             goal[0] += sign * 1.0;
             client.stream(goal, Duration::from_millis(400));
             let moved = (fake.log().q[0] - q0[0]).abs();
-            client.stream(goal, Duration::from_millis(1500));
+            client.stream(goal, Duration::from_millis(2000));
             moved
         };
         let full = travel(1.0, 1.0);
@@ -674,7 +698,10 @@ fn dds_type_names_are_the_standard_ones() {
                 "rt/tcp_pose_broadcaster/pose",
                 "geometry_msgs::msg::dds_::PoseStamped_",
             ),
-            ("rt/camera/front/color/image_raw", "sensor_msgs::msg::dds_::Image_"),
+            (
+                "rt/camera/front/color/image_raw",
+                "sensor_msgs::msg::dds_::Image_",
+            ),
             (
                 "rt/camera/wrist/color/camera_info",
                 "sensor_msgs::msg::dds_::CameraInfo_",
@@ -693,7 +720,10 @@ fn dds_type_names_are_the_standard_ones() {
             assert!(
                 Instant::now() < deadline,
                 "not announced: {missing:?}; found {:?}",
-                found.iter().map(|t| (&t.name, &t.type_name)).collect::<Vec<_>>()
+                found
+                    .iter()
+                    .map(|t| (&t.name, &t.type_name))
+                    .collect::<Vec<_>>()
             );
             std::thread::sleep(Duration::from_millis(50));
         }
