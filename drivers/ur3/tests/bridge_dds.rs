@@ -163,7 +163,7 @@ fn fake_driver(controls: &Mutex<FakeControls>, log: &Mutex<FakeLog>, stop: &Atom
     let desc = RobotDescription::new(RobotModel::Ur3e);
     let mut ros = RosNode::new(0, "fake_ur_driver").unwrap();
     let joint_states = ros
-        .publish::<JointState>("/joint_states", fiveshot_ur3::ros::command_qos())
+        .publish::<JointState>("/joint_states", command_qos())
         .unwrap();
     let speed = ros
         .publish::<Float64>(
@@ -297,7 +297,7 @@ fn fake_driver(controls: &Mutex<FakeControls>, log: &Mutex<FakeLog>, stop: &Atom
                         encoding: "bgr8".into(),
                         is_bigendian: 0,
                         step: w * 3,
-                        data: vec![7; (w * h * 3) as usize],
+                        data: [1u8, 2, 3].repeat((w * h) as usize),
                     })
                     .unwrap();
                 info.publish(CameraInfo::pinhole(header, w, h, 1.0))
@@ -349,16 +349,59 @@ impl Drop for BridgeProcess {
     }
 }
 
+/// What the bus client received, drained continuously by its pump thread (an undrained
+/// subscription would back-pressure the whole zenoh link, bridge included).
+#[derive(Default)]
+struct Seen {
+    /// Joint states with their arrival time, since the last `take_joints`.
+    joints: Vec<(Instant, JointState)>,
+    latest_joints: Option<JointState>,
+    images: [Option<Image>; 2],
+    infos: [u64; 2],
+    status: Option<RobotStatus>,
+    events: Vec<SafetyEvent>,
+}
+
 /// A bus client (teleop / recorder stand-in).
 struct Client {
     _runtime: tokio::runtime::Runtime,
     _bus: Bus,
     target: Publisher<Target>,
+    seen: Arc<Mutex<Seen>>,
+    stop: Arc<AtomicBool>,
+    pump: Option<JoinHandle<()>>,
+}
+
+struct Subscriptions {
     joint_states: Subscriber<JointState>,
     status: Subscriber<RobotStatus>,
     safety: Subscriber<SafetyEvent>,
     images: Vec<Subscriber<Image>>,
     infos: Vec<Subscriber<CameraInfo>>,
+}
+
+impl Subscriptions {
+    fn pump(&self, seen: &Mutex<Seen>) {
+        let now = Instant::now();
+        let mut seen = seen.lock().unwrap();
+        for r in self.joint_states.drain().unwrap() {
+            seen.latest_joints = Some(r.msg.clone());
+            if seen.joints.len() < 100_000 {
+                seen.joints.push((now, r.msg));
+            }
+        }
+        if let Some(r) = self.status.drain().unwrap().pop() {
+            seen.status = Some(r.msg);
+        }
+        seen.events
+            .extend(self.safety.drain().unwrap().into_iter().map(|r| r.msg));
+        for i in 0..2 {
+            if let Some(r) = self.images[i].drain().unwrap().pop() {
+                seen.images[i] = Some(r.msg);
+            }
+            seen.infos[i] += self.infos[i].drain().unwrap().len() as u64;
+        }
+    }
 }
 
 impl Client {
@@ -371,7 +414,7 @@ impl Client {
         let bus = runtime
             .block_on(BusArgs::loopback("ur3", None, &[port]).open())
             .unwrap();
-        let (target, joint_states, status, safety, images, infos) = runtime.block_on(async {
+        let (target, subs) = runtime.block_on(async {
             let mut images = Vec::new();
             let mut infos = Vec::new();
             for c in Camera::ALL {
@@ -380,38 +423,66 @@ impl Client {
             }
             (
                 bus.publisher(&topics::target()).await.unwrap(),
-                bus.subscriber(&topics::joint_states()).await.unwrap(),
-                bus.subscriber(&topics::status()).await.unwrap(),
-                bus.subscriber(&topics::safety_events()).await.unwrap(),
-                images,
-                infos,
+                Subscriptions {
+                    joint_states: bus.subscriber(&topics::joint_states()).await.unwrap(),
+                    status: bus.subscriber(&topics::status()).await.unwrap(),
+                    safety: bus.subscriber(&topics::safety_events()).await.unwrap(),
+                    images,
+                    infos,
+                },
             )
         });
+        let seen = Arc::new(Mutex::new(Seen::default()));
+        let stop = Arc::new(AtomicBool::new(false));
+        let pump = {
+            let (seen, stop) = (seen.clone(), stop.clone());
+            std::thread::spawn(move || {
+                while !stop.load(Ordering::Relaxed) {
+                    subs.pump(&seen);
+                    std::thread::sleep(Duration::from_micros(200));
+                }
+            })
+        };
         Self {
             _runtime: runtime,
             _bus: bus,
             target,
-            joint_states,
-            status,
-            safety,
-            images,
-            infos,
+            seen,
+            stop,
+            pump: Some(pump),
         }
     }
 
-    /// The newest joint state on the bus, draining the queue.
+    fn seen(&self) -> std::sync::MutexGuard<'_, Seen> {
+        self.seen.lock().unwrap()
+    }
+
+    /// The newest joint state on the bus, waiting up to 1 s for one.
     fn latest_joints(&self) -> Option<JointState> {
-        self.joint_states.drain().unwrap().pop().map(|r| r.msg)
+        let deadline = Instant::now() + Duration::from_secs(1);
+        self.seen().latest_joints = None;
+        loop {
+            if let Some(js) = self.seen().latest_joints.clone() {
+                return Some(js);
+            }
+            if Instant::now() > deadline {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
+    fn take_joints(&self) -> Vec<(Instant, JointState)> {
+        std::mem::take(&mut self.seen().joints)
     }
 
     fn wait_ready(&self, timeout: Duration) -> RobotStatus {
         let deadline = Instant::now() + timeout;
         loop {
-            let _ = self.joint_states.drain();
-            if let Some(s) = self.status.drain().unwrap().pop()
-                && s.msg.motion_enabled
+            if let Some(s) = self.seen().status.clone()
+                && s.motion_enabled
             {
-                return s.msg;
+                return s;
             }
             assert!(Instant::now() < deadline, "the bridge never became ready");
             std::thread::sleep(Duration::from_millis(10));
@@ -427,18 +498,21 @@ impl Client {
         let end = Instant::now() + duration;
         while Instant::now() < end {
             self.send(q);
-            let _ = self.joint_states.drain();
             std::thread::sleep(Duration::from_millis(10));
         }
     }
 
     fn events(&self) -> Vec<SafetyEvent> {
-        self.safety
-            .drain()
-            .unwrap()
-            .into_iter()
-            .map(|r| r.msg)
-            .collect()
+        std::mem::take(&mut self.seen().events)
+    }
+}
+
+impl Drop for Client {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(p) = self.pump.take() {
+            let _ = p.join();
+        }
     }
 }
 
@@ -476,13 +550,14 @@ fn round_trip_through_a_fake_ur_driver() {
         for rep in 0..5 {
             let start_q = client.latest_joints().map(|j| j.position).unwrap();
             q_goal[5] += if rep % 2 == 0 { 0.05 } else { -0.05 };
+            client.take_joints();
             let t0 = Instant::now();
             client.send(q_goal);
             let mut moved = None;
             while moved.is_none() && t0.elapsed() < Duration::from_secs(2) {
-                for r in client.joint_states.drain().unwrap() {
-                    if moved.is_none() && max_diff(&r.msg.position, &start_q) > 0.0 {
-                        moved = Some(t0.elapsed());
+                for (at, js) in client.take_joints() {
+                    if moved.is_none() && max_diff(&js.position, &start_q) > 0.0 {
+                        moved = Some(at - t0);
                     }
                 }
                 if t0.elapsed() > Duration::from_millis(10) {
@@ -510,13 +585,19 @@ fn round_trip_through_a_fake_ur_driver() {
         assert!(max_diff(&fake.log().q, &q_goal) < 1e-3);
 
         for (i, camera) in Camera::ALL.iter().enumerate() {
-            let img = client.images[i].drain().unwrap().pop().expect("image");
-            assert_eq!(img.msg.encoding, "rgb8");
+            let seen = client.seen();
+            let img = seen.images[i].as_ref().expect("image");
+            assert_eq!(img.encoding, "rgb8");
+            assert_eq!(img.data[..3], [3, 2, 1], "bgr8 swapped to rgb8");
             assert_eq!(
-                img.msg.header.frame_id,
+                img.header.frame_id,
                 format!("{camera}_camera_color_optical_frame")
             );
-            assert!(client.infos[i].drain().unwrap().pop().is_some());
+            assert!(
+                seen.infos[i] > 10,
+                "{camera}: {} camera_info",
+                seen.infos[i]
+            );
         }
         let report = bridge.finish();
         println!("{report:?}");
