@@ -245,11 +245,18 @@ fn serve(
                 .spawn_scoped(scope, move || relay.run(relays_stop, frames))
                 .map_err(spawn_err)?;
         }
-        let queue = BusQueue { tx, dropped: 0 };
+        let mut queue = BusQueue { tx, dropped: 0 };
+        let mut gripper = gripper;
         let control = std::thread::Builder::new()
             .name("ur3-control".into())
             .spawn_scoped(scope, move || {
-                control_loop(&loop_cfg, ur, gripper, queue, targets, stop, bus_failed)
+                let io = ControlIo {
+                    ur: &ur,
+                    gripper: &mut gripper,
+                    out: &mut queue,
+                    targets: &targets,
+                };
+                control_loop(&loop_cfg, io, stop, bus_failed)
             })
             .map_err(spawn_err)?;
         let report = control.join().map_err(|_| BridgeError::ControlThread);
@@ -292,16 +299,27 @@ struct RobotSide {
     last_rejection_log_s: f64,
 }
 
+/// What the control thread reads and writes.
+struct ControlIo<'a> {
+    ur: &'a UrTopics,
+    gripper: &'a mut Gripper,
+    out: &'a mut BusQueue,
+    targets: &'a Subscriber<Target>,
+}
+
 /// The control thread: poll ROS 2, forward state to the bus, run [`Control`], stream commands.
 fn control_loop(
     lc: &LoopConfig,
-    ur: UrTopics,
-    mut gripper: Gripper,
-    mut out: BusQueue,
-    targets: Subscriber<Target>,
+    io: ControlIo<'_>,
     stop: &AtomicBool,
     bus_failed: &AtomicBool,
 ) -> Result<RunReport, BridgeError> {
+    let ControlIo {
+        ur,
+        gripper,
+        out,
+        targets,
+    } = io;
     let cfg = &lc.cfg;
     let clock = ControlClock::start();
     // Created here: the motion layer is not `Send`.

@@ -256,12 +256,9 @@ fn fake_driver(controls: &Mutex<FakeControls>, log: &Mutex<FakeLog>, stop: &Atom
             let mut l = log.lock().unwrap();
             // Integrate the command: a servo with a speed bound.
             if let Some(target) = cmd {
-                for i in 0..6 {
-                    let step = (target[i] - l.q[i]).clamp(
-                        -FakeUr::MAX_SPEED_RAD_S * dt_s,
-                        FakeUr::MAX_SPEED_RAD_S * dt_s,
-                    );
-                    l.q[i] += step;
+                let max_step = FakeUr::MAX_SPEED_RAD_S * dt_s;
+                for (q, t) in l.q.iter_mut().zip(target) {
+                    *q += (t - *q).clamp(-max_step, max_step);
                 }
             }
             l.q
@@ -395,11 +392,11 @@ impl Subscriptions {
         }
         seen.events
             .extend(self.safety.drain().unwrap().into_iter().map(|r| r.msg));
-        for i in 0..2 {
-            if let Some(r) = self.images[i].drain().unwrap().pop() {
+        for (i, (images, infos)) in self.images.iter().zip(&self.infos).enumerate() {
+            if let Some(r) = images.drain().unwrap().pop() {
                 seen.images[i] = Some(r.msg);
             }
-            seen.infos[i] += self.infos[i].drain().unwrap().len() as u64;
+            seen.infos[i] += infos.drain().unwrap().len() as u64;
         }
     }
 }
