@@ -362,16 +362,7 @@ fn control_loop(
         {
             break;
         }
-        poll_robot(
-            cfg,
-            &lc.desc,
-            &ur,
-            &mut gripper,
-            &mut out,
-            &mut side,
-            &last,
-            now_s,
-        );
+        poll_robot(cfg, &lc.desc, ur, gripper, out, &mut side, &last, now_s);
         let received: Vec<Target> = targets.drain()?.into_iter().map(|r| r.msg).collect();
         let output = control.cycle(now_s, &side.inputs, &received);
         if let Some(q) = output.command_rad
