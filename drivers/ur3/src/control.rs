@@ -516,7 +516,8 @@ mod tests {
 
     #[test]
     fn each_not_ready_condition_stops_streaming() {
-        let cases: Vec<(&str, Box<dyn Fn(&mut RobotInputs)>)> = vec![
+        type Spoil = Box<dyn Fn(&mut RobotInputs)>;
+        let cases: Vec<(&str, Spoil)> = vec![
             ("program", Box::new(|i| i.program_running = Some(false))),
             (
                 "safety",

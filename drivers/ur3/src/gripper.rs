@@ -27,7 +27,7 @@ enum Output {
         last_sent: Option<(f64, f64)>,
     },
     ToolIo {
-        client: Client<SetIoRequest, SetIoResponse>,
+        client: Box<Client<SetIoRequest, SetIoResponse>>,
         pin: i8,
         high_closes: bool,
         /// The state the robot confirmed.
@@ -105,7 +105,7 @@ impl Gripper {
                     )
                     .map_err(|e| err(e.to_string()))?;
                 Output::ToolIo {
-                    client,
+                    client: Box::new(client),
                     pin: *pin,
                     high_closes: *high_closes,
                     confirmed_closed: None,

@@ -119,7 +119,7 @@ impl RosNode {
     fn topic(
         &mut self,
         topic: &str,
-        type_name: MessageTypeName,
+        type_name: &MessageTypeName,
         qos: &QosProfile,
     ) -> Result<ros2_client::dds::rustdds::Topic, RosError> {
         let err = |reason: String| RosError::Topic {
@@ -137,10 +137,10 @@ impl RosNode {
     pub fn subscribe_as<M: DeserializeOwned + 'static>(
         &mut self,
         topic: &str,
-        type_name: MessageTypeName,
+        type_name: &MessageTypeName,
         qos: QosProfile,
     ) -> Result<Subscription<M>, RosError> {
-        let t = self.topic(topic, type_name.clone(), &qos)?;
+        let t = self.topic(topic, type_name, &qos)?;
         self.node
             .create_subscription(&t, Some(qos))
             .map_err(|e| RosError::Topic {
@@ -154,10 +154,10 @@ impl RosNode {
     pub fn publish_as<M: Serialize>(
         &mut self,
         topic: &str,
-        type_name: MessageTypeName,
+        type_name: &MessageTypeName,
         qos: QosProfile,
     ) -> Result<Publisher<M>, RosError> {
-        let t = self.topic(topic, type_name.clone(), &qos)?;
+        let t = self.topic(topic, type_name, &qos)?;
         self.node
             .create_publisher(&t, Some(qos))
             .map_err(|e| RosError::Topic {
@@ -173,7 +173,7 @@ impl RosNode {
         topic: &str,
         qos: QosProfile,
     ) -> Result<Subscription<M>, RosError> {
-        self.subscribe_as(topic, type_name::<M>(), qos)
+        self.subscribe_as(topic, &type_name::<M>(), qos)
     }
 
     /// Publishes a `fiveshot-msgs` type under its standard ROS 2 name.
@@ -182,7 +182,7 @@ impl RosNode {
         topic: &str,
         qos: QosProfile,
     ) -> Result<Publisher<M>, RosError> {
-        self.publish_as(topic, type_name::<M>(), qos)
+        self.publish_as(topic, &type_name::<M>(), qos)
     }
 
     /// The underlying node (services).
@@ -225,8 +225,8 @@ impl UrTopics {
             // Deep enough for a few cycles of 500 Hz states between two polls.
             joint_states: ros.subscribe(&t.joint_states, stream_qos(16))?,
             speed_scaling: ros.subscribe(&t.speed_scaling, stream_qos(4))?,
-            robot_mode: ros.subscribe_as(&t.robot_mode, robot_mode_type(), latched_qos())?,
-            safety_mode: ros.subscribe_as(&t.safety_mode, safety_mode_type(), latched_qos())?,
+            robot_mode: ros.subscribe_as(&t.robot_mode, &robot_mode_type(), latched_qos())?,
+            safety_mode: ros.subscribe_as(&t.safety_mode, &safety_mode_type(), latched_qos())?,
             program_running: ros.subscribe(&t.program_running, latched_qos())?,
             tcp_pose: ros.subscribe(&t.tcp_pose, stream_qos(4))?,
             command: ros.publish(&t.command, command_qos())?,

@@ -174,14 +174,14 @@ fn fake_driver(controls: &Mutex<FakeControls>, log: &Mutex<FakeLog>, stop: &Atom
     let robot_mode = ros
         .publish_as::<RobotMode>(
             "/io_and_status_controller/robot_mode",
-            robot_mode_type(),
+            &robot_mode_type(),
             latched_qos(),
         )
         .unwrap();
     let safety_mode = ros
         .publish_as::<SafetyMode>(
             "/io_and_status_controller/safety_mode",
-            safety_mode_type(),
+            &safety_mode_type(),
             latched_qos(),
         )
         .unwrap();
