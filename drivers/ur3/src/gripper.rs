@@ -20,7 +20,7 @@ const SET_IO_RETRY_S: f64 = 0.5;
 enum Output {
     None,
     Topic {
-        publisher: TopicPublisher,
+        publisher: Box<TopicPublisher>,
         open_position: f64,
         closed_position: f64,
         state_joint: Option<String>,
@@ -69,14 +69,14 @@ impl Gripper {
                 closed_position,
                 state_joint,
             } => Output::Topic {
-                publisher: match command_type {
+                publisher: Box::new(match command_type {
                     GripperCommandType::Float64MultiArray => {
                         TopicPublisher::Array(ros.publish(command_topic, command_qos())?)
                     }
                     GripperCommandType::Float64 => {
                         TopicPublisher::Scalar(ros.publish(command_topic, command_qos())?)
                     }
-                },
+                }),
                 open_position: *open_position,
                 closed_position: *closed_position,
                 state_joint: state_joint.clone(),
@@ -167,7 +167,7 @@ impl Gripper {
                 }
                 let fraction = (opening_m / stroke_m).clamp(0.0, 1.0);
                 let position = *closed_position + fraction * (*open_position - *closed_position);
-                let result = match publisher {
+                let result = match publisher.as_ref() {
                     TopicPublisher::Array(p) => p
                         .publish(Float64MultiArray {
                             data: vec![position],
