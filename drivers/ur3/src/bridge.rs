@@ -27,6 +27,9 @@ pub const NODE_NAME: &str = "fiveshot_ur3_bridge";
 /// `RobotStatus.driver` of the real robot.
 pub const DRIVER_NAME: &str = "ur3-ros2";
 
+/// On shutdown the arm gets at most this long to brake before the bridge exits (s).
+const SHUTDOWN_STOP_S: f64 = 2.0;
+
 /// tf (TCP frame) rate (Hz), as the simulator's camera-frame rate.
 const TF_RATE_HZ: f64 = 30.0;
 
@@ -354,16 +357,39 @@ fn control_loop(
         ready: Ok(()),
         events: Vec::new(),
     };
+    // Set once asked to stop: the arm brakes (jerk-limited) before the bridge exits, so it never
+    // ends on a moving setpoint.
+    let mut stopping_since_s: Option<f64> = None;
     loop {
         let now_s = clock.now_s();
-        if stop.load(Ordering::Relaxed)
+        let asked_to_stop = stop.load(Ordering::Relaxed)
             || bus_failed.load(Ordering::Relaxed)
-            || lc.duration_s.is_some_and(|d| now_s >= d)
-        {
-            break;
+            || lc.duration_s.is_some_and(|d| now_s >= d);
+        let mut received: Vec<Target> = Vec::new();
+        match stopping_since_s {
+            None if asked_to_stop => {
+                stopping_since_s = Some(now_s);
+                received.push(Target {
+                    mode: Target::MODE_STOP,
+                    source: "fiveshot ur3 shutdown".into(),
+                    ..Target::default()
+                });
+            }
+            None => {}
+            Some(since_s) => {
+                let moving = matches!(
+                    last.motion_state,
+                    Some(MotionState::Tracking | MotionState::Stopping)
+                ) && last.command_rad.is_some();
+                if !moving || now_s - since_s > SHUTDOWN_STOP_S {
+                    break;
+                }
+            }
         }
         poll_robot(cfg, &lc.desc, ur, gripper, out, &mut side, &last, now_s);
-        let received: Vec<Target> = targets.drain()?.into_iter().map(|r| r.msg).collect();
+        if stopping_since_s.is_none() {
+            received.extend(targets.drain()?.into_iter().map(|r| r.msg));
+        }
         let output = control.cycle(now_s, &side.inputs, &received);
         if let Some(q) = output.command_rad
             && let Err(e) = ur.command.publish(Float64MultiArray {

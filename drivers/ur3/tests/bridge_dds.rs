@@ -99,6 +99,7 @@ struct FakeLog {
     q: Joints,
     commands: u64,
     last_command: Option<Joints>,
+    previous_command: Option<Joints>,
     /// Largest |command - limit| excess seen (rad); 0 when every command was inside.
     worst_limit_excess_rad: f64,
     bad_commands: u64,
@@ -249,6 +250,7 @@ fn fake_driver(controls: &Mutex<FakeControls>, log: &Mutex<FakeLog>, stop: &Atom
                 l.worst_limit_excess_rad = l.worst_limit_excess_rad.max(excess);
             }
             l.commands += 1;
+            l.previous_command = l.last_command;
             l.last_command = Some(q);
             cmd = Some(q);
         }
@@ -596,8 +598,22 @@ fn round_trip_through_a_fake_ur_driver() {
                 seen.infos[i]
             );
         }
+        // Shut down mid-move: the bridge brakes before it exits, the last commands are at rest.
+        let mut q_far = q_goal;
+        q_far[0] += 1.0;
+        client.stream(q_far, Duration::from_millis(300));
         let report = bridge.finish();
         println!("{report:?}");
+        let log = fake.log();
+        let (last, previous) = (log.last_command.unwrap(), log.previous_command.unwrap());
+        assert!(
+            max_diff(&last, &previous) < 1e-9,
+            "ended moving: {previous:?} -> {last:?}"
+        );
+        assert!(
+            max_diff(&last, &q_goal) > 0.05,
+            "did not move before the shutdown"
+        );
         assert_eq!(report.bus_dropped, 0);
         assert_eq!(fake.log().bad_commands, 0);
         assert!(report.frames.iter().all(|&n| n > 10), "{report:?}");
