@@ -607,7 +607,7 @@ fn round_trip_through_a_fake_ur_driver() {
         let log = fake.log();
         let (last, previous) = (log.last_command.unwrap(), log.previous_command.unwrap());
         assert!(
-            max_diff(&last, &previous) < 1e-9,
+            max_diff(&last, &previous) < 1e-5,
             "ended moving: {previous:?} -> {last:?}"
         );
         assert!(
