@@ -369,11 +369,14 @@ fn control_loop(
         match stopping_since_s {
             None if asked_to_stop => {
                 stopping_since_s = Some(now_s);
-                received.push(Target {
-                    mode: Target::MODE_STOP,
-                    source: "fiveshot ur3 shutdown".into(),
-                    ..Target::default()
-                });
+                // Only a moving arm needs the stop (and only a ready bridge could take it).
+                if last.ready.is_ok() && last.motion_state.is_some() {
+                    received.push(Target {
+                        mode: Target::MODE_STOP,
+                        source: "fiveshot ur3 shutdown".into(),
+                        ..Target::default()
+                    });
+                }
             }
             None => {}
             Some(since_s) => {
