@@ -277,14 +277,14 @@ fn fake_driver(controls: &Mutex<FakeControls>, log: &Mutex<FakeLog>, stop: &Atom
                 })
                 .unwrap();
         }
-        if tick % 10 == 0 {
+        if tick.is_multiple_of(10) {
             speed
                 .publish(Float64 {
                     data: c.speed_scaling,
                 })
                 .unwrap();
         }
-        if tick % 16 == 0 {
+        if tick.is_multiple_of(16) {
             for (image, info) in &cameras {
                 let header = Header::new(stamp_ns, "camera_color_optical_frame");
                 let (w, h) = (64, 48);
