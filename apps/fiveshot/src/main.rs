@@ -37,6 +37,14 @@ enum Command {
         #[command(flatten)]
         sim: fiveshot_sim::SimArgs,
     },
+    /// The real UR3 over ROS 2 (Universal_Robots_ROS2_Driver, realsense-ros) on the bus, with
+    /// the same keys and motion layer as `fiveshot sim`.
+    Ur3 {
+        #[command(flatten)]
+        bus: BusArgs,
+        #[command(flatten)]
+        ur3: fiveshot_ur3::cli::Ur3Args,
+    },
     /// The task family: list the tasks, show one with its scene for a seed.
     Tasks {
         #[command(flatten)]
@@ -112,7 +120,7 @@ fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info,zenoh=warn".into()),
+                .unwrap_or_else(|_| "info,zenoh=warn,rustdds=warn,ros2_client=warn".into()),
         )
         .with_writer(std::io::stderr)
         .init();
@@ -141,6 +149,7 @@ fn main() -> Result<()> {
             );
             Ok(())
         }
+        Command::Ur3 { bus, ur3 } => fiveshot_ur3::cli::main(&bus, &ur3),
         Command::Tasks { tasks, command } => Ok(fiveshot_tasks::cli::run_tasks(&tasks, &command)?),
         Command::Expert { bus, expert } => {
             let stop = fiveshot_bus::stop_on_signals()?;
