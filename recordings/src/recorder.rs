@@ -20,7 +20,7 @@ use fiveshot_bus::{Bus, BusArgs, Camera, Subscriber, Topic, topics};
 use fiveshot_msgs::fiveshot_msgs::{EpisodeEvent, RobotStatus};
 use fiveshot_msgs::sensor_msgs::{CameraInfo, CompressedImage, Image};
 use fiveshot_msgs::{Message, MsgDef};
-use fiveshot_robot::{RobotDescription, RobotModel};
+use fiveshot_robot::RobotModel;
 
 use crate::format::{self, EpisodeMeta, Label};
 use crate::images::{self, ImageFormat};
@@ -746,11 +746,7 @@ impl<'a> Session<'a> {
             .out
             .join(format::episode_file_name(&task_id, event.episode_index));
         let replaces = path.exists();
-        let urdf = Attachment {
-            name: format::ATTACHMENT_URDF.into(),
-            media_type: "application/xml".into(),
-            data: RobotDescription::new(model).urdf().into_bytes(),
-        };
+        let urdf = Attachment::urdf(model);
         let options = WriterOptions {
             flush_interval: Duration::from_millis(self.args.flush_interval_ms.max(1)),
             zstd_level: self.args.zstd_level,
@@ -792,11 +788,7 @@ impl<'a> Session<'a> {
         for camera in Camera::ALL {
             let topic = format::mcap_topic(topics::camera_info(camera).suffix());
             if let Some(info) = self.camera_info.get(&topic) {
-                out.push(Attachment {
-                    name: format::calibration_attachment(camera.name()),
-                    media_type: "application/yaml".into(),
-                    data: calibration_yaml(camera.name(), info).into_bytes(),
-                });
+                out.push(Attachment::calibration(camera.name(), info));
             }
         }
         out

@@ -62,6 +62,28 @@ pub struct Attachment {
     pub data: Vec<u8>,
 }
 
+impl Attachment {
+    /// `robot.urdf`: the robot's URDF, attached at the start of every episode.
+    pub fn urdf(model: fiveshot_robot::RobotModel) -> Self {
+        Self {
+            name: format::ATTACHMENT_URDF.into(),
+            media_type: "application/xml".into(),
+            data: fiveshot_robot::RobotDescription::new(model)
+                .urdf()
+                .into_bytes(),
+        }
+    }
+
+    /// `camera/<name>/calibration.yaml` from the camera's latest `CameraInfo`, attached at the end.
+    pub fn calibration(camera: &str, info: &fiveshot_msgs::sensor_msgs::CameraInfo) -> Self {
+        Self {
+            name: format::calibration_attachment(camera),
+            media_type: "application/yaml".into(),
+            data: crate::recorder::calibration_yaml(camera, info).into_bytes(),
+        }
+    }
+}
+
 /// What a finished episode came to.
 #[derive(Clone, Debug)]
 pub struct FinishedEpisode {

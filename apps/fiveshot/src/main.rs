@@ -62,6 +62,9 @@ enum Command {
     },
     /// Record episodes: one MCAP file per demonstration, started and stopped by episode events.
     Record(fiveshot_recordings::RecordArgs),
+    /// Generate a Stage I pretraining corpus: the task family's experts on the simulated UR3,
+    /// headless and faster than real time, recorded as ordinary episodes.
+    Corpus(fiveshot_corpus::CorpusArgs),
     /// Recorded episodes: list, info, verify, recover.
     Episodes(fiveshot_recordings::EpisodesArgs),
     /// Review episodes in the Rerun viewer (or save them as .rrd).
@@ -164,6 +167,7 @@ fn main() -> Result<()> {
             Ok(())
         }
         Command::Record(args) => fiveshot_recordings::record(&args).map(drop),
+        Command::Corpus(args) => Ok(fiveshot_corpus::run(&args).map(drop)?),
         Command::Episodes(args) => fiveshot_recordings::episodes(&args),
         Command::Review(args) => fiveshot_review::run(&args),
         Command::Robot { command } => robot(command),

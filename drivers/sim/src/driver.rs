@@ -5,19 +5,18 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use fiveshot_bus::{Bus, BusArgs, BusError, Camera, Publisher, control, topics};
-use fiveshot_motion::{MotionEvent, MotionState};
-use fiveshot_msgs::builtin_interfaces::Time;
+use fiveshot_motion::MotionEvent;
 use fiveshot_msgs::fiveshot_msgs::{GripperState, RobotStatus, SafetyEvent};
-use fiveshot_msgs::geometry_msgs::{Pose, PoseStamped, Transform, TransformStamped};
+use fiveshot_msgs::geometry_msgs::PoseStamped;
 use fiveshot_msgs::rosgraph_msgs::Clock;
 use fiveshot_msgs::sensor_msgs::{CameraInfo, Image, JointState};
-use fiveshot_msgs::std_msgs::Header;
 use fiveshot_msgs::tf2_msgs::TfMessage;
-use fiveshot_robot::{JOINT_NAMES, RobotModel};
+use fiveshot_robot::RobotModel;
 
 use fiveshot_tasks::{ObjectSpec, Registry, TaskError};
 
-use crate::scene::{FRONT_FOVY_DEG, Quality, WRIST_FOVY_DEG};
+use crate::messages;
+use crate::scene::Quality;
 use crate::sim::{Frame, RobotState, Sim, SimConfig, SimError, TargetOutcome};
 
 /// Flags of `fiveshot sim`.
@@ -158,10 +157,6 @@ struct Outputs {
     infos: [Publisher<CameraInfo>; 2],
 }
 
-fn camera_frame_id(camera: Camera) -> String {
-    format!("{camera}_camera_color_optical_frame")
-}
-
 /// Runs the simulator on `bus_args`' bus until `stop` is set or `duration_s` passes.
 pub fn run(
     bus_args: &BusArgs,
@@ -282,7 +277,7 @@ async fn serve(
         }
         if !frames.is_empty() {
             report.frames_per_camera += 1;
-            out.tf.put(&transforms(sim, &state)).await?;
+            out.tf.put(&messages::transforms(sim, &state)).await?;
         }
         for frame in frames {
             publish_frame(&out, frame).await?;
@@ -293,9 +288,9 @@ async fn serve(
         let now_s = sim.time_s();
         let wall_s = wall_start.elapsed().as_secs_f64();
         if now_s >= next_status_s {
-            next_status_s += 0.5;
+            next_status_s += messages::STATUS_PERIOD_S;
             out.status
-                .put(&status(sim, now_s / wall_s.max(1e-9)))
+                .put(&messages::status(sim, now_s / wall_s.max(1e-9)))
                 .await?;
         }
         if !args.fast {
@@ -431,99 +426,19 @@ async fn publish_event(out: &Outputs, event: &MotionEvent) -> Result<(), BusErro
 }
 
 async fn publish_state(out: &Outputs, sim: &Sim, state: &RobotState) -> Result<(), BusError> {
-    let t = state.stamp_s;
-    out.clock
-        .put(&Clock {
-            clock: Time::from_secs_f64(t),
-        })
-        .await?;
-    out.joint_states
-        .put(&JointState {
-            header: Header::at_secs(t, "base_link"),
-            name: JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect(),
-            position: state.position_rad.to_vec(),
-            velocity: state.velocity_rad_s.to_vec(),
-            effort: state.effort_nm.to_vec(),
-        })
-        .await?;
-    let commanded = sim
-        .last_setpoint()
-        .map_or(state.gripper_opening_m, |s| s.gripper_opening_m);
-    out.gripper
-        .put(&GripperState {
-            header: Header::at_secs(t, "tool0"),
-            opening_m: state.gripper_opening_m,
-            velocity_m_s: state.gripper_velocity_m_s,
-            commanded_opening_m: commanded,
-            force_n: 0.0,
-            // Stopped well short of a closing command: something is between the pads.
-            object_detected: commanded < state.gripper_opening_m - 0.003
-                && state.gripper_velocity_m_s.abs() < 1e-3,
-        })
-        .await?;
-    out.tcp_pose
-        .put(&PoseStamped {
-            header: Header::at_secs(t, "base_link"),
-            pose: Pose::from_isometry(&state.base_link_from_tcp),
-        })
-        .await
+    let m = messages::cycle_messages(sim, state);
+    out.clock.put(&m.clock).await?;
+    out.joint_states.put(&m.joint_states).await?;
+    out.gripper.put(&m.gripper).await?;
+    out.tcp_pose.put(&m.tcp_pose).await
 }
 
 async fn publish_frame(out: &Outputs, frame: Frame) -> Result<(), BusError> {
-    let (i, fovy_deg) = match frame.camera {
-        Camera::Front => (0, FRONT_FOVY_DEG),
-        Camera::Wrist => (1, WRIST_FOVY_DEG),
+    let m = messages::frame_messages(frame);
+    let i = match m.camera {
+        Camera::Front => 0,
+        Camera::Wrist => 1,
     };
-    let header = Header::at_secs(frame.stamp_s, camera_frame_id(frame.camera));
-    out.infos[i]
-        .put(&CameraInfo::pinhole(
-            header.clone(),
-            frame.width,
-            frame.height,
-            fovy_deg.to_radians(),
-        ))
-        .await?;
-    out.images[i]
-        .put(&Image::rgb8(header, frame.width, frame.height, frame.rgb))
-        .await
-}
-
-fn transform(stamp_s: f64, child: String, pose: &nalgebra::Isometry3<f64>) -> TransformStamped {
-    TransformStamped {
-        header: Header::at_secs(stamp_s, "base_link"),
-        child_frame_id: child,
-        transform: Transform::from_isometry(pose),
-    }
-}
-
-/// The TCP and both camera optical frames in base_link, at the frame instant (link frames follow
-/// from joint_states and the URDF, as robot_state_publisher does).
-fn transforms(sim: &Sim, state: &RobotState) -> TfMessage {
-    let t = state.stamp_s;
-    let mut transforms = vec![transform(t, "tcp".into(), &state.base_link_from_tcp)];
-    for camera in Camera::ALL {
-        if let Some(pose) = sim.camera_pose(camera) {
-            transforms.push(transform(t, camera_frame_id(camera), &pose));
-        }
-    }
-    TfMessage { transforms }
-}
-
-fn status(sim: &Sim, real_time_factor: f64) -> RobotStatus {
-    let state = match sim.last_setpoint().map(|s| s.state) {
-        Some(MotionState::Tracking) => "tracking",
-        Some(MotionState::Stopping) => "stopping",
-        _ => "holding",
-    };
-    RobotStatus {
-        header: Header::at_secs(sim.time_s(), "base_link"),
-        robot_model: sim.config().model.name().into(),
-        driver: "sim".into(),
-        motion_state: state.into(),
-        motion_enabled: true,
-        program_running: true,
-        safety_mode: "NORMAL".into(),
-        speed_scaling: 1.0,
-        real_time_factor,
-    }
+    out.infos[i].put(&m.info).await?;
+    out.images[i].put(&m.image).await
 }

@@ -3,11 +3,49 @@
 //! takes for every target it receives. Success-rate measurement and corpus generation use it;
 //! demonstrations for people go through the bus (`fiveshot expert`).
 
+use fiveshot_motion::MotionEvent;
+use fiveshot_msgs::fiveshot_msgs::Target;
 use fiveshot_tasks::{
     EXPERT_RATE_HZ, Expert, Gripper, Layout, Observation, Step, SuccessTracker, Task,
 };
 
-use crate::sim::{Sim, SimConfig, SimError, TargetOutcome};
+use crate::sim::{Frame, Sim, SimConfig, SimError, TargetOutcome};
+
+/// Sees an expert episode as the driver's outputs would show it: every target as it is handed
+/// to the simulator, and every controller cycle with the frames that came due and the motion
+/// events. An error stops the episode and is returned by [`run_observed`].
+pub trait EpisodeObserver {
+    type Error: From<SimError>;
+
+    /// `target` was just handed to [`Sim::apply_target`] (stamped with the current sim time).
+    fn target(
+        &mut self,
+        sim: &Sim,
+        target: &Target,
+        outcome: &TargetOutcome,
+    ) -> Result<(), Self::Error>;
+
+    /// One controller cycle has run: `sim.state()` is the state after it.
+    fn cycle(
+        &mut self,
+        sim: &Sim,
+        frames: Vec<Frame>,
+        events: Vec<MotionEvent>,
+    ) -> Result<(), Self::Error>;
+}
+
+/// Observes nothing (success-rate runs).
+impl EpisodeObserver for () {
+    type Error = SimError;
+
+    fn target(&mut self, _: &Sim, _: &Target, _: &TargetOutcome) -> Result<(), SimError> {
+        Ok(())
+    }
+
+    fn cycle(&mut self, _: &Sim, _: Vec<Frame>, _: Vec<MotionEvent>) -> Result<(), SimError> {
+        Ok(())
+    }
+}
 
 /// How an expert episode ended.
 #[derive(Clone, Debug, PartialEq)]
@@ -78,9 +116,21 @@ pub fn run_with(
     sim: &mut Sim,
     task: &Task,
     layout: &Layout,
-    mut expert: Expert,
+    expert: Expert,
     limits: EpisodeLimits,
 ) -> Result<EpisodeOutcome, SimError> {
+    run_observed(sim, task, layout, expert, limits, &mut ())
+}
+
+/// As [`run_with`], showing every target and cycle to `observer` (corpus recording).
+pub fn run_observed<O: EpisodeObserver>(
+    sim: &mut Sim,
+    task: &Task,
+    layout: &Layout,
+    mut expert: Expert,
+    limits: EpisodeLimits,
+    observer: &mut O,
+) -> Result<EpisodeOutcome, O::Error> {
     let mut tracker = SuccessTracker::new();
     let period_s = 1.0 / EXPERT_RATE_HZ;
     let mut next_send_s = 0.0;
@@ -127,12 +177,16 @@ pub fn run_with(
                     break;
                 }
             };
-            if sim.apply_target(&command.to_target(now_s, "expert")) != TargetOutcome::Accepted {
+            let target = command.to_target(now_s, "expert");
+            let outcome = sim.apply_target(&target);
+            if outcome != TargetOutcome::Accepted {
                 refused += 1;
             }
+            observer.target(sim, &target, &outcome)?;
         }
-        sim.step_cycle()?;
-        let _ = sim.drain_events();
+        let frames = sim.step_cycle()?;
+        let events = sim.drain_events();
+        observer.cycle(sim, frames, events)?;
     }
     Ok(EpisodeOutcome {
         task_id: task.id().to_owned(),
