@@ -142,7 +142,11 @@ fn record(
         note: note.to_owned(),
     };
     let outcome = rec.start(&sim).and_then(|()| {
-        rec.put(&rec.topics.events.clone(), 0.0, &event(EpisodeEvent::START, 0.0, OPERATOR))?;
+        rec.put(
+            &rec.topics.events.clone(),
+            0.0,
+            &event(EpisodeEvent::START, 0.0, OPERATOR),
+        )?;
         let limits = EpisodeLimits {
             // As a demonstration: the whole script (release, retreat), then 0.5 s of settling.
             stop_at_success: false,
@@ -194,14 +198,22 @@ fn record(
         return Ok(report);
     }
     let (kind, label, note) = match &failure {
-        None => (EpisodeEvent::END_SUCCESS, Label::Success, OPERATOR.to_owned()),
+        None => (
+            EpisodeEvent::END_SUCCESS,
+            Label::Success,
+            OPERATOR.to_owned(),
+        ),
         Some(why) => (
             EpisodeEvent::END_FAILURE,
             Label::Failure,
             format!("{OPERATOR}: {why}"),
         ),
     };
-    rec.put(&rec.topics.events.clone(), end_s, &event(kind, end_s, &note))?;
+    rec.put(
+        &rec.topics.events.clone(),
+        end_s,
+        &event(kind, end_s, &note),
+    )?;
     let attachments: Vec<Attachment> = Camera::ALL
         .iter()
         .zip(&rec.camera_info)
@@ -342,9 +354,9 @@ impl<'a> Recorder<'a> {
         let compressed =
             fiveshot_recordings::images::compress(&m.image, self.image_format, self.jpeg_quality)
                 .map_err(|reason| CorpusError::Encode {
-                    what: image_topic.clone(),
-                    reason,
-                })?;
+                what: image_topic.clone(),
+                reason,
+            })?;
         self.put(&image_topic, t_s, &compressed)
     }
 }

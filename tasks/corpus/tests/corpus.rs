@@ -67,7 +67,12 @@ fn corpus_episodes_verify_load_as_samples_and_resume() {
         assert_eq!(ep.meta.seed, seed);
         assert_eq!(
             ep.meta.instruction,
-            registry.task(task).unwrap().layout(seed).unwrap().instruction
+            registry
+                .task(task)
+                .unwrap()
+                .layout(seed)
+                .unwrap()
+                .instruction
         );
         assert_eq!(
             (ep.meta.driver.as_str(), ep.meta.robot_serial.as_str()),
