@@ -45,7 +45,7 @@ pub struct CorpusArgs {
     /// Also load the task files in this folder (ids must not clash with the shipped ones).
     #[arg(long)]
     pub tasks_dir: Option<PathBuf>,
-    /// Episodes per task (seeds CORPUS_SEED_BASE + seed_offset + 0..N).
+    /// Episodes per task: seeds 1,000,000 + seed offset + 0..N (docs/CORPUS.md).
     #[arg(long, default_value_t = 20)]
     pub episodes_per_task: u32,
     /// First episode index; seeds are 1,000,000 + this + i. Grow a corpus with a new offset.
@@ -61,7 +61,7 @@ pub struct CorpusArgs {
     #[arg(long, default_value_t = 128)]
     pub image_size: u32,
     /// Camera rate, Hz of simulation time. The dataset samples at 10 Hz with a 20 ms frame
-    /// tolerance: 10, 20 or 30 Hz give every sample a frame; 15 Hz loses a third.
+    /// tolerance: 10, 20 or 30 Hz give every sample a frame; 15 Hz loses about half.
     #[arg(long, default_value_t = 10.0)]
     pub camera_hz: f64,
     /// How frames are stored: raw is exact, costs no CPU, and zstd shrinks rendered frames.
