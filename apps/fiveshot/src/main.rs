@@ -73,6 +73,8 @@ enum Command {
     /// Generate a Stage I pretraining corpus: the task family's experts on the simulated UR3,
     /// headless and faster than real time, recorded as ordinary episodes.
     Corpus(fiveshot_corpus::CorpusArgs),
+    /// Stage I: train the BooST skill encoder on a corpus (frozen backbones, cached features).
+    Pretrain(fiveshot_adapt::pretrain::PretrainArgs),
     /// Recorded episodes: list, info, verify, recover.
     Episodes(fiveshot_recordings::EpisodesArgs),
     /// Review episodes in the Rerun viewer (or save them as .rrd).
@@ -177,6 +179,11 @@ fn main() -> Result<()> {
         }
         Command::Record(args) => fiveshot_recordings::record(&args).map(drop),
         Command::Corpus(args) => Ok(fiveshot_corpus::run(&args).map(drop)?),
+        Command::Pretrain(args) => {
+            let summary = fiveshot_adapt::pretrain::run(&args)?;
+            println!("{}", serde_json::to_string_pretty(&summary)?);
+            Ok(())
+        }
         Command::Episodes(args) => fiveshot_recordings::episodes(&args),
         Command::Review(args) => fiveshot_review::run(&args),
         Command::Robot { command } => robot(command),

@@ -7,3 +7,4 @@
 pub mod actions;
 pub mod data;
 pub mod features;
+pub mod pretrain;

@@ -31,7 +31,11 @@ fn corpus_to_features_to_stage1_labels_to_stage2() {
         ..CorpusArgs::new(&out)
     };
     generate(&args.config().unwrap(), &AtomicBool::new(false)).unwrap();
-    let cfg = DatasetConfig { front_size: None, wrist_size: None, ..DatasetConfig::default() };
+    let cfg = DatasetConfig {
+        front_size: None,
+        wrist_size: None,
+        ..DatasetConfig::default()
+    };
     let dataset = Dataset::load(std::slice::from_ref(&out), &cfg).unwrap();
     assert_eq!(dataset.episodes.len(), 1);
 
@@ -43,43 +47,99 @@ fn corpus_to_features_to_stage1_labels_to_stage2() {
     let features = episode_features(ep, &vision, Some(&cache), &dev).unwrap();
     let n = ep.samples.len();
     assert!(n > 20, "{n} samples");
-    assert_eq!(features.vision.dims(), &[n, 2, vision.num_tokens(), vision.token_dim()]);
+    assert_eq!(
+        features.vision.dims(),
+        &[n, 2, vision.num_tokens(), vision.token_dim()]
+    );
     assert_eq!(features.actions[0].len(), cfg.horizon);
     // The cache answers the second time with the same tokens.
     assert_eq!(std::fs::read_dir(&cache).unwrap().count(), 1);
     let again = episode_features(ep, &vision, Some(&cache), &dev).unwrap();
-    let diff = (&again.vision - &features.vision).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    let diff = (&again.vision - &features.vision)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
     assert_eq!(diff, 0.0);
     // Tokens differ between the two cameras and over time (the arm moves).
-    let spread = features.vision.flatten_all().unwrap().var(0).unwrap().to_scalar::<f32>().unwrap();
+    let spread = features
+        .vision
+        .flatten_all()
+        .unwrap()
+        .var(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
     assert!(spread > 1e-4, "constant tokens ({spread})");
 
-    let embedding = text.embed(&[features.instruction.as_str()]).unwrap().get(0).unwrap().to_vec1::<f32>().unwrap();
-    let corpus = Corpus { text: HashMap::from([(features.instruction.clone(), embedding)]), episodes: vec![features] };
+    let embedding = text
+        .embed(&[features.instruction.as_str()])
+        .unwrap()
+        .get(0)
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let corpus = Corpus {
+        text: HashMap::from([(features.instruction.clone(), embedding)]),
+        episodes: vec![features],
+    };
     let (action_norm, proprio_norm) = corpus.fit_normalizers().unwrap();
-    assert_eq!((action_norm.dim(), proprio_norm.dim()), (ACTION_DIM, PROPRIO_DIM));
+    assert_eq!(
+        (action_norm.dim(), proprio_norm.dim()),
+        (ACTION_DIM, PROPRIO_DIM)
+    );
 
-    let mut s1 = Stage1Config::new(vision.token_dim(), 2 * vision.num_tokens(), text.dim(), ACTION_DIM);
+    let mut s1 = Stage1Config::new(
+        vision.token_dim(),
+        2 * vision.num_tokens(),
+        text.dim(),
+        ACTION_DIM,
+    );
     s1.horizon = cfg.horizon;
     let sampler = Stage1Sampler::new(&corpus, s1.horizon, action_norm.clone());
     assert!(sampler.len() + s1.horizon <= n && !sampler.is_empty());
     let mut trainer = Stage1Trainer::new(&s1, &OptimConfig::default(), 4, 0, &dev).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     for _ in 0..4 {
-        let step = trainer.step(&sampler.batch(16, &mut rng, &dev).unwrap()).unwrap();
+        let step = trainer
+            .step(&sampler.batch(16, &mut rng, &dev).unwrap())
+            .unwrap();
         assert!(step.total.is_finite(), "{step:?}");
     }
 
-    let mut s2 = Stage2Config::new(vision.num_tokens(), vision.token_dim(), text.dim(), PROPRIO_DIM, ACTION_DIM, s1.rvq.dim);
+    let mut s2 = Stage2Config::new(
+        vision.num_tokens(),
+        vision.token_dim(),
+        text.dim(),
+        PROPRIO_DIM,
+        ACTION_DIM,
+        s1.rvq.dim,
+    );
     s2.horizon = cfg.horizon;
-    let sampler2 =
-        Stage2Sampler::new(&corpus, Some(trainer.model()), s2.history, action_norm, proprio_norm, &dev).unwrap();
+    let sampler2 = Stage2Sampler::new(
+        &corpus,
+        Some(trainer.model()),
+        s2.history,
+        action_norm,
+        proprio_norm,
+        &dev,
+    )
+    .unwrap();
     assert_eq!(sampler2.len(), n);
     assert_eq!(sampler2.label_histogram(16).iter().sum::<usize>(), n);
     let cb = codebooks(trainer.model().rvq()).unwrap();
-    let mut policy = Stage2Trainer::new(&s2, Some(&cb), &OptimConfig::default(), 4, 0, &dev).unwrap();
+    let mut policy =
+        Stage2Trainer::new(&s2, Some(&cb), &OptimConfig::default(), 4, 0, &dev).unwrap();
     for _ in 0..4 {
-        let step = policy.step(&sampler2.batch(16, &mut rng, &dev).unwrap()).unwrap();
-        assert!(step.total.is_finite() && step.action_mse.is_finite(), "{step:?}");
+        let step = policy
+            .step(&sampler2.batch(16, &mut rng, &dev).unwrap())
+            .unwrap();
+        assert!(
+            step.total.is_finite() && step.action_mse.is_finite(),
+            "{step:?}"
+        );
     }
 }

@@ -1,0 +1,188 @@
+//! `fiveshot pretrain`: Stage I on a corpus of episodes.
+//!
+//! Loads every episode, encodes both cameras with the frozen backbone (cached under
+//! `<out>/features/`), embeds each distinct instruction once, then trains the skill encoder with
+//! a progress bar and ETA, writing a checkpoint every `--checkpoint-every` steps and at the end,
+//! and appending one JSON line per logged step (losses, codebook use) to `<out>/train.jsonl`.
+//! `--resume` continues from the checkpoint in `--out`.
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use candle_core::Device;
+use fiveshot_backbones::{BackboneKind, DefaultWeights, TextEncoder, VisionBackbone};
+use fiveshot_models::stage1::{Stage1Config, Stage1Step, Stage1Trainer};
+use fiveshot_models::train::OptimConfig;
+use fiveshot_recordings::dataset::{Dataset, DatasetConfig};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::actions::ACTION_DIM;
+use crate::data::{Corpus, Stage1Sampler};
+use crate::features::episode_features;
+
+/// `fiveshot pretrain` flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PretrainArgs {
+    /// Corpus folders or episode files (`fiveshot corpus` output, or your own episodes).
+    #[arg(long, required = true, num_args = 1..)]
+    pub corpus: Vec<PathBuf>,
+    /// Output folder of the Stage I checkpoint.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Frozen backbone pair. Only the embedded default is wired to this command so far.
+    #[arg(long, default_value = "efficientnet-minilm")]
+    pub backbone: BackboneKind,
+    #[arg(long, default_value_t = 4000)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 64)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 3e-4)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 500)]
+    pub checkpoint_every: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Continue from the checkpoint in --out.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+/// What a pretraining run did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PretrainSummary {
+    pub episodes: usize,
+    pub samples: usize,
+    pub steps: usize,
+    pub wall_s: f64,
+    pub last: Option<Stage1Step>,
+}
+
+pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
+    if args.backbone != BackboneKind::EfficientnetMinilm {
+        bail!(
+            "--backbone {}: only efficientnet-minilm is wired to `fiveshot pretrain` yet",
+            args.backbone
+        );
+    }
+    let start = Instant::now();
+    let device = Device::Cpu;
+    let dataset_cfg = DatasetConfig {
+        front_size: None,
+        wrist_size: None,
+        ..DatasetConfig::default()
+    };
+    let dataset = Dataset::load(&args.corpus, &dataset_cfg).context("loading the corpus")?;
+    if dataset.episodes.is_empty() {
+        bail!("no episodes in {:?}", args.corpus);
+    }
+    let weights = DefaultWeights::find(None)?;
+    let (vision, text) = weights.load(&device)?;
+    let cache = args.out.join("features");
+    let bar = bar(dataset.episodes.len() as u64, "episodes encoded");
+    let mut episodes = Vec::with_capacity(dataset.episodes.len());
+    for ep in &dataset.episodes {
+        episodes.push(episode_features(ep, &vision, Some(&cache), &device)?);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let mut embeddings = HashMap::new();
+    for e in &episodes {
+        if !embeddings.contains_key(&e.instruction) {
+            let v = text
+                .embed(&[e.instruction.as_str()])?
+                .get(0)?
+                .to_vec1::<f32>()?;
+            embeddings.insert(e.instruction.clone(), v);
+        }
+    }
+    let corpus = Corpus {
+        episodes,
+        text: embeddings,
+    };
+    let (action_norm, _) = corpus.fit_normalizers().map_err(anyhow::Error::msg)?;
+    let mut config = Stage1Config::new(
+        vision.token_dim(),
+        2 * vision.num_tokens(),
+        text.dim(),
+        ACTION_DIM,
+    );
+    config.horizon = dataset_cfg.horizon;
+    let sampler = Stage1Sampler::new(&corpus, config.horizon, action_norm);
+    if sampler.is_empty() {
+        bail!(
+            "the corpus has no sample with a full {}-step chunk",
+            config.horizon
+        );
+    }
+    let optim = OptimConfig {
+        lr: args.lr,
+        ..OptimConfig::default()
+    };
+    let mut trainer = if args.resume
+        && args
+            .out
+            .join(fiveshot_models::checkpoint::CONFIG_FILE)
+            .exists()
+    {
+        Stage1Trainer::resume(&args.out, &optim, args.steps, args.seed, &device)?
+    } else {
+        Stage1Trainer::new(&config, &optim, args.steps, args.seed, &device)?
+    };
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let log_path = args.out.join("train.jsonl");
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("opening {}", log_path.display()))?;
+    let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ trainer.steps_done() as u64);
+    let bar = bar(args.steps as u64, "steps");
+    bar.set_position(trainer.steps_done() as u64);
+    let mut last = None;
+    while trainer.steps_done() < args.steps {
+        let step = trainer.step(&sampler.batch(args.batch, &mut rng, &device)?)?;
+        if step.step % 10 == 0 {
+            writeln!(log, "{}", serde_json::to_string(&step)?)?;
+            let used: Vec<String> = step
+                .codebook
+                .iter()
+                .map(|l| format!("{}/{:.1}", l.used, l.perplexity))
+                .collect();
+            bar.set_message(format!(
+                "recon {:.4}, codes used/perplexity {}",
+                step.recon,
+                used.join(" ")
+            ));
+        }
+        bar.inc(1);
+        if trainer.steps_done() % args.checkpoint_every == 0 {
+            trainer.save(&args.out)?;
+        }
+        last = Some(step);
+    }
+    bar.finish_and_clear();
+    trainer.save(&args.out)?;
+    Ok(PretrainSummary {
+        episodes: corpus.episodes.len(),
+        samples: sampler.len(),
+        steps: trainer.steps_done(),
+        wall_s: start.elapsed().as_secs_f64(),
+        last,
+    })
+}
+
+fn bar(len: u64, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    if let Ok(style) = ProgressStyle::with_template(&format!(
+        "{{bar:30}} {{pos}}/{{len}} {what}, {{elapsed_precise}}, ETA {{eta}}, {{msg}}"
+    )) {
+        bar.set_style(style);
+    }
+    bar
+}
