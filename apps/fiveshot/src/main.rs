@@ -75,6 +75,8 @@ enum Command {
     Corpus(fiveshot_corpus::CorpusArgs),
     /// Stage I: train the BooST skill encoder on a corpus (frozen backbones, cached features).
     Pretrain(fiveshot_adapt::pretrain::PretrainArgs),
+    /// Stage II: adapt a BooST policy (skill prior + policy) from a few demonstrations.
+    Adapt(fiveshot_adapt::adapt::AdaptArgs),
     /// Recorded episodes: list, info, verify, recover.
     Episodes(fiveshot_recordings::EpisodesArgs),
     /// Review episodes in the Rerun viewer (or save them as .rrd).
@@ -179,6 +181,11 @@ fn main() -> Result<()> {
         }
         Command::Record(args) => fiveshot_recordings::record(&args).map(drop),
         Command::Corpus(args) => Ok(fiveshot_corpus::run(&args).map(drop)?),
+        Command::Adapt(args) => {
+            let summary = fiveshot_adapt::adapt::run(&args)?;
+            println!("{}", serde_json::to_string_pretty(&summary)?);
+            Ok(())
+        }
         Command::Pretrain(args) => {
             let summary = fiveshot_adapt::pretrain::run(&args)?;
             println!("{}", serde_json::to_string_pretty(&summary)?);

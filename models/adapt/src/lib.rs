@@ -5,6 +5,7 @@
 //! - [`data`]: Stage I and Stage II batches (the latter with the frozen encoder's labels).
 
 pub mod actions;
+pub mod adapt;
 pub mod data;
 pub mod features;
 pub mod pretrain;

@@ -1,0 +1,221 @@
+//! `fiveshot adapt`: BooST Stage II from a handful of demonstrations.
+//!
+//! Encodes the demos with the frozen backbone (cached), labels every sample with the frozen
+//! Stage I encoder, and trains the skill prior and the policy within a wall-clock budget
+//! (`--minutes`) or a step count, whichever ends first. The output folder is self-contained:
+//! the Stage II `config.json` + `weights.safetensors` (with the Stage I codebooks copied in),
+//! `policy.json` (backbone, normalisation statistics, the instruction and its embedding, rates)
+//! and the training curve `train.jsonl`. `--bc` trains the same policy network without skills
+//! (the behaviour-cloning baseline).
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use candle_core::Device;
+use fiveshot_backbones::{BackboneKind, DefaultWeights, TextEncoder, VisionBackbone};
+use fiveshot_models::norm::Normalizer;
+use fiveshot_models::stage1::SkillEncoder;
+use fiveshot_models::stage2::{SkillSource, Stage2Config, Stage2Step, Stage2Trainer, codebooks};
+use fiveshot_models::train::OptimConfig;
+use fiveshot_recordings::dataset::{Dataset, DatasetConfig};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::actions::{ACTION_DIM, PROPRIO_DIM};
+use crate::data::{Corpus, Stage2Sampler};
+use crate::features::episode_features;
+
+/// `fiveshot adapt` flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct AdaptArgs {
+    /// Demonstration folders or episode files.
+    #[arg(long, required = true, num_args = 1..)]
+    pub demos: Vec<PathBuf>,
+    /// Output policy folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The frozen Stage I checkpoint (`fiveshot pretrain` output).
+    #[arg(long, required_unless_present = "bc")]
+    pub skills: Option<PathBuf>,
+    /// Plain behaviour cloning: the same policy network without the skill prior.
+    #[arg(long)]
+    pub bc: bool,
+    /// Wall-clock training budget.
+    #[arg(long, default_value_t = 8.0)]
+    pub minutes: f64,
+    #[arg(long, default_value_t = 3000)]
+    pub max_steps: usize,
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 3e-4)]
+    pub lr: f64,
+    /// Skills the policy trains on: sampled from the prior (paper) or the encoder's labels.
+    #[arg(long, default_value = "prior", value_parser = parse_source)]
+    pub skill_source: SkillSource,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Backbone token cache (default `<out>/features`).
+    #[arg(long)]
+    pub cache: Option<PathBuf>,
+}
+
+fn parse_source(s: &str) -> Result<SkillSource, String> {
+    match s {
+        "prior" => Ok(SkillSource::Prior),
+        "encoder" => Ok(SkillSource::Encoder),
+        _ => Err(format!("unknown skill source `{s}` (prior, encoder)")),
+    }
+}
+
+/// What `execute` needs beside the Stage II weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyInfo {
+    pub format_version: u32,
+    pub backbone: BackboneKind,
+    pub backbone_input_size: usize,
+    pub instruction: String,
+    pub instruction_embedding: Vec<f32>,
+    pub task_id: String,
+    pub sample_rate_hz: f64,
+    pub actions: Normalizer,
+    pub proprio: Normalizer,
+    /// The Stage I checkpoint the skills came from (None for behaviour cloning).
+    pub skills: Option<PathBuf>,
+    pub demos: Vec<String>,
+    pub train_steps: usize,
+    pub train_wall_s: f64,
+}
+
+pub const POLICY_INFO_FILE: &str = "policy.json";
+
+impl PolicyInfo {
+    pub fn load(dir: &Path) -> anyhow::Result<Self> {
+        let path = dir.join(POLICY_INFO_FILE);
+        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("{}", path.display()))
+    }
+}
+
+/// What an adaptation run did.
+#[derive(Debug, Clone, Serialize)]
+pub struct AdaptSummary {
+    pub demos: usize,
+    pub samples: usize,
+    pub steps: usize,
+    pub wall_s: f64,
+    pub parameters: usize,
+    pub label_histogram: Vec<usize>,
+    pub last: Option<Stage2Step>,
+}
+
+pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
+    let start = Instant::now();
+    let device = Device::Cpu;
+    let dataset_cfg = DatasetConfig { front_size: None, wrist_size: None, ..DatasetConfig::default() };
+    let dataset = Dataset::load(&args.demos, &dataset_cfg).context("loading the demonstrations")?;
+    if dataset.episodes.is_empty() {
+        bail!("no episodes in {:?}", args.demos);
+    }
+    let tasks: std::collections::BTreeSet<&str> = dataset.episodes.iter().map(|e| e.meta.task_id.as_str()).collect();
+    if tasks.len() > 1 {
+        bail!("the demonstrations mix tasks {tasks:?}: adapt one task at a time");
+    }
+    let encoder = match (&args.skills, args.bc) {
+        (_, true) => None,
+        (Some(dir), false) => Some(SkillEncoder::load(dir, &device)?),
+        (None, false) => bail!("--skills is required unless --bc"),
+    };
+    let weights = DefaultWeights::find(None)?;
+    let (vision, text) = weights.load(&device)?;
+    let cache = args.cache.clone().unwrap_or_else(|| args.out.join("features"));
+    let mut episodes = Vec::new();
+    for ep in &dataset.episodes {
+        episodes.push(episode_features(ep, &vision, Some(&cache), &device)?);
+    }
+    let instruction = episodes[0].instruction.clone();
+    let embedding = text.embed(&[instruction.as_str()])?.get(0)?.to_vec1::<f32>()?;
+    let corpus = Corpus { episodes, text: HashMap::from([(instruction.clone(), embedding.clone())]) };
+    let (action_norm, proprio_norm) = corpus.fit_normalizers().map_err(anyhow::Error::msg)?;
+    let code_dim = encoder.as_ref().map_or(64, |e| e.config().rvq.dim);
+    let mut config = Stage2Config::new(vision.num_tokens(), vision.token_dim(), text.dim(), PROPRIO_DIM, ACTION_DIM, code_dim);
+    config.horizon = dataset_cfg.horizon;
+    config.use_skills = !args.bc;
+    config.skill_source = args.skill_source;
+    if let Some(enc) = &encoder {
+        let c = enc.config();
+        if c.horizon != config.horizon || c.vision_dim != vision.token_dim() || c.text_dim != text.dim() {
+            bail!(
+                "the Stage I checkpoint was trained for horizon {}, {}-wide tokens and {}-wide text; these demos give {}, {}, {}",
+                c.horizon,
+                c.vision_dim,
+                c.text_dim,
+                config.horizon,
+                vision.token_dim(),
+                text.dim()
+            );
+        }
+        config.codes = c.rvq.codes;
+        config.levels = c.rvq.levels;
+    }
+    let sampler = Stage2Sampler::new(&corpus, encoder.as_ref(), config.history, action_norm.clone(), proprio_norm.clone(), &device)?;
+    let codebook = match &encoder {
+        Some(enc) => Some(codebooks(enc.rvq())?),
+        None => None,
+    };
+    let optim = OptimConfig { lr: args.lr, ..OptimConfig::default() };
+    let mut trainer = Stage2Trainer::new(&config, codebook.as_ref(), &optim, args.max_steps, args.seed, &device)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let log_path = args.out.join("train.jsonl");
+    let mut log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
+    let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
+    let budget_s = args.minutes * 60.0;
+    let train_start = Instant::now();
+    let bar = indicatif::ProgressBar::new(args.max_steps as u64);
+    if let Ok(style) = indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps, {elapsed_precise}, ETA {eta}, {msg}") {
+        bar.set_style(style);
+    }
+    let mut last = None;
+    let mut steps = 0;
+    while steps < args.max_steps && train_start.elapsed().as_secs_f64() < budget_s {
+        let step = trainer.step(&sampler.batch(args.batch, &mut rng, &device)?)?;
+        if step.step % 10 == 0 {
+            writeln!(log, "{}", serde_json::to_string(&step)?)?;
+            bar.set_message(format!("action mse {:.4}, prior acc {:.2}", step.action_mse, step.prior_accuracy));
+        }
+        bar.inc(1);
+        steps += 1;
+        last = Some(step);
+    }
+    bar.finish_and_clear();
+    trainer.save(&args.out)?;
+    let info = PolicyInfo {
+        format_version: 1,
+        backbone: BackboneKind::EfficientnetMinilm,
+        backbone_input_size: vision.input_size(),
+        instruction,
+        instruction_embedding: embedding,
+        task_id: corpus.episodes[0].task_id.clone(),
+        sample_rate_hz: dataset_cfg.rate_hz,
+        actions: action_norm,
+        proprio: proprio_norm,
+        skills: args.skills.clone().filter(|_| !args.bc),
+        demos: corpus.episodes.iter().map(|e| e.path.display().to_string()).collect(),
+        train_steps: steps,
+        train_wall_s: train_start.elapsed().as_secs_f64(),
+    };
+    fiveshot_models::checkpoint::write_atomic(&args.out.join(POLICY_INFO_FILE), serde_json::to_string_pretty(&info)?.as_bytes())?;
+    Ok(AdaptSummary {
+        demos: corpus.episodes.len(),
+        samples: sampler.len(),
+        steps,
+        wall_s: start.elapsed().as_secs_f64(),
+        parameters: trainer.parameter_count(),
+        label_histogram: sampler.label_histogram(config.codes),
+        last,
+    })
+}
