@@ -83,7 +83,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
     let weights = DefaultWeights::find(None)?;
     let (vision, text) = weights.load(&device)?;
     let cache = args.out.join("features");
-    let bar = bar(dataset.episodes.len() as u64, "episodes encoded");
+    let bar = progress(dataset.episodes.len() as u64, "episodes encoded");
     let mut episodes = Vec::with_capacity(dataset.episodes.len());
     for ep in &dataset.episodes {
         episodes.push(episode_features(ep, &vision, Some(&cache), &device)?);
@@ -142,7 +142,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
         .open(&log_path)
         .with_context(|| format!("opening {}", log_path.display()))?;
     let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ trainer.steps_done() as u64);
-    let bar = bar(args.steps as u64, "steps");
+    let bar = progress(args.steps as u64, "steps");
     bar.set_position(trainer.steps_done() as u64);
     let mut last = None;
     while trainer.steps_done() < args.steps {
@@ -177,7 +177,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
     })
 }
 
-fn bar(len: u64, what: &str) -> ProgressBar {
+fn progress(len: u64, what: &str) -> ProgressBar {
     let bar = ProgressBar::new(len);
     if let Ok(style) = ProgressStyle::with_template(&format!(
         "{{bar:30}} {{pos}}/{{len}} {what}, {{elapsed_precise}}, ETA {{eta}}, {{msg}}"
