@@ -123,26 +123,37 @@ fn main() {
                 let w = Tensor::randn(0f32, 1f32, (c, 1, k, k), &dev).unwrap();
                 let bias = Tensor::zeros(c, DType::F32, &dev).unwrap();
                 let x = Tensor::randn(0f32, 1f32, (batch, side, side, c), &dev).unwrap();
-                (DepthwiseConv::new(w, bias, s, true).unwrap(), x)
+                (DepthwiseConv::new(&w, &bias, s, true).unwrap(), x)
             })
             .collect();
-        b.time(&format!("16 depthwise convs @128 px, B={batch}, fused NHWC (1 thread, default)"), || {
-            for (conv, x) in &layers {
-                conv.forward(x).unwrap();
-            }
-        });
-        let two: Vec<DepthwiseConv> =
-            layers.iter().map(|(c, _)| c.clone().with_max_threads(2)).collect();
-        b.time(&format!("16 depthwise convs @128 px, B={batch}, fused NHWC, 2 threads"), || {
-            for (conv, (_, x)) in two.iter().zip(&layers) {
-                conv.forward(x).unwrap();
-            }
-        });
-        b.time(&format!("16 depthwise convs @128 px, B={batch}, candle grouped conv2d"), || {
-            for (conv, x) in &layers {
-                conv.forward_grouped(x).unwrap();
-            }
-        });
+        b.time(
+            &format!("16 depthwise convs @128 px, B={batch}, fused NHWC (1 thread, default)"),
+            || {
+                for (conv, x) in &layers {
+                    conv.forward(x).unwrap();
+                }
+            },
+        );
+        let two: Vec<DepthwiseConv> = layers
+            .iter()
+            .map(|(c, _)| c.clone().with_max_threads(2))
+            .collect();
+        b.time(
+            &format!("16 depthwise convs @128 px, B={batch}, fused NHWC, 2 threads"),
+            || {
+                for (conv, (_, x)) in two.iter().zip(&layers) {
+                    conv.forward(x).unwrap();
+                }
+            },
+        );
+        b.time(
+            &format!("16 depthwise convs @128 px, B={batch}, candle grouped conv2d"),
+            || {
+                for (conv, x) in &layers {
+                    conv.forward_grouped(x).unwrap();
+                }
+            },
+        );
     }
 
     // The other parts of EfficientNet-Lite0 at 128 px, B=2: the stem conv and the 1x1 convs
@@ -168,11 +179,14 @@ fn main() {
             mats.push(pair(2 * out_side * out_side, mid, cout)); // project
         }
         mats.push(pair(2 * 16, 320, 1280)); // head
-        b.time(&format!("{} 1x1 convs as matmuls @128 px, B=2", mats.len()), || {
-            for (a, w) in &mats {
-                a.matmul(w).unwrap();
-            }
-        });
+        b.time(
+            &format!("{} 1x1 convs as matmuls @128 px, B=2", mats.len()),
+            || {
+                for (a, w) in &mats {
+                    a.matmul(w).unwrap();
+                }
+            },
+        );
     }
 
     match DefaultWeights::find(None) {
@@ -184,7 +198,10 @@ fn main() {
                 for batch in [1, 2] {
                     let x = Tensor::rand(0f32, 1f32, (batch, 3, size, size), &dev).unwrap();
                     b.time(
-                        &format!("EfficientNet-Lite0 encode {size} px, B={batch} ({} tokens)", model.num_tokens()),
+                        &format!(
+                            "EfficientNet-Lite0 encode {size} px, B={batch} ({} tokens)",
+                            model.num_tokens()
+                        ),
                         || {
                             model.encode(&x).unwrap();
                         },
@@ -196,7 +213,11 @@ fn main() {
             // the 32 tokens, MLP to a 7-d action). The real heads live in fiveshot-models.
             let head = StandInHead::new(&dev);
             let frame = vec![127u8; 128 * 128 * 3];
-            let cams = [RgbFrame { data: &frame, width: 128, height: 128 }; 2];
+            let cams = [RgbFrame {
+                data: &frame,
+                width: 128,
+                height: 128,
+            }; 2];
             for size in [96, 128] {
                 let model = EfficientNetLite0::from_weights(&weights, size).unwrap();
                 b.time(
@@ -210,18 +231,28 @@ fn main() {
             }
             // Frame preparation: two 640x480 RGB u8 frames -> [2, 3, 128, 128].
             let frame = vec![127u8; 640 * 480 * 3];
-            let frames = [RgbFrame { data: &frame, width: 640, height: 480 }; 2];
+            let frames = [RgbFrame {
+                data: &frame,
+                width: 640,
+                height: 480,
+            }; 2];
             b.time("resize 2 x 640x480 RGB u8 -> 128 px", || {
                 frames_to_tensor(&frames, 128, Fit::Stretch, &dev).unwrap();
             });
             let small = vec![127u8; 128 * 128 * 3];
-            let small = [RgbFrame { data: &small, width: 128, height: 128 }; 2];
+            let small = [RgbFrame {
+                data: &small,
+                width: 128,
+                height: 128,
+            }; 2];
             b.time("resize 2 x 128x128 RGB u8 -> 128 px", || {
                 frames_to_tensor(&small, 128, Fit::Stretch, &dev).unwrap();
             });
             let minilm = fiveshot_backbones::MiniLm::load(&paths.minilm_dir, &dev).unwrap();
             b.time("MiniLM embed 1 instruction (once per episode)", || {
-                minilm.embed(&["pick up the red cube and place it in the bowl"]).unwrap();
+                minilm
+                    .embed(&["pick up the red cube and place it in the bowl"])
+                    .unwrap();
             });
         }
         Err(e) => println!("\n(EfficientNet/MiniLM skipped: {e})"),
@@ -233,8 +264,11 @@ fn main() {
     let s = scratch.input_size();
     for batch in [1, 2] {
         let x = Tensor::rand(0f32, 1f32, (batch, 3, s, s), &dev).unwrap();
-        b.time(&format!("ScratchCnn (default cfg) forward {s} px, B={batch}"), || {
-            scratch.encode(&x).unwrap();
-        });
+        b.time(
+            &format!("ScratchCnn (default cfg) forward {s} px, B={batch}"),
+            || {
+                scratch.encode(&x).unwrap();
+            },
+        );
     }
 }

@@ -14,7 +14,9 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, IndexOp, Module, Tensor};
 use candle_nn::{LayerNorm, Linear};
-use candle_transformers::models::clip::text_model::{Activation, ClipTextConfig, ClipTextTransformer};
+use candle_transformers::models::clip::text_model::{
+    Activation, ClipTextConfig, ClipTextTransformer,
+};
 use candle_transformers::models::clip::vision_model::{ClipVisionConfig, ClipVisionTransformer};
 use serde::Deserialize;
 use tokenizers::Tokenizer;
@@ -25,9 +27,9 @@ use crate::weights::{Weights, candle_to_weights_error};
 use crate::{TextEncoder, VisionBackbone};
 
 /// CLIP's image normalisation (OpenAI's `preprocess`).
-pub const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
+pub const CLIP_MEAN: [f32; 3] = [0.481_454_7, 0.457_827_5, 0.408_210_7];
 /// CLIP's image normalisation (OpenAI's `preprocess`).
-pub const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
+pub const CLIP_STD: [f32; 3] = [0.268_629_5, 0.261_302_6, 0.275_777_1];
 
 /// The part of a Hugging Face `CLIPConfig` (`config.json`) this port reads. Unknown fields are
 /// allowed: the file is Hugging Face's, with many fields that do not concern inference.
@@ -129,7 +131,10 @@ impl ClipConfig {
             path: path.to_path_buf(),
             reason,
         };
-        for (tower, act) in [("text", &self.text_config.hidden_act), ("vision", &self.vision_config.hidden_act)] {
+        for (tower, act) in [
+            ("text", &self.text_config.hidden_act),
+            ("vision", &self.vision_config.hidden_act),
+        ] {
             if act != "quick_gelu" {
                 return Err(unsupported(format!(
                     "{tower}_config.hidden_act is `{act}`; candle's CLIP supports quick_gelu only"
@@ -137,14 +142,17 @@ impl ClipConfig {
             }
         }
         let v = &self.vision_config;
-        if v.patch_size == 0 || v.image_size % v.patch_size != 0 {
+        if v.patch_size == 0 || !v.image_size.is_multiple_of(v.patch_size) {
             return Err(unsupported(format!(
                 "vision image_size {} is not a multiple of patch_size {}",
                 v.image_size, v.patch_size
             )));
         }
         if v.num_channels != 3 {
-            return Err(unsupported(format!("vision num_channels {} (RGB needs 3)", v.num_channels)));
+            return Err(unsupported(format!(
+                "vision num_channels {} (RGB needs 3)",
+                v.num_channels
+            )));
         }
         Ok(())
     }
@@ -186,20 +194,38 @@ impl ClipConfig {
         let t = &self.text_config;
         let patches = (v.image_size / v.patch_size).pow(2);
         vec![
-            ("vision_model.embeddings.class_embedding".into(), vec![v.hidden_size]),
+            (
+                "vision_model.embeddings.class_embedding".into(),
+                vec![v.hidden_size],
+            ),
             (
                 "vision_model.embeddings.patch_embedding.weight".into(),
                 vec![v.hidden_size, v.num_channels, v.patch_size, v.patch_size],
             ),
-            ("vision_model.embeddings.position_embedding.weight".into(), vec![patches + 1, v.hidden_size]),
-            ("vision_model.post_layernorm.weight".into(), vec![v.hidden_size]),
-            ("vision_model.post_layernorm.bias".into(), vec![v.hidden_size]),
-            ("text_model.embeddings.token_embedding.weight".into(), vec![t.vocab_size, t.hidden_size]),
+            (
+                "vision_model.embeddings.position_embedding.weight".into(),
+                vec![patches + 1, v.hidden_size],
+            ),
+            (
+                "vision_model.post_layernorm.weight".into(),
+                vec![v.hidden_size],
+            ),
+            (
+                "vision_model.post_layernorm.bias".into(),
+                vec![v.hidden_size],
+            ),
+            (
+                "text_model.embeddings.token_embedding.weight".into(),
+                vec![t.vocab_size, t.hidden_size],
+            ),
             (
                 "text_model.embeddings.position_embedding.weight".into(),
                 vec![t.max_position_embeddings, t.hidden_size],
             ),
-            ("text_projection.weight".into(), vec![self.projection_dim, t.hidden_size]),
+            (
+                "text_projection.weight".into(),
+                vec![self.projection_dim, t.hidden_size],
+            ),
         ]
     }
 }
@@ -220,7 +246,10 @@ pub struct Clip {
 
 impl fmt::Debug for Clip {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("Clip").field("dir", &self.dir).field("config", &self.config).finish_non_exhaustive()
+        f.debug_struct("Clip")
+            .field("dir", &self.dir)
+            .field("config", &self.config)
+            .finish_non_exhaustive()
     }
 }
 
@@ -242,18 +271,25 @@ impl Clip {
         weights.check(&config.required_tensors())?;
         let vb = weights.var_builder(device);
         let err = |e| candle_to_weights_error(weights.path(), e);
-        let vision = ClipVisionTransformer::new(vb.pp("vision_model"), &config.vision()).map_err(err)?;
+        let vision =
+            ClipVisionTransformer::new(vb.pp("vision_model"), &config.vision()).map_err(err)?;
         let text = ClipTextTransformer::new(vb.pp("text_model"), &config.text()).map_err(err)?;
-        let post_layernorm =
-            candle_nn::layer_norm(config.vision_config.hidden_size, 1e-5, vb.pp("vision_model.post_layernorm"))
-                .map_err(err)?;
+        let post_layernorm = candle_nn::layer_norm(
+            config.vision_config.hidden_size,
+            1e-5,
+            vb.pp("vision_model.post_layernorm"),
+        )
+        .map_err(err)?;
         let text_projection = candle_nn::linear_no_bias(
             config.text_config.hidden_size,
             config.projection_dim,
             vb.pp("text_projection"),
         )
         .map_err(err)?;
-        let tokenizer = load_tokenizer(&dir.join("tokenizer.json"), config.text_config.max_position_embeddings)?;
+        let tokenizer = load_tokenizer(
+            &dir.join("tokenizer.json"),
+            config.text_config.max_position_embeddings,
+        )?;
         let mean = Tensor::new(&CLIP_MEAN, device)?.reshape((1, 3, 1, 1))?;
         let std = Tensor::new(&CLIP_STD, device)?.reshape((1, 3, 1, 1))?;
         Ok(Self {
@@ -298,7 +334,10 @@ impl VisionBackbone for Clip {
         let (_, c, h, w) = images.dims4()?;
         let s = self.input_size();
         if c != 3 || h != s || w != s {
-            candle_core::bail!("CLIP expects [B, 3, {s}, {s}] images, got {:?}", images.dims());
+            candle_core::bail!(
+                "CLIP expects [B, 3, {s}, {s}] images, got {:?}",
+                images.dims()
+            );
         }
         let x = images.broadcast_sub(&self.mean)?.broadcast_div(&self.std)?;
         let states = self.vision.output_hidden_states(&x)?;

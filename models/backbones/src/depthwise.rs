@@ -34,7 +34,7 @@ pub struct DepthwiseConv {
 
 impl DepthwiseConv {
     /// `weight_oihw`: `[C, 1, K, K]` as stored by PyTorch; `bias`: `[C]`.
-    pub fn new(weight_oihw: Tensor, bias: Tensor, stride: usize, relu6: bool) -> Result<Self> {
+    pub fn new(weight_oihw: &Tensor, bias: &Tensor, stride: usize, relu6: bool) -> Result<Self> {
         let (c, one, k, k2) = weight_oihw.dims4()?;
         if one != 1 || k != k2 || bias.dims() != [c] {
             bail!(
@@ -43,7 +43,11 @@ impl DepthwiseConv {
                 bias.dims()
             );
         }
-        let weight = weight_oihw.reshape((c, k * k))?.t()?.reshape((k, k, c))?.contiguous()?;
+        let weight = weight_oihw
+            .reshape((c, k * k))?
+            .t()?
+            .reshape((k, k, c))?
+            .contiguous()?;
         Ok(Self {
             weight,
             bias: bias.contiguous()?,
@@ -69,7 +73,9 @@ impl DepthwiseConv {
         let (_, top, bottom) = same_padding(h, self.kernel, self.stride);
         let (_, left, right) = same_padding(w, self.kernel, self.stride);
         let nchw = x.permute((0, 3, 1, 2))?;
-        let padded = nchw.pad_with_zeros(2, top, bottom)?.pad_with_zeros(3, left, right)?;
+        let padded = nchw
+            .pad_with_zeros(2, top, bottom)?
+            .pad_with_zeros(3, left, right)?;
         let y = padded.conv2d(&self.weight_oihw, 0, self.stride, 1, c)?;
         let y = y.broadcast_add(&self.bias.reshape((1, c, 1, 1))?)?;
         let y = if self.relu6 { y.clamp(0f32, 6f32)? } else { y };
@@ -194,8 +200,26 @@ struct Geometry {
 
 impl Geometry {
     /// Computes output rows `rows` (indices over batch x oh) into `out` (those rows only).
-    fn rows(&self, x: &[f32], wt: &[f32], bias: &[f32], rows: std::ops::Range<usize>, out: &mut [f32]) {
-        let Geometry { h, w, c, k, stride, top, left, oh, ow, relu6 } = *self;
+    fn rows(
+        &self,
+        x: &[f32],
+        wt: &[f32],
+        bias: &[f32],
+        rows: std::ops::Range<usize>,
+        out: &mut [f32],
+    ) {
+        let Geometry {
+            h,
+            w,
+            c,
+            k,
+            stride,
+            top,
+            left,
+            oh,
+            ow,
+            relu6,
+        } = *self;
         for (row, out_row) in rows.zip(out.chunks_exact_mut(ow * c)) {
             let (bi, oy) = (row / oh, row % oh);
             let x_b = &x[bi * h * w * c..(bi + 1) * h * w * c];
@@ -247,7 +271,11 @@ impl BiasAct {
             x.contiguous()?.apply_op2_no_bwd(&bias.contiguous()?, &self)
         } else {
             let y = x.broadcast_add(bias)?;
-            if self.relu6 { y.clamp(0f32, 6f32) } else { Ok(y) }
+            if self.relu6 {
+                y.clamp(0f32, 6f32)
+            } else {
+                Ok(y)
+            }
         }
     }
 }
@@ -257,11 +285,18 @@ impl candle_core::CustomOp2 for BiasAct {
         "bias-relu6"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let (CpuStorage::F32(x), CpuStorage::F32(bias)) = (s1, s2) else {
             bail!("bias-relu6: f32 only")
         };
-        let (Some((x0, x1)), Some((b0, b1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+        let (Some((x0, x1)), Some((b0, b1))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
+        else {
             bail!("bias-relu6: inputs must be contiguous")
         };
         let (x, bias) = (&x[x0..x1], &bias[b0..b1]);
@@ -298,7 +333,14 @@ mod tests {
     fn fused_cpu_path_equals_candle_grouped_conv() -> Result<()> {
         let dev = Device::Cpu;
         // The last two are big enough to be split over threads.
-        for (k, stride, h, w, c) in [(3, 1, 8, 8, 13), (3, 2, 8, 8, 13), (5, 2, 9, 7, 13), (5, 1, 6, 5, 13), (3, 1, 32, 32, 96), (5, 2, 33, 31, 40)] {
+        for (k, stride, h, w, c) in [
+            (3, 1, 8, 8, 13),
+            (3, 2, 8, 8, 13),
+            (5, 2, 9, 7, 13),
+            (5, 1, 6, 5, 13),
+            (3, 1, 32, 32, 96),
+            (5, 2, 33, 31, 40),
+        ] {
             let x = Tensor::randn(0f32, 1f32, (2, h, w, c), &dev)?;
             let weight = Tensor::randn(0f32, 1f32, (c, 1, k, k), &dev)?;
             let bias = Tensor::randn(0f32, 1f32, c, &dev)?;
@@ -308,7 +350,7 @@ mod tests {
                 let want = if relu6 { want.clamp(0f32, 6f32)? } else { want };
                 let diff = (act - want)?.abs()?.max_all()?.to_scalar::<f32>()?;
                 assert!(diff < 1e-6, "bias-relu6: {diff}");
-                let conv = DepthwiseConv::new(weight.clone(), bias.clone(), stride, relu6)?
+                let conv = DepthwiseConv::new(&weight, &bias, stride, relu6)?
                     .with_max_threads(3);
                 let fast = conv.forward(&x)?;
                 let slow = conv.forward_grouped(&x)?;

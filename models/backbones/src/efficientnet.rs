@@ -49,7 +49,9 @@ impl Pointwise {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let (b, h, w, c) = x.dims4()?;
         let y = x.reshape((b * h * w, c))?.matmul(&self.weight_t)?;
-        BiasAct { relu6: self.relu6 }.forward(&y, &self.bias)?.reshape((b, h, w, ()))
+        BiasAct { relu6: self.relu6 }
+            .forward(&y, &self.bias)?
+            .reshape((b, h, w, ()))
     }
 }
 
@@ -75,7 +77,7 @@ impl MbConv {
 
 /// Folds BatchNorm `prefix` (weight, bias, running mean/var) into a conv weight whose first
 /// axis is the output channel. Returns (weight, bias).
-fn fold_bn(weights: &Weights, conv_weight: Tensor, bn: &str) -> Result<(Tensor, Tensor)> {
+fn fold_bn(weights: &Weights, conv_weight: &Tensor, bn: &str) -> Result<(Tensor, Tensor)> {
     let c = conv_weight.dim(0)?;
     let gamma = weights.get(&format!("{bn}.weight"), &[c])?;
     let beta = weights.get(&format!("{bn}.bias"), &[c])?;
@@ -89,9 +91,16 @@ fn fold_bn(weights: &Weights, conv_weight: Tensor, bn: &str) -> Result<(Tensor, 
     Ok((weight, bias))
 }
 
-fn pointwise(weights: &Weights, conv: &str, bn: &str, cin: usize, cout: usize, relu6: bool) -> Result<Pointwise> {
+fn pointwise(
+    weights: &Weights,
+    conv: &str,
+    bn: &str,
+    cin: usize,
+    cout: usize,
+    relu6: bool,
+) -> Result<Pointwise> {
     let w = weights.get(&format!("{conv}.weight"), &[cout, cin, 1, 1])?;
-    let (w, bias) = fold_bn(weights, w, bn)?;
+    let (w, bias) = fold_bn(weights, &w, bn)?;
     Ok(Pointwise {
         weight_t: w.reshape((cout, cin))?.t()?.contiguous()?,
         bias,
@@ -124,7 +133,7 @@ impl EfficientNetLite0 {
     pub fn from_weights(weights: &Weights, input_size: usize) -> Result<Self> {
         check_input_size(input_size, weights.path())?;
         let stem = weights.get("_conv_stem.weight", &[32, 3, 3, 3])?;
-        let (stem_weight, stem_bias) = fold_bn(weights, stem, "_bn0")?;
+        let (stem_weight, stem_bias) = fold_bn(weights, &stem, "_bn0")?;
         let mut blocks = Vec::new();
         for &(repeats, k, stride, expand, cin, cout) in &STAGES {
             for r in 0..repeats {
@@ -135,12 +144,26 @@ impl EfficientNetLite0 {
                 let expand_pw = if expand == 1 {
                     None
                 } else {
-                    Some(pointwise(weights, &format!("{p}._expand_conv"), &format!("{p}._bn0"), cin, mid, true)?)
+                    Some(pointwise(
+                        weights,
+                        &format!("{p}._expand_conv"),
+                        &format!("{p}._bn0"),
+                        cin,
+                        mid,
+                        true,
+                    )?)
                 };
                 let dw = weights.get(&format!("{p}._depthwise_conv.weight"), &[mid, 1, k, k])?;
-                let (dw, dw_bias) = fold_bn(weights, dw, &format!("{p}._bn1"))?;
-                let depthwise = DepthwiseConv::new(dw, dw_bias, stride, true)?;
-                let project = pointwise(weights, &format!("{p}._project_conv"), &format!("{p}._bn2"), mid, cout, false)?;
+                let (dw, dw_bias) = fold_bn(weights, &dw, &format!("{p}._bn1"))?;
+                let depthwise = DepthwiseConv::new(&dw, &dw_bias, stride, true)?;
+                let project = pointwise(
+                    weights,
+                    &format!("{p}._project_conv"),
+                    &format!("{p}._bn2"),
+                    mid,
+                    cout,
+                    false,
+                )?;
                 blocks.push(MbConv {
                     expand: expand_pw,
                     depthwise,
@@ -149,7 +172,14 @@ impl EfficientNetLite0 {
                 });
             }
         }
-        let head = pointwise(weights, "_conv_head", "_bn1", 320, EFFICIENTNET_TOKEN_DIM, true)?;
+        let head = pointwise(
+            weights,
+            "_conv_head",
+            "_bn1",
+            320,
+            EFFICIENTNET_TOKEN_DIM,
+            true,
+        )?;
         let fc_weight = weights.get("_fc.weight", &[1000, EFFICIENTNET_TOKEN_DIM])?;
         let fc_bias = weights.get("_fc.bias", &[1000])?;
         Ok(Self {
@@ -186,12 +216,17 @@ impl EfficientNetLite0 {
     pub fn features_nhwc(&self, images: &Tensor) -> candle_core::Result<Tensor> {
         let (_, c, h, w) = images.dims4()?;
         if c != 3 {
-            candle_core::bail!("EfficientNet-Lite0 expects [B, 3, H, W] RGB, got {:?}", images.dims());
+            candle_core::bail!(
+                "EfficientNet-Lite0 expects [B, 3, H, W] RGB, got {:?}",
+                images.dims()
+            );
         }
         let x = Self::normalise(images)?;
         let (_, top, bottom) = same_padding(h, 3, 2);
         let (_, left, right) = same_padding(w, 3, 2);
-        let x = x.pad_with_zeros(2, top, bottom)?.pad_with_zeros(3, left, right)?;
+        let x = x
+            .pad_with_zeros(2, top, bottom)?
+            .pad_with_zeros(3, left, right)?;
         let x = x
             .conv2d(&self.stem_weight, 0, 2, 1, 1)?
             .broadcast_add(&self.stem_bias.reshape((1, (), 1, 1))?)?
@@ -208,15 +243,19 @@ impl EfficientNetLite0 {
     pub fn classify(&self, images: &Tensor) -> candle_core::Result<Tensor> {
         let f = self.features_nhwc(images)?;
         let pooled = f.flatten(1, 2)?.mean(1)?;
-        pooled.matmul(&self.fc_weight_t)?.broadcast_add(&self.fc_bias)
+        pooled
+            .matmul(&self.fc_weight_t)?
+            .broadcast_add(&self.fc_bias)
     }
 }
 
 fn check_input_size(input_size: usize, path: &Path) -> Result<()> {
-    if input_size == 0 || input_size % EFFICIENTNET_STRIDE != 0 {
+    if input_size == 0 || !input_size.is_multiple_of(EFFICIENTNET_STRIDE) {
         return Err(Error::Unsupported {
             path: path.to_path_buf(),
-            reason: format!("EfficientNet-Lite0 input size {input_size} px is not a positive multiple of 32"),
+            reason: format!(
+                "EfficientNet-Lite0 input size {input_size} px is not a positive multiple of 32"
+            ),
         });
     }
     Ok(())

@@ -42,7 +42,7 @@ pub enum Error {
 }
 
 impl Error {
-    pub(crate) fn read(path: impl Into<PathBuf>, reason: impl ToString) -> Self {
+    pub(crate) fn read(path: impl Into<PathBuf>, reason: &dyn std::fmt::Display) -> Self {
         Self::Read {
             path: path.into(),
             reason: reason.to_string(),

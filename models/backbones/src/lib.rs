@@ -146,7 +146,8 @@ impl DefaultWeights {
     /// missing path and says to run `.ci/setup`.
     pub fn find(dir: Option<&Path>) -> Result<Self> {
         let dir = dir.map_or_else(models_dir, Path::to_path_buf);
-        let hint = format!(" (run .ci/setup to fetch the embedded weights, or set {MODELS_DIR_ENV})");
+        let hint =
+            format!(" (run .ci/setup to fetch the embedded weights, or set {MODELS_DIR_ENV})");
         if !dir.is_dir() {
             return Err(Error::NotFound {
                 what: "models directory",
@@ -196,17 +197,30 @@ mod tests {
         }
         assert_eq!(BackboneKind::default(), BackboneKind::EfficientnetMinilm);
         let err = "resnet".parse::<BackboneKind>().unwrap_err().to_string();
-        assert!(err.contains("resnet") && err.contains("efficientnet-minilm"), "{err}");
+        assert!(
+            err.contains("resnet") && err.contains("efficientnet-minilm"),
+            "{err}"
+        );
     }
 
     #[test]
     fn missing_models_dir_names_the_path_and_setup() {
         let dir = tempfile::tempdir().unwrap();
         let missing = dir.path().join("nope");
-        let err = DefaultWeights::find(Some(&missing)).unwrap_err().to_string();
-        assert!(err.contains(&missing.display().to_string()) && err.contains(".ci/setup"), "{err}");
+        let err = DefaultWeights::find(Some(&missing))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains(&missing.display().to_string()) && err.contains(".ci/setup"),
+            "{err}"
+        );
         // A directory without the files names the first missing file.
-        let err = DefaultWeights::find(Some(dir.path())).unwrap_err().to_string();
-        assert!(err.contains("efficientnet-lite0.safetensors") && err.contains(".ci/setup"), "{err}");
+        let err = DefaultWeights::find(Some(dir.path()))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("efficientnet-lite0.safetensors") && err.contains(".ci/setup"),
+            "{err}"
+        );
     }
 }

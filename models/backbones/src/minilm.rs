@@ -27,11 +27,17 @@ pub struct MiniLm {
 
 impl fmt::Debug for MiniLm {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("MiniLm").field("dir", &self.dir).field("dim", &self.dim).finish_non_exhaustive()
+        f.debug_struct("MiniLm")
+            .field("dir", &self.dir)
+            .field("dim", &self.dim)
+            .finish_non_exhaustive()
     }
 }
 
-pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path, what: &'static str) -> Result<T> {
+pub(crate) fn read_json<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    what: &'static str,
+) -> Result<T> {
     if !path.is_file() {
         return Err(Error::NotFound {
             what,
@@ -39,8 +45,8 @@ pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path, what: &'sta
             hint: String::new(),
         });
     }
-    let text = std::fs::read_to_string(path).map_err(|e| Error::read(path, e))?;
-    serde_json::from_str(&text).map_err(|e| Error::read(path, e))
+    let text = std::fs::read_to_string(path).map_err(|e| Error::read(path, &e))?;
+    serde_json::from_str(&text).map_err(|e| Error::read(path, &e))
 }
 
 pub(crate) fn load_tokenizer(path: &Path, max_tokens: usize) -> Result<Tokenizer> {
@@ -51,7 +57,7 @@ pub(crate) fn load_tokenizer(path: &Path, max_tokens: usize) -> Result<Tokenizer
             hint: String::new(),
         });
     }
-    let mut tokenizer = Tokenizer::from_file(path).map_err(|e| Error::read(path, e))?;
+    let mut tokenizer = Tokenizer::from_file(path).map_err(|e| Error::read(path, &e))?;
     tokenizer.with_padding(Some(PaddingParams {
         strategy: PaddingStrategy::BatchLongest,
         ..Default::default()
@@ -84,9 +90,18 @@ impl MiniLm {
         let weights = Weights::load(&dir.join("model.safetensors"), device)?;
         let h = config.hidden_size;
         let mut expected = vec![
-            ("embeddings.word_embeddings.weight".to_string(), vec![config.vocab_size, h]),
-            ("embeddings.position_embeddings.weight".to_string(), vec![config.max_position_embeddings, h]),
-            ("embeddings.token_type_embeddings.weight".to_string(), vec![config.type_vocab_size, h]),
+            (
+                "embeddings.word_embeddings.weight".to_string(),
+                vec![config.vocab_size, h],
+            ),
+            (
+                "embeddings.position_embeddings.weight".to_string(),
+                vec![config.max_position_embeddings, h],
+            ),
+            (
+                "embeddings.token_type_embeddings.weight".to_string(),
+                vec![config.type_vocab_size, h],
+            ),
         ];
         for l in 0..config.num_hidden_layers {
             let p = format!("encoder.layer.{l}");
@@ -95,7 +110,10 @@ impl MiniLm {
                 ("attention.self.key.weight", vec![h, h]),
                 ("attention.self.value.weight", vec![h, h]),
                 ("attention.output.dense.weight", vec![h, h]),
-                ("intermediate.dense.weight", vec![config.intermediate_size, h]),
+                (
+                    "intermediate.dense.weight",
+                    vec![config.intermediate_size, h],
+                ),
                 ("output.dense.weight", vec![h, config.intermediate_size]),
             ] {
                 expected.push((format!("{p}.{name}"), shape));
@@ -115,10 +133,13 @@ impl MiniLm {
     }
 
     fn tokenize(&self, texts: &[&str]) -> Result<(Tensor, Tensor, Tensor)> {
-        let enc = self.tokenizer.encode_batch(texts.to_vec(), true).map_err(|e| Error::Tokenizer {
-            path: self.dir.join("tokenizer.json"),
-            reason: e.to_string(),
-        })?;
+        let enc = self
+            .tokenizer
+            .encode_batch(texts.to_vec(), true)
+            .map_err(|e| Error::Tokenizer {
+                path: self.dir.join("tokenizer.json"),
+                reason: e.to_string(),
+            })?;
         let len = enc.iter().map(|e| e.get_ids().len()).max().unwrap_or(0);
         let (mut ids, mut types, mut mask) = (Vec::new(), Vec::new(), Vec::new());
         for e in &enc {

@@ -56,12 +56,20 @@ fn coefficients(in_len: usize, out_len: usize) -> Vec<(usize, Vec<f32>)> {
 
 /// Resizes one frame to `size x size` and returns CHW f32 in 0..1 (`3 * size * size` values).
 pub fn resize_rgb8(frame: RgbFrame<'_>, size: usize, fit: Fit) -> Result<Vec<f32>> {
-    let RgbFrame { data, width, height } = frame;
+    let RgbFrame {
+        data,
+        width,
+        height,
+    } = frame;
     if width == 0 || height == 0 || size == 0 {
         bail!("cannot resize a {width}x{height} frame to {size} px");
     }
     if data.len() != width * height * 3 {
-        bail!("RGB frame of {width}x{height} needs {} bytes, got {}", width * height * 3, data.len());
+        bail!(
+            "RGB frame of {width}x{height} needs {} bytes, got {}",
+            width * height * 3,
+            data.len()
+        );
     }
     let (x0, y0, cw, ch) = match fit {
         Fit::Stretch => (0, 0, width, height),
@@ -109,7 +117,12 @@ pub fn resize_rgb8(frame: RgbFrame<'_>, size: usize, fit: Fit) -> Result<Vec<f32
 
 /// Resizes a batch of frames (each of any size) into one `[B, 3, size, size]` f32 tensor in
 /// 0..1, ready for [`crate::VisionBackbone::encode`].
-pub fn frames_to_tensor(frames: &[RgbFrame<'_>], size: usize, fit: Fit, device: &Device) -> Result<Tensor> {
+pub fn frames_to_tensor(
+    frames: &[RgbFrame<'_>],
+    size: usize,
+    fit: Fit,
+    device: &Device,
+) -> Result<Tensor> {
     let mut all = Vec::with_capacity(frames.len() * 3 * size * size);
     for f in frames {
         all.extend(resize_rgb8(*f, size, fit)?);
@@ -124,7 +137,15 @@ mod tests {
     #[test]
     fn identity_size_keeps_pixels() -> Result<()> {
         let data: Vec<u8> = (0..4 * 3 * 3).map(|v| (v * 7 % 256) as u8).collect();
-        let out = resize_rgb8(RgbFrame { data: &data, width: 4, height: 3 }, 3, Fit::CenterCrop)?;
+        let out = resize_rgb8(
+            RgbFrame {
+                data: &data,
+                width: 4,
+                height: 3,
+            },
+            3,
+            Fit::CenterCrop,
+        )?;
         // Center crop of a 4x3 frame starts at x = 0 (width - 3) / 2 = 0.
         for y in 0..3 {
             for x in 0..3 {
@@ -148,7 +169,15 @@ mod tests {
                 data[(y * 4 + x) * 3] = if x < 2 { 0 } else { 255 };
             }
         }
-        let out = resize_rgb8(RgbFrame { data: &data, width: 4, height: 4 }, 2, Fit::Stretch)?;
+        let out = resize_rgb8(
+            RgbFrame {
+                data: &data,
+                width: 4,
+                height: 4,
+            },
+            2,
+            Fit::Stretch,
+        )?;
         assert!((out[0] - 1.0 / 7.0).abs() < 1e-6, "{}", out[0]);
         assert!((out[1] - 6.0 / 7.0).abs() < 1e-6, "{}", out[1]);
         Ok(())
@@ -159,10 +188,17 @@ mod tests {
         let data = vec![200u8; 640 * 480 * 3];
         let dev = Device::Cpu;
         for fit in [Fit::Stretch, Fit::CenterCrop] {
-            let f = RgbFrame { data: &data, width: 640, height: 480 };
+            let f = RgbFrame {
+                data: &data,
+                width: 640,
+                height: 480,
+            };
             let t = frames_to_tensor(&[f, f], 128, fit, &dev)?;
             assert_eq!(t.dims(), &[2, 3, 128, 128]);
-            let (lo, hi) = (t.min_all()?.to_scalar::<f32>()?, t.max_all()?.to_scalar::<f32>()?);
+            let (lo, hi) = (
+                t.min_all()?.to_scalar::<f32>()?,
+                t.max_all()?.to_scalar::<f32>()?,
+            );
             assert!((lo - 200.0 / 255.0).abs() < 1e-5 && (hi - 200.0 / 255.0).abs() < 1e-5);
         }
         Ok(())
@@ -171,6 +207,17 @@ mod tests {
     #[test]
     fn wrong_buffer_length_is_an_error() {
         let data = vec![0u8; 10];
-        assert!(resize_rgb8(RgbFrame { data: &data, width: 4, height: 4 }, 2, Fit::Stretch).is_err());
+        assert!(
+            resize_rgb8(
+                RgbFrame {
+                    data: &data,
+                    width: 4,
+                    height: 4
+                },
+                2,
+                Fit::Stretch
+            )
+            .is_err()
+        );
     }
 }

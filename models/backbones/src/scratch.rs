@@ -42,7 +42,12 @@ struct Stage {
 }
 
 impl Stage {
-    fn new(cin: usize, cout: usize, groups: usize, vb: VarBuilder<'_>) -> candle_core::Result<Self> {
+    fn new(
+        cin: usize,
+        cout: usize,
+        groups: usize,
+        vb: &VarBuilder<'_>,
+    ) -> candle_core::Result<Self> {
         let down_cfg = Conv2dConfig {
             padding: 1,
             stride: 2,
@@ -76,21 +81,29 @@ pub struct ScratchCnn {
 
 impl ScratchCnn {
     /// Creates (or, from a loaded VarMap, reuses) the variables under `vb`.
+    #[allow(clippy::needless_pass_by_value)] // candle's convention: builders take the VarBuilder
     pub fn new(vb: VarBuilder<'_>, cfg: ScratchCnnConfig) -> candle_core::Result<Self> {
         let Some(&_last) = cfg.channels.last() else {
             candle_core::bail!("scratch CNN needs at least one stage");
         };
         let down = 1usize << cfg.channels.len();
-        if cfg.input_size == 0 || cfg.input_size % down != 0 {
-            candle_core::bail!("scratch CNN input {} px is not divisible by {down}", cfg.input_size);
+        if cfg.input_size == 0 || !cfg.input_size.is_multiple_of(down) {
+            candle_core::bail!(
+                "scratch CNN input {} px is not divisible by {down}",
+                cfg.input_size
+            );
         }
         if cfg.groups == 0 || cfg.channels.iter().any(|c| c % cfg.groups != 0) {
-            candle_core::bail!("scratch CNN channels {:?} not divisible by {} groups", cfg.channels, cfg.groups);
+            candle_core::bail!(
+                "scratch CNN channels {:?} not divisible by {} groups",
+                cfg.channels,
+                cfg.groups
+            );
         }
         let mut stages = Vec::new();
         let mut cin = 3;
         for (i, &c) in cfg.channels.iter().enumerate() {
-            stages.push(Stage::new(cin, c, cfg.groups, vb.pp(format!("stage{i}")))?);
+            stages.push(Stage::new(cin, c, cfg.groups, &vb.pp(format!("stage{i}")))?);
             cin = c;
         }
         Ok(Self { stages, cfg })
@@ -160,15 +173,27 @@ mod tests {
         let target = Tensor::randn(0f32, 1f32, tokens.shape(), &dev)?;
         let loss = (tokens - target)?.sqr()?.mean_all()?;
         let grads = loss.backward()?;
-        let vars: Vec<(String, Var)> = varmap.data().lock().map_err(|e| candle_core::Error::Msg(e.to_string()))?
+        let vars: Vec<(String, Var)> = varmap
+            .data()
+            .lock()
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))?
             .iter()
             .map(|(k, v)| (k.clone(), v.clone()))
             .collect();
-        assert_eq!(vars.len(), 3 * 6, "3 stages x (2 convs + 2 norms x (weight, bias))");
+        assert_eq!(
+            vars.len(),
+            3 * 6,
+            "3 stages x (2 convs + 2 norms x (weight, bias))"
+        );
         for (name, var) in vars {
-            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient"));
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{name}: no gradient"));
             let norm = g.sqr()?.sum_all()?.to_scalar::<f32>()?;
-            assert!(norm > 0.0 && norm.is_finite(), "{name}: gradient norm {norm}");
+            assert!(
+                norm > 0.0 && norm.is_finite(),
+                "{name}: gradient norm {norm}"
+            );
         }
         Ok(())
     }

@@ -27,7 +27,7 @@ impl Weights {
             });
         }
         let tensors =
-            candle_core::safetensors::load(path, device).map_err(|e| Error::read(path, e))?;
+            candle_core::safetensors::load(path, device).map_err(|e| Error::read(path, &e))?;
         Ok(Self {
             path: path.to_path_buf(),
             device: device.clone(),
@@ -99,7 +99,9 @@ pub(crate) fn candle_to_weights_error(path: &Path, e: candle_core::Error) -> Err
             path: path.to_path_buf(),
             tensor: tensor.clone(),
         },
-        candle_core::Error::UnexpectedShape { msg, expected, got } if msg.starts_with("shape mismatch for ") => {
+        candle_core::Error::UnexpectedShape { msg, expected, got }
+            if msg.starts_with("shape mismatch for ") =>
+        {
             Error::WrongShape {
                 path: path.to_path_buf(),
                 tensor: msg.trim_start_matches("shape mismatch for ").to_string(),
@@ -107,6 +109,6 @@ pub(crate) fn candle_to_weights_error(path: &Path, e: candle_core::Error) -> Err
                 got: got.dims().to_vec(),
             }
         }
-        _ => Error::read(path, e),
+        _ => Error::read(path, &e),
     }
 }

@@ -8,7 +8,9 @@ use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use candle_transformers::models::clip::text_model::{Activation, ClipTextConfig, ClipTextTransformer};
+use candle_transformers::models::clip::text_model::{
+    Activation, ClipTextConfig, ClipTextTransformer,
+};
 use candle_transformers::models::clip::vision_model::{ClipVisionConfig, ClipVisionTransformer};
 use fiveshot_backbones::{Clip, Error, TextEncoder, VisionBackbone};
 
@@ -54,7 +56,11 @@ fn config_json() -> String {
 /// A word-level tokenizer in tokenizer.json form: `<bos> words <eos>`, lower-cased.
 fn tokenizer_json() -> String {
     let mut vocab = serde_json::Map::new();
-    for (i, t) in ["<bos>", "<eos>", "<unk>"].iter().chain(WORDS.iter()).enumerate() {
+    for (i, t) in ["<bos>", "<eos>", "<unk>"]
+        .iter()
+        .chain(WORDS.iter())
+        .enumerate()
+    {
         vocab.insert(t.to_string(), i.into());
     }
     serde_json::json!({
@@ -109,14 +115,20 @@ fn random_weights() -> HashMap<String, Tensor> {
     };
     // candle only reads class_embedding when present: create it first so it is saved.
     vb.pp("vision_model.embeddings")
-        .get_with_hints(VISION_WIDTH, "class_embedding", candle_nn::init::DEFAULT_KAIMING_NORMAL)
+        .get_with_hints(
+            VISION_WIDTH,
+            "class_embedding",
+            candle_nn::init::DEFAULT_KAIMING_NORMAL,
+        )
         .unwrap();
     ClipVisionTransformer::new(vb.pp("vision_model"), &vision).unwrap();
     ClipTextTransformer::new(vb.pp("text_model"), &text).unwrap();
     candle_nn::linear_no_bias(VISION_WIDTH, PROJECTION, vb.pp("visual_projection")).unwrap();
     candle_nn::linear_no_bias(TEXT_WIDTH, PROJECTION, vb.pp("text_projection")).unwrap();
     let data = varmap.data().lock().unwrap();
-    data.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect()
+    data.iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect()
 }
 
 fn write_clip(dir: &Path, weights: &HashMap<String, Tensor>) {
@@ -134,40 +146,92 @@ fn tiny_clip_loads_and_gives_patch_tokens_and_text_embeddings() {
     let clip = Clip::load(dir.path(), &Device::Cpu).unwrap();
 
     let n = (IMAGE / PATCH).pow(2);
-    assert_eq!((clip.input_size(), clip.num_tokens(), clip.token_dim()), (IMAGE, n, VISION_WIDTH));
+    assert_eq!(
+        (clip.input_size(), clip.num_tokens(), clip.token_dim()),
+        (IMAGE, n, VISION_WIDTH)
+    );
     let images = Tensor::rand(0f32, 1f32, (2, 3, IMAGE, IMAGE), &Device::Cpu).unwrap();
     let tokens = clip.encode(&images).unwrap();
     assert_eq!(tokens.dims(), &[2, n, VISION_WIDTH]);
     // post_layernorm (weight 1, bias 0 here) was applied: every token has mean 0, variance 1.
-    let mean = tokens.mean_keepdim(2).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    let mean = tokens
+        .mean_keepdim(2)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
     let var = tokens.sqr().unwrap().mean_keepdim(2).unwrap();
-    let var_err = (var - 1.0).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-    assert!(mean < 1e-4 && var_err < 1e-3, "mean {mean}, variance error {var_err}");
+    let var_err = (var - 1.0)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(
+        mean < 1e-4 && var_err < 1e-3,
+        "mean {mean}, variance error {var_err}"
+    );
     // Deterministic (class_embedding came from the file, not from a fresh random draw).
-    let again = Clip::load(dir.path(), &Device::Cpu).unwrap().encode(&images).unwrap();
-    let diff = (&tokens - again).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    let again = Clip::load(dir.path(), &Device::Cpu)
+        .unwrap()
+        .encode(&images)
+        .unwrap();
+    let diff = (&tokens - again)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
     assert!(diff < 1e-6, "two loads differ by {diff}");
     // Wrong input size is refused.
-    assert!(clip.encode(&Tensor::zeros((1, 3, 64, 64), DType::F32, &Device::Cpu).unwrap()).is_err());
+    assert!(
+        clip.encode(&Tensor::zeros((1, 3, 64, 64), DType::F32, &Device::Cpu).unwrap())
+            .is_err()
+    );
 
     assert_eq!(TextEncoder::dim(&clip), PROJECTION);
-    let texts = ["pick up the red cube", "open the drawer", "Pick up the red cube"];
+    let texts = [
+        "pick up the red cube",
+        "open the drawer",
+        "Pick up the red cube",
+    ];
     let emb: Vec<Vec<f32>> = clip.embed(&texts).unwrap().to_vec2().unwrap();
     assert_eq!((emb.len(), emb[0].len()), (3, PROJECTION));
     for row in &emb {
         let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt();
         assert!((norm - 1.0).abs() < 1e-5, "norm {norm}");
     }
-    let same: f32 = emb[0].iter().zip(&emb[2]).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
-    let other: f32 = emb[0].iter().zip(&emb[1]).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
-    assert!(same < 1e-6 && other > 1e-3, "same text {same}, other text {other}");
+    let same: f32 = emb[0]
+        .iter()
+        .zip(&emb[2])
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max);
+    let other: f32 = emb[0]
+        .iter()
+        .zip(&emb[1])
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max);
+    assert!(
+        same < 1e-6 && other > 1e-3,
+        "same text {same}, other text {other}"
+    );
 }
 
 fn load_err(weights: &HashMap<String, Tensor>) -> (String, Error) {
     let dir = tempfile::tempdir().unwrap();
     write_clip(dir.path(), weights);
     let err = Clip::load(dir.path(), &Device::Cpu).unwrap_err();
-    (dir.path().join("model.safetensors").display().to_string(), err)
+    (
+        dir.path().join("model.safetensors").display().to_string(),
+        err,
+    )
 }
 
 #[test]
@@ -177,7 +241,10 @@ fn missing_class_embedding_is_an_error_not_a_random_draw() {
     let (file, err) = load_err(&w);
     assert!(matches!(err, Error::MissingTensor { .. }), "{err:?}");
     let msg = err.to_string();
-    assert!(msg.contains(&file) && msg.contains("vision_model.embeddings.class_embedding"), "{msg}");
+    assert!(
+        msg.contains(&file) && msg.contains("vision_model.embeddings.class_embedding"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -195,11 +262,17 @@ fn missing_encoder_tensor_names_file_and_tensor() {
 fn wrong_shape_names_file_tensor_and_both_shapes() {
     let mut w = random_weights();
     let name = "vision_model.encoder.layers.0.mlp.fc1.weight";
-    w.insert(name.to_string(), Tensor::zeros((95, VISION_WIDTH), DType::F32, &Device::Cpu).unwrap());
+    w.insert(
+        name.to_string(),
+        Tensor::zeros((95, VISION_WIDTH), DType::F32, &Device::Cpu).unwrap(),
+    );
     let (file, err) = load_err(&w);
     assert!(matches!(err, Error::WrongShape { .. }), "{err:?}");
     let msg = err.to_string();
-    assert!(msg.contains(&file) && msg.contains(name) && msg.contains("95") && msg.contains("96"), "{msg}");
+    assert!(
+        msg.contains(&file) && msg.contains(name) && msg.contains("95") && msg.contains("96"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -208,10 +281,18 @@ fn bad_directories_and_configs_are_named() {
     let missing = dir.path().join("clip-vit-base-patch16");
     let msg = Clip::load(&missing, &Device::Cpu).unwrap_err().to_string();
     assert!(msg.contains("clip-vit-base-patch16"), "{msg}");
-    let msg = Clip::load(dir.path(), &Device::Cpu).unwrap_err().to_string();
+    let msg = Clip::load(dir.path(), &Device::Cpu)
+        .unwrap_err()
+        .to_string();
     assert!(msg.contains("config.json"), "{msg}");
     // An activation candle's CLIP does not have.
-    std::fs::write(dir.path().join("config.json"), config_json().replace("quick_gelu", "gelu")).unwrap();
-    let msg = Clip::load(dir.path(), &Device::Cpu).unwrap_err().to_string();
+    std::fs::write(
+        dir.path().join("config.json"),
+        config_json().replace("quick_gelu", "gelu"),
+    )
+    .unwrap();
+    let msg = Clip::load(dir.path(), &Device::Cpu)
+        .unwrap_err()
+        .to_string();
     assert!(msg.contains("config.json") && msg.contains("gelu"), "{msg}");
 }

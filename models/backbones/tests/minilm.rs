@@ -14,13 +14,23 @@ fn embeddings_match_sentence_transformers() {
     let model = MiniLm::load(&weights.minilm_dir, &Device::Cpu).unwrap();
     assert_eq!(model.dim(), 384);
     let reference = common::read_json("minilm_reference.json");
-    let sentences: Vec<&str> =
-        reference["sentences"].as_array().unwrap().iter().map(|s| s.as_str().unwrap()).collect();
+    let sentences: Vec<&str> = reference["sentences"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_str().unwrap())
+        .collect();
     let want: Vec<Vec<f32>> = reference["embeddings"]
         .as_array()
         .unwrap()
         .iter()
-        .map(|row| row.as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect())
+        .map(|row| {
+            row.as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap() as f32)
+                .collect()
+        })
         .collect();
     // All at once (padded to the longest) and one by one (no padding) must both match.
     let batch: Vec<Vec<f32>> = model.embed(&sentences).unwrap().to_vec2().unwrap();
@@ -37,7 +47,10 @@ fn embeddings_match_sentence_transformers() {
             }
         }
     }
-    println!("max |MiniLM - sentence-transformers| = {worst:.2e} over {} sentences", sentences.len());
+    println!(
+        "max |MiniLM - sentence-transformers| = {worst:.2e} over {} sentences",
+        sentences.len()
+    );
     assert_eq!(model.embed(&[]).unwrap().dims(), &[0, 384]);
 }
 
@@ -45,8 +58,12 @@ fn embeddings_match_sentence_transformers() {
 fn missing_dir_and_files_are_named() {
     let dir = tempfile::tempdir().unwrap();
     let missing = dir.path().join("absent");
-    let err = MiniLm::load(&missing, &Device::Cpu).unwrap_err().to_string();
+    let err = MiniLm::load(&missing, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains(&missing.display().to_string()), "{err}");
-    let err = MiniLm::load(dir.path(), &Device::Cpu).unwrap_err().to_string();
+    let err = MiniLm::load(dir.path(), &Device::Cpu)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("config.json"), "{err}");
 }
