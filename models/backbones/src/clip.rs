@@ -270,7 +270,7 @@ impl Clip {
         let weights = Weights::load(&dir.join("model.safetensors"), device)?;
         weights.check(&config.required_tensors())?;
         let vb = weights.var_builder(device);
-        let err = |e| candle_to_weights_error(weights.path(), e);
+        let err = |e: candle_core::Error| candle_to_weights_error(weights.path(), &e);
         let vision =
             ClipVisionTransformer::new(vb.pp("vision_model"), &config.vision()).map_err(err)?;
         let text = ClipTextTransformer::new(vb.pp("text_model"), &config.text()).map_err(err)?;

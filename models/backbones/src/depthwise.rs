@@ -350,8 +350,7 @@ mod tests {
                 let want = if relu6 { want.clamp(0f32, 6f32)? } else { want };
                 let diff = (act - want)?.abs()?.max_all()?.to_scalar::<f32>()?;
                 assert!(diff < 1e-6, "bias-relu6: {diff}");
-                let conv = DepthwiseConv::new(&weight, &bias, stride, relu6)?
-                    .with_max_threads(3);
+                let conv = DepthwiseConv::new(&weight, &bias, stride, relu6)?.with_max_threads(3);
                 let fast = conv.forward(&x)?;
                 let slow = conv.forward_grouped(&x)?;
                 assert_eq!(fast.dims(), slow.dims());

@@ -44,8 +44,9 @@ pub use preprocess::{Fit, RgbFrame, frames_to_tensor};
 pub use scratch::{ScratchCnn, ScratchCnnConfig};
 
 /// Input side the embedded EfficientNet-Lite0 (and the scratch CNN) run at unless told
-/// otherwise: 96 px, 3x3 = 9 tokens per camera. The largest size whose two-camera encode stays
-/// within the 60 Hz policy step on our 2-core CPUs (128 px: ~21 ms for both cameras, 47 Hz).
+/// otherwise: 96 px, 3x3 = 9 tokens per camera. The largest size whose policy step comes near
+/// 60 Hz on our 2-core CPUs (96 px: 13 ms to encode both cameras, 58–65 Hz for a whole step
+/// with stand-in heads; 128 px: 20 ms, 42–43 Hz).
 /// Figures and the trade-off: docs/BACKBONES.md.
 pub const DEFAULT_INPUT_SIZE: usize = 96;
 

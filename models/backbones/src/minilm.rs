@@ -121,7 +121,7 @@ impl MiniLm {
         }
         weights.check(&expected)?;
         let bert = BertModel::load(weights.var_builder(device), &config)
-            .map_err(|e| crate::weights::candle_to_weights_error(weights.path(), e))?;
+            .map_err(|e| crate::weights::candle_to_weights_error(weights.path(), &e))?;
         let tokenizer = load_tokenizer(&dir.join("tokenizer.json"), MINILM_MAX_TOKENS)?;
         Ok(Self {
             bert,

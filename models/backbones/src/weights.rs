@@ -84,15 +84,13 @@ impl Weights {
 
 /// Turns the errors of a candle [`VarBuilder`] (which name the tensor but not the file) into
 /// ours, which name both.
-pub(crate) fn candle_to_weights_error(path: &Path, e: candle_core::Error) -> Error {
-    let mut inner = &e;
-    loop {
-        match inner {
-            candle_core::Error::WithBacktrace { inner: i, .. }
-            | candle_core::Error::Context { inner: i, .. }
-            | candle_core::Error::WithPath { inner: i, .. } => inner = i,
-            _ => break,
-        }
+pub(crate) fn candle_to_weights_error(path: &Path, e: &candle_core::Error) -> Error {
+    let mut inner = e;
+    while let candle_core::Error::WithBacktrace { inner: i, .. }
+    | candle_core::Error::Context { inner: i, .. }
+    | candle_core::Error::WithPath { inner: i, .. } = inner
+    {
+        inner = i;
     }
     match inner {
         candle_core::Error::CannotFindTensor { path: tensor } => Error::MissingTensor {
@@ -109,6 +107,6 @@ pub(crate) fn candle_to_weights_error(path: &Path, e: candle_core::Error) -> Err
                 got: got.dims().to_vec(),
             }
         }
-        _ => Error::read(path, &e),
+        _ => Error::read(path, e),
     }
 }
