@@ -3,6 +3,9 @@
 //! CLIP weights can be had on our machines, but the loading code is the one a real
 //! `openai/clip-vit-base-patch16` download goes through.
 
+// Test helpers outside #[test] fns: panicking on failure is the point.
+#![allow(clippy::unwrap_used)]
+
 use std::collections::HashMap;
 use std::path::Path;
 

@@ -2,6 +2,9 @@
 //! written by scripts/make_reference_fixtures.py): ImageNet top-5 on three photos at 224 px,
 //! and feature values at 128 px through our resize helper.
 
+// Test helpers outside #[test] fns: panicking on failure is the point.
+#![allow(clippy::unwrap_used)]
+
 mod common;
 
 use candle_core::{Device, IndexOp, Tensor};

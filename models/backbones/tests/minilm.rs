@@ -1,6 +1,9 @@
 //! all-MiniLM-L6-v2 against sentence-transformers (fixture written by
 //! scripts/make_reference_fixtures.py): every embedding within 1e-4, element-wise.
 
+// Test helpers outside #[test] fns: panicking on failure is the point.
+#![allow(clippy::unwrap_used)]
+
 mod common;
 
 use candle_core::Device;

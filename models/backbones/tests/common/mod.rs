@@ -1,6 +1,6 @@
 //! Shared by the integration tests: where the embedded weights are, and the fixtures.
 
-#![allow(dead_code)]
+#![allow(dead_code, clippy::unwrap_used)]
 
 use std::path::PathBuf;
 
