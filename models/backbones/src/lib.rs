@@ -44,8 +44,9 @@ pub use preprocess::{Fit, RgbFrame, frames_to_tensor};
 pub use scratch::{ScratchCnn, ScratchCnnConfig};
 
 /// Input side the embedded EfficientNet-Lite0 (and the scratch CNN) run at unless told
-/// otherwise: 96 px, 3x3 = 9 tokens per camera. The largest size whose two-camera encode stays
-/// within the 60 Hz policy step on our 2-core CPUs (128 px: ~21 ms for both cameras, 47 Hz).
+/// otherwise: 96 px, 3x3 = 9 tokens per camera. The largest size whose policy step comes near
+/// 60 Hz on our 2-core CPUs (96 px: 13 ms to encode both cameras, 58–65 Hz for a whole step
+/// with stand-in heads; 128 px: 20 ms, 42–43 Hz).
 /// Figures and the trade-off: docs/BACKBONES.md.
 pub const DEFAULT_INPUT_SIZE: usize = 96;
 
@@ -146,7 +147,8 @@ impl DefaultWeights {
     /// missing path and says to run `.ci/setup`.
     pub fn find(dir: Option<&Path>) -> Result<Self> {
         let dir = dir.map_or_else(models_dir, Path::to_path_buf);
-        let hint = format!(" (run .ci/setup to fetch the embedded weights, or set {MODELS_DIR_ENV})");
+        let hint =
+            format!(" (run .ci/setup to fetch the embedded weights, or set {MODELS_DIR_ENV})");
         if !dir.is_dir() {
             return Err(Error::NotFound {
                 what: "models directory",
@@ -196,17 +198,30 @@ mod tests {
         }
         assert_eq!(BackboneKind::default(), BackboneKind::EfficientnetMinilm);
         let err = "resnet".parse::<BackboneKind>().unwrap_err().to_string();
-        assert!(err.contains("resnet") && err.contains("efficientnet-minilm"), "{err}");
+        assert!(
+            err.contains("resnet") && err.contains("efficientnet-minilm"),
+            "{err}"
+        );
     }
 
     #[test]
     fn missing_models_dir_names_the_path_and_setup() {
         let dir = tempfile::tempdir().unwrap();
         let missing = dir.path().join("nope");
-        let err = DefaultWeights::find(Some(&missing)).unwrap_err().to_string();
-        assert!(err.contains(&missing.display().to_string()) && err.contains(".ci/setup"), "{err}");
+        let err = DefaultWeights::find(Some(&missing))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains(&missing.display().to_string()) && err.contains(".ci/setup"),
+            "{err}"
+        );
         // A directory without the files names the first missing file.
-        let err = DefaultWeights::find(Some(dir.path())).unwrap_err().to_string();
-        assert!(err.contains("efficientnet-lite0.safetensors") && err.contains(".ci/setup"), "{err}");
+        let err = DefaultWeights::find(Some(dir.path()))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("efficientnet-lite0.safetensors") && err.contains(".ci/setup"),
+            "{err}"
+        );
     }
 }

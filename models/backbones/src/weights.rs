@@ -27,7 +27,7 @@ impl Weights {
             });
         }
         let tensors =
-            candle_core::safetensors::load(path, device).map_err(|e| Error::read(path, e))?;
+            candle_core::safetensors::load(path, device).map_err(|e| Error::read(path, &e))?;
         Ok(Self {
             path: path.to_path_buf(),
             device: device.clone(),
@@ -84,22 +84,22 @@ impl Weights {
 
 /// Turns the errors of a candle [`VarBuilder`] (which name the tensor but not the file) into
 /// ours, which name both.
-pub(crate) fn candle_to_weights_error(path: &Path, e: candle_core::Error) -> Error {
-    let mut inner = &e;
-    loop {
-        match inner {
-            candle_core::Error::WithBacktrace { inner: i, .. }
-            | candle_core::Error::Context { inner: i, .. }
-            | candle_core::Error::WithPath { inner: i, .. } => inner = i,
-            _ => break,
-        }
+pub(crate) fn candle_to_weights_error(path: &Path, e: &candle_core::Error) -> Error {
+    let mut inner = e;
+    while let candle_core::Error::WithBacktrace { inner: i, .. }
+    | candle_core::Error::Context { inner: i, .. }
+    | candle_core::Error::WithPath { inner: i, .. } = inner
+    {
+        inner = i;
     }
     match inner {
         candle_core::Error::CannotFindTensor { path: tensor } => Error::MissingTensor {
             path: path.to_path_buf(),
             tensor: tensor.clone(),
         },
-        candle_core::Error::UnexpectedShape { msg, expected, got } if msg.starts_with("shape mismatch for ") => {
+        candle_core::Error::UnexpectedShape { msg, expected, got }
+            if msg.starts_with("shape mismatch for ") =>
+        {
             Error::WrongShape {
                 path: path.to_path_buf(),
                 tensor: msg.trim_start_matches("shape mismatch for ").to_string(),

@@ -1,6 +1,6 @@
 //! Shared by the integration tests: where the embedded weights are, and the fixtures.
 
-#![allow(dead_code)]
+#![allow(dead_code, clippy::unwrap_used)]
 
 use std::path::PathBuf;
 
@@ -21,7 +21,9 @@ pub fn default_weights(test: &str) -> Option<DefaultWeights> {
 }
 
 pub fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(name)
 }
 
 pub fn read_json(name: &str) -> serde_json::Value {
