@@ -96,7 +96,8 @@ pub const POLICY_INFO_FILE: &str = "policy.json";
 impl PolicyInfo {
     pub fn load(dir: &Path) -> anyhow::Result<Self> {
         let path = dir.join(POLICY_INFO_FILE);
-        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
         serde_json::from_str(&text).with_context(|| format!("{}", path.display()))
     }
 }
@@ -116,12 +117,20 @@ pub struct AdaptSummary {
 pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     let start = Instant::now();
     let device = Device::Cpu;
-    let dataset_cfg = DatasetConfig { front_size: None, wrist_size: None, ..DatasetConfig::default() };
+    let dataset_cfg = DatasetConfig {
+        front_size: None,
+        wrist_size: None,
+        ..DatasetConfig::default()
+    };
     let dataset = Dataset::load(&args.demos, &dataset_cfg).context("loading the demonstrations")?;
     if dataset.episodes.is_empty() {
         bail!("no episodes in {:?}", args.demos);
     }
-    let tasks: std::collections::BTreeSet<&str> = dataset.episodes.iter().map(|e| e.meta.task_id.as_str()).collect();
+    let tasks: std::collections::BTreeSet<&str> = dataset
+        .episodes
+        .iter()
+        .map(|e| e.meta.task_id.as_str())
+        .collect();
     if tasks.len() > 1 {
         bail!("the demonstrations mix tasks {tasks:?}: adapt one task at a time");
     }
@@ -132,23 +141,42 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     };
     let weights = DefaultWeights::find(None)?;
     let (vision, text) = weights.load(&device)?;
-    let cache = args.cache.clone().unwrap_or_else(|| args.out.join("features"));
+    let cache = args
+        .cache
+        .clone()
+        .unwrap_or_else(|| args.out.join("features"));
     let mut episodes = Vec::new();
     for ep in &dataset.episodes {
         episodes.push(episode_features(ep, &vision, Some(&cache), &device)?);
     }
     let instruction = episodes[0].instruction.clone();
-    let embedding = text.embed(&[instruction.as_str()])?.get(0)?.to_vec1::<f32>()?;
-    let corpus = Corpus { episodes, text: HashMap::from([(instruction.clone(), embedding.clone())]) };
+    let embedding = text
+        .embed(&[instruction.as_str()])?
+        .get(0)?
+        .to_vec1::<f32>()?;
+    let corpus = Corpus {
+        episodes,
+        text: HashMap::from([(instruction.clone(), embedding.clone())]),
+    };
     let (action_norm, proprio_norm) = corpus.fit_normalizers().map_err(anyhow::Error::msg)?;
     let code_dim = encoder.as_ref().map_or(64, |e| e.config().rvq.dim);
-    let mut config = Stage2Config::new(vision.num_tokens(), vision.token_dim(), text.dim(), PROPRIO_DIM, ACTION_DIM, code_dim);
+    let mut config = Stage2Config::new(
+        vision.num_tokens(),
+        vision.token_dim(),
+        text.dim(),
+        PROPRIO_DIM,
+        ACTION_DIM,
+        code_dim,
+    );
     config.horizon = dataset_cfg.horizon;
     config.use_skills = !args.bc;
     config.skill_source = args.skill_source;
     if let Some(enc) = &encoder {
         let c = enc.config();
-        if c.horizon != config.horizon || c.vision_dim != vision.token_dim() || c.text_dim != text.dim() {
+        if c.horizon != config.horizon
+            || c.vision_dim != vision.token_dim()
+            || c.text_dim != text.dim()
+        {
             bail!(
                 "the Stage I checkpoint was trained for horizon {}, {}-wide tokens and {}-wide text; these demos give {}, {}, {}",
                 c.horizon,
@@ -162,21 +190,42 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         config.codes = c.rvq.codes;
         config.levels = c.rvq.levels;
     }
-    let sampler = Stage2Sampler::new(&corpus, encoder.as_ref(), config.history, action_norm.clone(), proprio_norm.clone(), &device)?;
+    let sampler = Stage2Sampler::new(
+        &corpus,
+        encoder.as_ref(),
+        config.history,
+        action_norm.clone(),
+        proprio_norm.clone(),
+        &device,
+    )?;
     let codebook = match &encoder {
         Some(enc) => Some(codebooks(enc.rvq())?),
         None => None,
     };
-    let optim = OptimConfig { lr: args.lr, ..OptimConfig::default() };
-    let mut trainer = Stage2Trainer::new(&config, codebook.as_ref(), &optim, args.max_steps, args.seed, &device)?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let optim = OptimConfig {
+        lr: args.lr,
+        ..OptimConfig::default()
+    };
+    let mut trainer = Stage2Trainer::new(
+        &config,
+        codebook.as_ref(),
+        &optim,
+        args.max_steps,
+        args.seed,
+        &device,
+    )?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     let log_path = args.out.join("train.jsonl");
-    let mut log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
+    let mut log = std::fs::File::create(&log_path)
+        .with_context(|| format!("creating {}", log_path.display()))?;
     let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
     let budget_s = args.minutes * 60.0;
     let train_start = Instant::now();
     let bar = indicatif::ProgressBar::new(args.max_steps as u64);
-    if let Ok(style) = indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps, {elapsed_precise}, ETA {eta}, {msg}") {
+    if let Ok(style) = indicatif::ProgressStyle::with_template(
+        "{bar:30} {pos}/{len} steps, {elapsed_precise}, ETA {eta}, {msg}",
+    ) {
         bar.set_style(style);
     }
     let mut last = None;
@@ -185,7 +234,10 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         let step = trainer.step(&sampler.batch(args.batch, &mut rng, &device)?)?;
         if step.step % 10 == 0 {
             writeln!(log, "{}", serde_json::to_string(&step)?)?;
-            bar.set_message(format!("action mse {:.4}, prior acc {:.2}", step.action_mse, step.prior_accuracy));
+            bar.set_message(format!(
+                "action mse {:.4}, prior acc {:.2}",
+                step.action_mse, step.prior_accuracy
+            ));
         }
         bar.inc(1);
         steps += 1;
@@ -204,11 +256,18 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         actions: action_norm,
         proprio: proprio_norm,
         skills: args.skills.clone().filter(|_| !args.bc),
-        demos: corpus.episodes.iter().map(|e| e.path.display().to_string()).collect(),
+        demos: corpus
+            .episodes
+            .iter()
+            .map(|e| e.path.display().to_string())
+            .collect(),
         train_steps: steps,
         train_wall_s: train_start.elapsed().as_secs_f64(),
     };
-    fiveshot_models::checkpoint::write_atomic(&args.out.join(POLICY_INFO_FILE), serde_json::to_string_pretty(&info)?.as_bytes())?;
+    fiveshot_models::checkpoint::write_atomic(
+        &args.out.join(POLICY_INFO_FILE),
+        serde_json::to_string_pretty(&info)?.as_bytes(),
+    )?;
     Ok(AdaptSummary {
         demos: corpus.episodes.len(),
         samples: sampler.len(),
