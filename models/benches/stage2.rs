@@ -5,7 +5,7 @@
 //!         cargo bench --profile dev -p fiveshot-models --bench stage2
 //!
 //! Writes the `models` section of docs/BENCHMARKS.md. Backbone token shapes default to the
-//! embedded EfficientNet-Lite0 at 128 px (`FIVESHOT_VISION_TOKENS`, `FIVESHOT_VISION_DIM`).
+//! embedded EfficientNet-Lite0 at its default 96 px (`FIVESHOT_VISION_TOKENS`, `FIVESHOT_VISION_DIM`).
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stdout)]
 
 use std::time::Instant;
@@ -146,9 +146,15 @@ fn torch(
 }
 
 fn main() -> anyhow::Result<()> {
-    let tokens = env("FIVESHOT_VISION_TOKENS", 16);
+    let tokens = env("FIVESHOT_VISION_TOKENS", 9);
     let dim = env("FIVESHOT_VISION_DIM", 1280);
-    let (batch_size, train_steps, infer_steps) = (32, env("FIVESHOT_TRAIN_STEPS", 20), 200);
+    // `cargo test --all-targets` runs this without `--bench`: a short smoke that writes nothing.
+    let full = std::env::args().any(|a| a == "--bench");
+    let (batch_size, train_steps, infer_steps) = if full {
+        (32, env("FIVESHOT_TRAIN_STEPS", 20), 200)
+    } else {
+        (4, 1, 2)
+    };
     let c = Stage2Config::new(tokens, dim, 384, 15, 8, 64);
     let bc = Stage2Config {
         use_skills: false,
@@ -158,14 +164,18 @@ fn main() -> anyhow::Result<()> {
     let ours = measure(&c, batch_size, train_steps, infer_steps);
     let ours_bc = measure(&bc, batch_size, train_steps, infer_steps);
     println!("measuring the PyTorch twin...");
-    let theirs = torch(&c, batch_size, train_steps, infer_steps);
+    let theirs = if full {
+        torch(&c, batch_size, train_steps, infer_steps)
+    } else {
+        None
+    };
     let s1 = Stage1Config::new(dim, 2 * tokens, 384, 8);
     let s1_params =
         Stage1Trainer::new(&s1, &OptimConfig::default(), 1, 0, &Device::Cpu)?.parameter_count();
 
     let mut body = format!(
         "## Models (Stage II, CPU)\n\n`FIVESHOT_TORCH_PYTHON=... cargo bench --profile dev -p fiveshot-models --bench stage2` on {}.\n\
-         Default config: 2 cameras x {tokens} tokens x {dim} (EfficientNet-Lite0 at 128 px), MiniLM 384, history 2, chunk 10, width 128, prior 2 + policy 3 layers. \
+         Default config: 2 cameras x {tokens} tokens x {dim} (EfficientNet-Lite0 at its default 96 px), MiniLM 384, history 2, chunk 10, width 128, prior 2 + policy 3 layers. \
          Training: batch {batch_size}, AdamW + clip; inference: batch 1, prior + policy (`Stage2::act`), backbone features given.\n\n\
          | | candle | PyTorch | ratio (candle/PyTorch time) |\n|---|---|---|---|\n",
         report::machine()
@@ -200,6 +210,8 @@ fn main() -> anyhow::Result<()> {
         ours_bc.train, ours_bc.p50, ours_bc.params, s1_params
     );
     println!("{body}");
-    report::write_section(&report::benchmarks_md(), "models", &body)?;
+    if full {
+        report::write_section(&report::benchmarks_md(), "models", &body)?;
+    }
     Ok(())
 }

@@ -53,7 +53,7 @@ class ObsTokens(nn.Module):
         super().__init__()
         w = c.width
         self.c = c
-        self.vision_proj, self.pool_score = nn.Linear(c.vision_dim, w), nn.Linear(w, 1)
+        self.vision_proj, self.pool_score = nn.Linear(c.vision_dim, w), nn.Linear(w, 1, bias=False)
         self.camera = nn.Parameter(torch.randn(c.cameras, w) * 0.02)
         self.proprio = nn.Sequential(nn.Linear(c.proprio_dim, w), nn.GELU(approximate="tanh"), nn.Linear(w, w))
         self.text = nn.Linear(c.text_dim, w)

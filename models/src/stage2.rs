@@ -204,7 +204,8 @@ impl ObsTokens {
     fn new(c: &Stage2Config, vb: VarBuilder<'_>) -> Result<Self> {
         Ok(Self {
             vision_proj: linear(c.vision_dim, c.width, vb.pp("vision_proj"))?,
-            pool_score: linear(c.width, 1, vb.pp("pool_score"))?,
+            // No bias: a softmax over tokens is invariant to it (it would never get a gradient).
+            pool_score: candle_nn::linear_no_bias(c.width, 1, vb.pp("pool_score"))?,
             camera: param(&vb, (c.cameras, c.width), "camera")?,
             proprio: Mlp::new(c.proprio_dim, c.width, c.width, vb.pp("proprio"))?,
             text: linear(c.text_dim, c.width, vb.pp("text"))?,

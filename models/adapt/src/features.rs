@@ -98,31 +98,34 @@ pub fn encode_frames(
 }
 
 /// Proprioception, actions and the TCP of every sample.
-fn state(
-    episode: &Episode,
-) -> (
-    Vec<[f64; PROPRIO_DIM]>,
-    Vec<Vec<[f64; ACTION_DIM]>>,
-    Vec<Vec<bool>>,
-    Vec<[f64; 7]>,
-) {
-    let mut p = Vec::new();
-    let mut a = Vec::new();
-    let mut v = Vec::new();
-    let mut tcp = Vec::new();
+struct State {
+    proprio: Vec<[f64; PROPRIO_DIM]>,
+    actions: Vec<Vec<[f64; ACTION_DIM]>>,
+    action_valid: Vec<Vec<bool>>,
+    tcp: Vec<[f64; 7]>,
+}
+
+fn state(episode: &Episode) -> State {
+    let mut st = State {
+        proprio: Vec::new(),
+        actions: Vec::new(),
+        action_valid: Vec::new(),
+        tcp: Vec::new(),
+    };
     for s in &episode.samples {
         let pose = pose_from_array(&s.tcp);
-        p.push(proprio(&s.joint_positions, &pose, s.gripper_opening_m));
-        a.push(
+        st.proprio
+            .push(proprio(&s.joint_positions, &pose, s.gripper_opening_m));
+        st.actions.push(
             s.actions
                 .iter()
                 .map(|step| encode_action(&pose, step))
                 .collect(),
         );
-        v.push(s.action_valid.clone());
-        tcp.push(s.tcp);
+        st.action_valid.push(s.action_valid.clone());
+        st.tcp.push(s.tcp);
     }
-    (p, a, v, tcp)
+    st
 }
 
 fn cache_path(
@@ -206,7 +209,12 @@ pub fn episode_features(
             t
         }
     };
-    let (proprio, actions, action_valid, tcp) = state(episode);
+    let State {
+        proprio,
+        actions,
+        action_valid,
+        tcp,
+    } = state(episode);
     Ok(EpisodeFeatures {
         path: episode.path.clone(),
         task_id: episode.meta.task_id.clone(),
