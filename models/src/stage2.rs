@@ -562,6 +562,26 @@ impl Stage2 {
         })
     }
 
+    /// The prior's pick alone, `[b, 2]` (None for the BC baseline). Execution may call it once per
+    /// chunk and reuse the skill in between ([`Stage2::act_with`]).
+    pub fn pick_skill(&self, obs: &Observation, rng: &mut ChaCha8Rng) -> Result<Option<Tensor>> {
+        match &self.prior {
+            None => Ok(None),
+            Some(prior) => prior.sample(obs, self.cfg.sampling, rng).map(Some),
+        }
+    }
+
+    /// The policy's mean chunk for given skills `[b, 2]` (ignored by the BC baseline).
+    pub fn act_with(&self, obs: &Observation, skills: Option<&Tensor>) -> Result<Tensor> {
+        match (&self.prior, skills) {
+            (None, _) => self.policy.forward(obs, None, false),
+            (Some(_), Some(z)) => self
+                .policy
+                .forward(obs, Some(&self.skill_vector(z)?), false),
+            (Some(_), None) => candle_core::bail!("this policy is skill-conditioned: pass skills"),
+        }
+    }
+
     /// Execution: the prior picks a skill, the policy its action chunk. Returns the mean chunk
     /// `[b, horizon, action_dim]` and the skills `[b, 2]` (None for the BC baseline).
     pub fn act(&self, obs: &Observation, rng: &mut ChaCha8Rng) -> Result<(Tensor, Option<Tensor>)> {

@@ -1,0 +1,175 @@
+//! One execution step of the default BooST policy on the CPU, end to end: two 128x128 camera
+//! frames resized to the backbone input, EfficientNet-Lite0 tokens, the observation history, the
+//! prior's skill and the policy's chunk (`Stage2` with random weights of the default shape).
+//!
+//!     cargo bench --profile dev -p fiveshot-adapt --bench policy_step
+//!
+//! Writes the `policy-step` section of docs/BENCHMARKS.md. Under `cargo test --all-targets`
+//! (no `--bench`) it runs a few steps and writes nothing.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stdout)]
+
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use fiveshot_adapt::actions::{ACTION_DIM, PROPRIO_DIM};
+use fiveshot_backbones::{
+    DefaultWeights, Fit, RgbFrame, TextEncoder, VisionBackbone, frames_to_tensor,
+};
+use fiveshot_integration::report;
+use fiveshot_models::stage2::{Observation, Stage2, Stage2Config, Stage2Trainer};
+use fiveshot_models::train::OptimConfig;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+struct Step<'a> {
+    vision: &'a dyn VisionBackbone,
+    model: &'a Stage2,
+    text: Tensor,
+    previous: Option<Tensor>,
+    skill: Option<Tensor>,
+    rng: ChaCha8Rng,
+}
+
+impl Step<'_> {
+    /// `threads`: encode the two cameras on two threads (B=1 each) instead of one B=2 call.
+    /// `prior_every`: run the prior every n-th step and reuse its skill in between.
+    fn run(&mut self, frames: &[Vec<u8>; 2], threads: bool, step: usize, prior_every: usize) {
+        let dev = Device::Cpu;
+        let size = self.vision.input_size();
+        fn frame(f: &[u8]) -> RgbFrame<'_> {
+            RgbFrame {
+                data: f,
+                width: 128,
+                height: 128,
+            }
+        }
+        let tokens = if threads {
+            let (a, b) = std::thread::scope(|s| {
+                let a = s.spawn(|| {
+                    self.vision
+                        .encode(
+                            &frames_to_tensor(&[frame(&frames[0])], size, Fit::Stretch, &dev)
+                                .unwrap(),
+                        )
+                        .unwrap()
+                });
+                let b = self
+                    .vision
+                    .encode(
+                        &frames_to_tensor(&[frame(&frames[1])], size, Fit::Stretch, &dev).unwrap(),
+                    )
+                    .unwrap();
+                (a.join().unwrap(), b)
+            });
+            Tensor::cat(&[a, b], 0).unwrap()
+        } else {
+            let x = frames_to_tensor(
+                &[frame(&frames[0]), frame(&frames[1])],
+                size,
+                Fit::Stretch,
+                &dev,
+            )
+            .unwrap();
+            self.vision.encode(&x).unwrap()
+        };
+        let prev = self
+            .previous
+            .replace(tokens.clone())
+            .unwrap_or_else(|| tokens.clone());
+        let vision = Tensor::stack(&[prev, tokens], 0)
+            .unwrap()
+            .unsqueeze(0)
+            .unwrap();
+        let obs = Observation {
+            vision,
+            text: self.text.clone(),
+            proprio: Tensor::zeros((1, 2, PROPRIO_DIM), DType::F32, &dev).unwrap(),
+        };
+        if step.is_multiple_of(prior_every) || self.skill.is_none() {
+            self.skill = self.model.pick_skill(&obs, &mut self.rng).unwrap();
+        }
+        let chunk = self.model.act_with(&obs, self.skill.as_ref()).unwrap();
+        chunk.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    }
+}
+
+fn main() -> anyhow::Result<()> {
+    let full = std::env::args().any(|a| a == "--bench");
+    let Ok(weights) = DefaultWeights::find(None) else {
+        println!("policy_step: no embedded weights (run .ci/setup); skipped");
+        return Ok(());
+    };
+    let dev = Device::Cpu;
+    let (vision, text) = weights.load(&dev)?;
+    let config = Stage2Config::new(
+        vision.num_tokens(),
+        vision.token_dim(),
+        text.dim(),
+        PROPRIO_DIM,
+        ACTION_DIM,
+        64,
+    );
+    let cb = Tensor::randn(0f32, 1.0, (2, 16, 64), &dev)?;
+    let trainer = Stage2Trainer::new(&config, Some(&cb), &OptimConfig::default(), 1, 0, &dev)?;
+    let dir = tempfile::tempdir()?;
+    trainer.save(dir.path())?;
+    let model = Stage2::load(dir.path(), &dev)?;
+    let embedding = text.embed(&["put the red block in the bowl"])?;
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let frames: [Vec<u8>; 2] = std::array::from_fn(|_| {
+        (0..128 * 128 * 3)
+            .map(|_| rand::Rng::random_range(&mut rng, 0..=255u8))
+            .collect()
+    });
+    let runs = if full { 300 } else { 3 };
+    let mut rows = Vec::new();
+    let mut best_hz: f64 = 0.0;
+    for (name, threads, prior_every) in [
+        ("B=2 encode, prior every step", false, 1),
+        ("two threads (B=1 per camera), prior every step", true, 1),
+        ("B=2 encode, prior once per 10-step chunk", false, 10),
+        ("two threads, prior once per 10-step chunk", true, 10),
+    ] {
+        let mut step = Step {
+            vision: &vision,
+            model: &model,
+            text: embedding.clone(),
+            previous: None,
+            skill: None,
+            rng: ChaCha8Rng::seed_from_u64(1),
+        };
+        for i in 0..5 {
+            step.run(&frames, threads, i, prior_every);
+        }
+        let mut ms = Vec::with_capacity(runs);
+        for i in 0..runs {
+            let t = Instant::now();
+            step.run(&frames, threads, i, prior_every);
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        ms.sort_by(f64::total_cmp);
+        let p50 = report::percentile(&ms, 50.0);
+        let p90 = report::percentile(&ms, 90.0);
+        best_hz = best_hz.max(1e3 / p50);
+        let row = format!("| {name} | {p50:.2} | {p90:.2} | {:.0} |", 1e3 / p50);
+        println!("{row}");
+        rows.push(row);
+    }
+    if full {
+        let body = format!(
+            "## Policy step, end to end (CPU)\n\n`cargo bench --profile dev -p fiveshot-adapt --bench policy_step` on {}.\n\
+             Two 128x128 frames -> {size} px -> EfficientNet-Lite0 ({tokens} tokens x {dim}) -> history 2 -> skill prior -> policy chunk (default Stage II shape, random weights), batch 1, {runs} steps per row.\n\n\
+             | variant | p50 ms | p90 ms | Hz at p50 |\n|---|---|---|---|\n{}\n\nGoal >= 60 Hz with both cameras: {} (best {best_hz:.0} Hz). The backbone is about half of the step \
+             (docs/BACKBONES.md: ~14 ms for both frames at 96 px), the two transformers the rest; a second thread per camera \
+             does not help, candle's matmuls already use both cores.\n",
+            report::machine(),
+            rows.join("\n"),
+            if best_hz >= 60.0 { "met" } else { "missed" },
+            size = vision.input_size(),
+            tokens = vision.num_tokens(),
+            dim = vision.token_dim(),
+        );
+        report::write_section(&report::benchmarks_md(), "policy-step", &body)?;
+    }
+    Ok(())
+}
