@@ -143,3 +143,87 @@ fn corpus_to_features_to_stage1_labels_to_stage2() {
         );
     }
 }
+
+#[test]
+fn pretrain_and_adapt_commands_write_loadable_folders() {
+    use fiveshot_adapt::adapt::{AdaptArgs, PolicyInfo};
+    use fiveshot_adapt::pretrain::PretrainArgs;
+    use fiveshot_models::stage1::SkillEncoder;
+    use fiveshot_models::stage2::{SkillSource, Stage2};
+
+    let dir = tempfile::tempdir().unwrap();
+    let corpus = dir.path().join("corpus");
+    let args = CorpusArgs {
+        tasks: vec!["press_green_button".into()],
+        episodes_per_task: 1,
+        image_size: 64,
+        jobs: Some(1),
+        ..CorpusArgs::new(&corpus)
+    };
+    generate(&args.config().unwrap(), &AtomicBool::new(false)).unwrap();
+
+    let skills = dir.path().join("skills");
+    let mut pre = PretrainArgs {
+        corpus: vec![corpus.clone()],
+        out: skills.clone(),
+        backbone: Default::default(),
+        steps: 6,
+        batch: 8,
+        lr: 3e-4,
+        checkpoint_every: 3,
+        seed: 0,
+        resume: false,
+    };
+    let summary = fiveshot_adapt::pretrain::run(&pre).unwrap();
+    assert_eq!(summary.steps, 6);
+    SkillEncoder::load(&skills, &Device::Cpu).unwrap();
+    let logged = std::fs::read_to_string(skills.join("train.jsonl")).unwrap();
+    assert!(logged.contains("\"codebook\""), "{logged}");
+    // --resume continues the step count.
+    pre.resume = true;
+    pre.steps = 8;
+    assert_eq!(fiveshot_adapt::pretrain::run(&pre).unwrap().steps, 8);
+
+    let policy = dir.path().join("policy");
+    let mut adapt = AdaptArgs {
+        demos: vec![corpus.clone()],
+        out: policy.clone(),
+        skills: Some(skills.clone()),
+        bc: false,
+        minutes: 5.0,
+        max_steps: 4,
+        batch: 8,
+        lr: 3e-4,
+        skill_source: SkillSource::Prior,
+        seed: 0,
+        cache: None,
+    };
+    let summary = fiveshot_adapt::adapt::run(&adapt).unwrap();
+    assert_eq!(summary.steps, 4);
+    assert_eq!(
+        summary.label_histogram.iter().sum::<usize>(),
+        summary.samples
+    );
+    let model = Stage2::load(&policy, &Device::Cpu).unwrap();
+    assert!(model.config().use_skills);
+    let info = PolicyInfo::load(&policy).unwrap();
+    assert_eq!(info.task_id, "press_green_button");
+    assert_eq!(info.instruction_embedding.len(), 384);
+    assert_eq!(info.skills.as_deref(), Some(skills.as_path()));
+
+    adapt.bc = true;
+    adapt.skills = None;
+    adapt.out = dir.path().join("bc");
+    fiveshot_adapt::adapt::run(&adapt).unwrap();
+    assert!(
+        !Stage2::load(&adapt.out, &Device::Cpu)
+            .unwrap()
+            .config()
+            .use_skills
+    );
+
+    adapt.bc = false;
+    adapt.skills = Some(dir.path().join("no-such-skills"));
+    let err = format!("{:#}", fiveshot_adapt::adapt::run(&adapt).unwrap_err());
+    assert!(err.contains("no-such-skills"), "{err}");
+}
