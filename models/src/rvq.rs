@@ -29,7 +29,9 @@ pub struct RvqConfig {
     pub dim: usize,
     /// EMA decay of code usage and sums.
     pub ema_decay: f64,
-    /// A code whose EMA usage (assignments per batch) drops below this is re-seeded.
+    /// A code whose EMA usage (assignments per batch) drops below this is re-seeded. Capped at a
+    /// quarter of the uniform share (`batch / codes / 4`), so small batches do not re-seed codes
+    /// that are merely unlucky.
     pub dead_threshold: f64,
     /// Use the rotation trick (else the straight-through estimator).
     pub rotation_trick: bool,
@@ -343,8 +345,12 @@ impl RvqTrainer {
                 })
                 .collect();
             let mut reseeded = 0;
+            let threshold = self
+                .config
+                .dead_threshold
+                .min(0.25 * residual.len() as f64 / k as f64);
             for c in 0..k {
-                if f64::from(ema_count[c]) < self.config.dead_threshold && !residual.is_empty() {
+                if f64::from(ema_count[c]) < threshold && !residual.is_empty() {
                     let row = residual[self.rng.random_range(0..residual.len())].clone();
                     ema_sum[c] = row.clone();
                     codebook[c] = row;
