@@ -8,26 +8,23 @@
 //! and the training curve `train.jsonl`. `--bc` trains the same policy network without skills
 //! (the behaviour-cloning baseline).
 
-use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, bail};
 use candle_core::Device;
-use fiveshot_backbones::{BackboneKind, DefaultWeights, TextEncoder, VisionBackbone};
+use fiveshot_backbones::{BackboneKind, TextEncoder, VisionBackbone};
 use fiveshot_models::norm::Normalizer;
 use fiveshot_models::stage1::SkillEncoder;
 use fiveshot_models::stage2::{SkillSource, Stage2Config, Stage2Step, Stage2Trainer, codebooks};
 use fiveshot_models::train::OptimConfig;
-use fiveshot_recordings::dataset::{Dataset, DatasetConfig};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::actions::{ACTION_DIM, PROPRIO_DIM};
-use crate::data::{Corpus, Stage2Sampler};
-use crate::features::episode_features;
+use crate::data::Stage2Sampler;
 
 /// `fiveshot adapt` flags.
 #[derive(Debug, Clone, clap::Args)]
@@ -117,15 +114,8 @@ pub struct AdaptSummary {
 pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     let start = Instant::now();
     let device = Device::Cpu;
-    let dataset_cfg = DatasetConfig {
-        front_size: None,
-        wrist_size: None,
-        ..DatasetConfig::default()
-    };
-    let dataset = Dataset::load(&args.demos, &dataset_cfg).context("loading the demonstrations")?;
-    if dataset.episodes.is_empty() {
-        bail!("no episodes in {:?}", args.demos);
-    }
+    let dataset_cfg = crate::load::dataset_config();
+    let dataset = crate::load::load_dataset(&args.demos, "the demonstrations")?;
     let tasks: std::collections::BTreeSet<&str> = dataset
         .episodes
         .iter()
@@ -139,25 +129,14 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         (Some(dir), false) => Some(SkillEncoder::load(dir, &device)?),
         (None, false) => bail!("--skills is required unless --bc"),
     };
-    let weights = DefaultWeights::find(None)?;
-    let (vision, text) = weights.load(&device)?;
     let cache = args
         .cache
         .clone()
         .unwrap_or_else(|| args.out.join("features"));
-    let mut episodes = Vec::new();
-    for ep in &dataset.episodes {
-        episodes.push(episode_features(ep, &vision, Some(&cache), &device)?);
-    }
-    let instruction = episodes[0].instruction.clone();
-    let embedding = text
-        .embed(&[instruction.as_str()])?
-        .get(0)?
-        .to_vec1::<f32>()?;
-    let corpus = Corpus {
-        episodes,
-        text: HashMap::from([(instruction.clone(), embedding.clone())]),
-    };
+    let (corpus, vision, text) = crate::load::encode(&dataset, &cache, &device)?;
+    // Seeds vary the wording; execution gets the first demo's instruction and its embedding.
+    let instruction = corpus.episodes[0].instruction.clone();
+    let embedding = corpus.text[&instruction].clone();
     let (action_norm, proprio_norm) = corpus.fit_normalizers().map_err(anyhow::Error::msg)?;
     let code_dim = encoder.as_ref().map_or(64, |e| e.config().rvq.dim);
     let mut config = Stage2Config::new(
@@ -222,12 +201,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
     let budget_s = args.minutes * 60.0;
     let train_start = Instant::now();
-    let bar = indicatif::ProgressBar::new(args.max_steps as u64);
-    if let Ok(style) = indicatif::ProgressStyle::with_template(
-        "{bar:30} {pos}/{len} steps, {elapsed_precise}, ETA {eta}, {msg}",
-    ) {
-        bar.set_style(style);
-    }
+    let bar = crate::load::progress(args.max_steps as u64, "steps");
     let mut last = None;
     let mut steps = 0;
     while steps < args.max_steps && train_start.elapsed().as_secs_f64() < budget_s {

@@ -8,4 +8,5 @@ pub mod actions;
 pub mod adapt;
 pub mod data;
 pub mod features;
+pub mod load;
 pub mod pretrain;

@@ -6,24 +6,20 @@
 //! and appending one JSON line per logged step (losses, codebook use) to `<out>/train.jsonl`.
 //! `--resume` continues from the checkpoint in `--out`.
 
-use std::collections::HashMap;
 use std::io::Write;
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, bail};
 use candle_core::Device;
-use fiveshot_backbones::{BackboneKind, DefaultWeights, TextEncoder, VisionBackbone};
+use fiveshot_backbones::{BackboneKind, TextEncoder, VisionBackbone};
 use fiveshot_models::stage1::{Stage1Config, Stage1Step, Stage1Trainer};
 use fiveshot_models::train::OptimConfig;
-use fiveshot_recordings::dataset::{Dataset, DatasetConfig};
-use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::actions::ACTION_DIM;
-use crate::data::{Corpus, Stage1Sampler};
-use crate::features::episode_features;
+use crate::data::Stage1Sampler;
 
 /// `fiveshot pretrain` flags.
 #[derive(Debug, Clone, clap::Args)]
@@ -71,39 +67,10 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
     }
     let start = Instant::now();
     let device = Device::Cpu;
-    let dataset_cfg = DatasetConfig {
-        front_size: None,
-        wrist_size: None,
-        ..DatasetConfig::default()
-    };
-    let dataset = Dataset::load(&args.corpus, &dataset_cfg).context("loading the corpus")?;
-    if dataset.episodes.is_empty() {
-        bail!("no episodes in {:?}", args.corpus);
-    }
-    let weights = DefaultWeights::find(None)?;
-    let (vision, text) = weights.load(&device)?;
-    let cache = args.out.join("features");
-    let bar = progress(dataset.episodes.len() as u64, "episodes encoded");
-    let mut episodes = Vec::with_capacity(dataset.episodes.len());
-    for ep in &dataset.episodes {
-        episodes.push(episode_features(ep, &vision, Some(&cache), &device)?);
-        bar.inc(1);
-    }
-    bar.finish_and_clear();
-    let mut embeddings = HashMap::new();
-    for e in &episodes {
-        if !embeddings.contains_key(&e.instruction) {
-            let v = text
-                .embed(&[e.instruction.as_str()])?
-                .get(0)?
-                .to_vec1::<f32>()?;
-            embeddings.insert(e.instruction.clone(), v);
-        }
-    }
-    let corpus = Corpus {
-        episodes,
-        text: embeddings,
-    };
+    let dataset_cfg = crate::load::dataset_config();
+    let dataset = crate::load::load_dataset(&args.corpus, "the corpus")?;
+    let (corpus, vision, text) =
+        crate::load::encode(&dataset, &args.out.join("features"), &device)?;
     let (action_norm, _) = corpus.fit_normalizers().map_err(anyhow::Error::msg)?;
     let mut config = Stage1Config::new(
         vision.token_dim(),
@@ -142,7 +109,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
         .open(&log_path)
         .with_context(|| format!("opening {}", log_path.display()))?;
     let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ trainer.steps_done() as u64);
-    let bar = progress(args.steps as u64, "steps");
+    let bar = crate::load::progress(args.steps as u64, "steps");
     bar.set_position(trainer.steps_done() as u64);
     let mut last = None;
     while trainer.steps_done() < args.steps {
@@ -175,14 +142,4 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
         wall_s: start.elapsed().as_secs_f64(),
         last,
     })
-}
-
-fn progress(len: u64, what: &str) -> ProgressBar {
-    let bar = ProgressBar::new(len);
-    if let Ok(style) = ProgressStyle::with_template(&format!(
-        "{{bar:30}} {{pos}}/{{len}} {what}, {{elapsed_precise}}, ETA {{eta}}, {{msg}}"
-    )) {
-        bar.set_style(style);
-    }
-    bar
 }

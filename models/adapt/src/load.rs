@@ -1,0 +1,79 @@
+//! What `pretrain` and `adapt` both do first: load episodes as samples, encode them with the
+//! embedded backbones (cached), and embed every distinct instruction once.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use candle_core::Device;
+use fiveshot_backbones::{DefaultWeights, EfficientNetLite0, MiniLm, TextEncoder};
+use fiveshot_recordings::dataset::{Dataset, DatasetConfig};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::data::Corpus;
+use crate::features::episode_features;
+
+/// Samples at the reader's default rate and horizon, frames at their recorded size (the
+/// backbone resizes them).
+pub fn dataset_config() -> DatasetConfig {
+    DatasetConfig {
+        front_size: None,
+        wrist_size: None,
+        ..DatasetConfig::default()
+    }
+}
+
+/// Loads `paths` (`what` names them in errors: "the corpus", "the demonstrations").
+pub fn load_dataset(paths: &[PathBuf], what: &str) -> anyhow::Result<Dataset> {
+    let dataset =
+        Dataset::load(paths, &dataset_config()).with_context(|| format!("loading {what}"))?;
+    if dataset.episodes.is_empty() {
+        bail!("no episodes in {paths:?}");
+    }
+    Ok(dataset)
+}
+
+/// The dataset encoded with the embedded backbones, which are returned for the model shapes.
+pub fn encode(
+    dataset: &Dataset,
+    cache: &Path,
+    device: &Device,
+) -> anyhow::Result<(Corpus, EfficientNetLite0, MiniLm)> {
+    let (vision, text) = DefaultWeights::find(None)?.load(device)?;
+    let bar = progress(dataset.episodes.len() as u64, "episodes encoded");
+    let mut episodes = Vec::with_capacity(dataset.episodes.len());
+    for ep in &dataset.episodes {
+        episodes.push(episode_features(ep, &vision, Some(cache), device)?);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let mut embeddings = HashMap::new();
+    for e in &episodes {
+        if !embeddings.contains_key(&e.instruction) {
+            let v = text
+                .embed(&[e.instruction.as_str()])?
+                .get(0)?
+                .to_vec1::<f32>()?;
+            embeddings.insert(e.instruction.clone(), v);
+        }
+    }
+    Ok((
+        Corpus {
+            episodes,
+            text: embeddings,
+        },
+        vision,
+        text,
+    ))
+}
+
+/// A progress bar (drawn only on a terminal) over `len` units of `what`.
+pub fn progress(len: u64, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    if let Ok(style) = ProgressStyle::with_template(&format!(
+        "{{bar:30}} {{pos}}/{{len}} {what}, {{elapsed_precise}}, ETA {{eta}}, {{msg}}"
+    )) {
+        bar.set_style(style);
+    }
+    bar
+}
