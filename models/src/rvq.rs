@@ -81,6 +81,21 @@ pub fn nearest_code(x: &Tensor, codebook: &Tensor) -> Result<Tensor> {
     dist.argmin_keepdim(1)?.squeeze(1)
 }
 
+/// The sum over levels of the codes `indices` (`[b, levels]` u32) picks from each level's
+/// codebook (`[codes, dim]`), without gradient: `[b, dim]`.
+pub fn sum_codes(codebooks: impl IntoIterator<Item = Tensor>, indices: &Tensor) -> Result<Tensor> {
+    let mut total: Option<Tensor> = None;
+    for (level, codebook) in codebooks.into_iter().enumerate() {
+        let idx = indices.narrow(1, level, 1)?.squeeze(1)?.contiguous()?;
+        let code = codebook.detach().index_select(&idx, 0)?;
+        total = Some(match total {
+            Some(t) => (t + code)?,
+            None => code,
+        });
+    }
+    total.ok_or_else(|| candle_core::Error::Msg("no code levels".into()))
+}
+
 /// The result of quantising a batch.
 #[derive(Debug, Clone)]
 pub struct Quantized {
@@ -181,16 +196,7 @@ impl ResidualVq {
 
     /// The code vector sum for given indices `[b, levels]` u32 -> `[b, dim]`.
     pub fn lookup(&self, indices: &Tensor) -> Result<Tensor> {
-        let mut total: Option<Tensor> = None;
-        for (level, codebook) in self.codebooks.iter().enumerate() {
-            let idx = indices.narrow(1, level, 1)?.squeeze(1)?.contiguous()?;
-            let code = codebook.detach().index_select(&idx, 0)?;
-            total = Some(match total {
-                Some(t) => (t + code)?,
-                None => code,
-            });
-        }
-        total.ok_or_else(|| candle_core::Error::Msg("rvq has no levels".into()))
+        sum_codes(self.codebooks.iter().cloned(), indices)
     }
 }
 

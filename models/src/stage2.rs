@@ -487,16 +487,10 @@ impl Stage2 {
 
     /// Code vector sum for `[b, levels]` indices -> `[b, code_dim]` (no gradient).
     pub fn skill_vector(&self, indices: &Tensor) -> Result<Tensor> {
-        let mut total: Option<Tensor> = None;
-        for level in 0..self.cfg.levels {
-            let idx = indices.narrow(1, level, 1)?.squeeze(1)?.contiguous()?;
-            let code = self.codebook.get(level)?.detach().index_select(&idx, 0)?;
-            total = Some(match total {
-                Some(t) => (t + code)?,
-                None => code,
-            });
-        }
-        total.ok_or_else(|| candle_core::Error::Msg("no code levels".into()))
+        let levels = (0..self.cfg.levels)
+            .map(|l| self.codebook.get(l))
+            .collect::<Result<Vec<_>>>()?;
+        crate::rvq::sum_codes(levels, indices)
     }
 
     /// The training loss (eq. 7).
