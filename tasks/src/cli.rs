@@ -12,7 +12,7 @@ use crate::scene::ObjectKind;
 use crate::spec::{ExpertSpec, Predicate, Split, Task, TaskError};
 
 /// Where tasks come from: the shipped ones plus a user folder.
-#[derive(Clone, Debug, clap::Args)]
+#[derive(Clone, Debug, Default, clap::Args)]
 pub struct TasksArgs {
     /// Also load the task files in this folder.
     #[arg(long, global = true)]

@@ -77,6 +77,20 @@ enum Command {
     Pretrain(fiveshot_adapt::pretrain::PretrainArgs),
     /// Stage II: adapt a BooST policy (skill prior + policy) from a few demonstrations.
     Adapt(fiveshot_adapt::adapt::AdaptArgs),
+    /// Run an adapted policy on a robot on the bus (the simulator or the real UR3), through the
+    /// driver's motion layer; stops on success (sim), time limit, safety stop or Ctrl-C.
+    Execute {
+        #[command(flatten)]
+        bus: BusArgs,
+        #[command(flatten)]
+        execute: fiveshot_execute::execute::ExecuteArgs,
+    },
+    /// Success rate of an adapted policy on the simulated UR3 over unseen seeds, with a 95%
+    /// interval (in-process, lockstep).
+    Eval(fiveshot_execute::eval::EvalArgs),
+    /// The whole five-shot pipeline on the simulated UR3: five expert demonstrations recorded
+    /// over the bus, adapt, execute, evaluate, one Rerun recording of the session.
+    Demo(fiveshot_execute::demo::DemoArgs),
     /// Recorded episodes: list, info, verify, recover.
     Episodes(fiveshot_recordings::EpisodesArgs),
     /// Review episodes in the Rerun viewer (or save them as .rrd).
@@ -191,6 +205,16 @@ fn main() -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&summary)?);
             Ok(())
         }
+        Command::Execute { bus, execute } => {
+            let stop = fiveshot_bus::stop_on_signals()?;
+            let rollouts = fiveshot_execute::execute::run(&bus, &execute, &stop)?;
+            if rollouts.iter().any(|r| r.success == Some(false)) {
+                std::process::exit(1);
+            }
+            Ok(())
+        }
+        Command::Eval(args) => fiveshot_execute::eval::run(&args).map(drop),
+        Command::Demo(args) => fiveshot_execute::demo::run(&args),
         Command::Episodes(args) => fiveshot_recordings::episodes(&args),
         Command::Review(args) => fiveshot_review::run(&args),
         Command::Robot { command } => robot(command),

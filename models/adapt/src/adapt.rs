@@ -35,8 +35,9 @@ pub struct AdaptArgs {
     /// Output policy folder.
     #[arg(long)]
     pub out: PathBuf,
-    /// The frozen Stage I checkpoint (`fiveshot pretrain` output).
-    #[arg(long, required_unless_present = "bc")]
+    /// The frozen Stage I checkpoint (`fiveshot pretrain` output; default: the shipped one,
+    /// `models/skills/boost-stage1`, or `$FIVESHOT_SKILLS`).
+    #[arg(long)]
     pub skills: Option<PathBuf>,
     /// Plain behaviour cloning: the same policy network without the skill prior.
     #[arg(long)]
@@ -79,16 +80,47 @@ pub struct PolicyInfo {
     pub instruction_embedding: Vec<f32>,
     pub task_id: String,
     pub sample_rate_hz: f64,
+    /// Camera frame size of the demonstrations: execution and evaluation render at it, so the
+    /// backbone sees frames resized the same way as in training.
+    #[serde(default)]
+    pub image_width: u32,
+    #[serde(default)]
+    pub image_height: u32,
     pub actions: Normalizer,
     pub proprio: Normalizer,
     /// The Stage I checkpoint the skills came from (None for behaviour cloning).
     pub skills: Option<PathBuf>,
     pub demos: Vec<String>,
+    /// Scene seeds of the demonstrations (evaluation refuses them).
+    #[serde(default)]
+    pub demo_seeds: Vec<u64>,
     pub train_steps: usize,
     pub train_wall_s: f64,
 }
 
 pub const POLICY_INFO_FILE: &str = "policy.json";
+
+/// Environment variable naming the default Stage I checkpoint.
+pub const SKILLS_ENV: &str = "FIVESHOT_SKILLS";
+
+/// The Stage I checkpoint `adapt` uses without `--skills`: `$FIVESHOT_SKILLS`, else the one
+/// shipped in the repository (`models/skills/boost-stage1`, docs/RESULTS.md says how it was
+/// made).
+pub fn shipped_skills() -> PathBuf {
+    match std::env::var_os(SKILLS_ENV) {
+        Some(dir) if !dir.is_empty() => PathBuf::from(dir),
+        _ => {
+            // The working directory's checkout first (a binary built elsewhere), then the one
+            // this binary was built from.
+            let here = Path::new("models/skills/boost-stage1");
+            if here.is_dir() {
+                here.to_path_buf()
+            } else {
+                Path::new(env!("CARGO_MANIFEST_DIR")).join("../skills/boost-stage1")
+            }
+        }
+    }
+}
 
 impl PolicyInfo {
     pub fn load(dir: &Path) -> anyhow::Result<Self> {
@@ -124,16 +156,27 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     if tasks.len() > 1 {
         bail!("the demonstrations mix tasks {tasks:?}: adapt one task at a time");
     }
-    let encoder = match (&args.skills, args.bc) {
-        (_, true) => None,
-        (Some(dir), false) => Some(SkillEncoder::load(dir, &device)?),
-        (None, false) => bail!("--skills is required unless --bc"),
+    let skills = args.skills.clone().unwrap_or_else(shipped_skills);
+    let encoder = if args.bc {
+        None
+    } else {
+        Some(SkillEncoder::load(&skills, &device).with_context(|| {
+            format!(
+                "loading the Stage I skills from {} (--skills DIR, or --bc for behaviour cloning)",
+                skills.display()
+            )
+        })?)
     };
     let cache = args
         .cache
         .clone()
         .unwrap_or_else(|| args.out.join("features"));
     let (corpus, vision, text) = crate::load::encode(&dataset, &cache, &device)?;
+    let (image_width, image_height) = dataset
+        .episodes
+        .iter()
+        .find_map(|e| e.samples.first())
+        .map_or((0, 0), |s| s.front.dimensions());
     // Seeds vary the wording; execution gets the first demo's instruction and its embedding.
     let instruction = corpus.episodes[0].instruction.clone();
     let embedding = corpus.text[&instruction].clone();
@@ -227,14 +270,17 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         instruction_embedding: embedding,
         task_id: corpus.episodes[0].task_id.clone(),
         sample_rate_hz: dataset_cfg.rate_hz,
+        image_width,
+        image_height,
         actions: action_norm,
         proprio: proprio_norm,
-        skills: args.skills.clone().filter(|_| !args.bc),
+        skills: (!args.bc).then_some(skills),
         demos: corpus
             .episodes
             .iter()
             .map(|e| e.path.display().to_string())
             .collect(),
+        demo_seeds: corpus.episodes.iter().map(|e| e.seed).collect(),
         train_steps: steps,
         train_wall_s: train_start.elapsed().as_secs_f64(),
     };

@@ -3,6 +3,8 @@
 //! - [`actions`]: the relative action and proprioception vectors the models see.
 //! - [`features`]: frozen-backbone tokens of every sample's two cameras, cached per episode.
 //! - [`data`]: Stage I and Stage II batches (the latter with the frozen encoder's labels).
+//! - [`load`], [`pretrain`], [`adapt`]: the `pretrain` and `adapt` commands.
+//! - [`runtime`]: a policy folder turned into action chunks and a smooth target stream.
 
 pub mod actions;
 pub mod adapt;
@@ -10,3 +12,4 @@ pub mod data;
 pub mod features;
 pub mod load;
 pub mod pretrain;
+pub mod runtime;

@@ -119,12 +119,20 @@ impl FromStr for BackboneKind {
     }
 }
 
-/// The models directory: `$FIVESHOT_MODELS_DIR` if set, else `<repo>/.deps/models`, where
-/// `.ci/setup` puts the embedded weights.
+/// The models directory: `$FIVESHOT_MODELS_DIR` if set, else `.deps/models` (where `.ci/setup`
+/// puts the embedded weights) in the working directory if there is one, else in the checkout
+/// the binary was built from.
 pub fn models_dir() -> PathBuf {
     match std::env::var_os(MODELS_DIR_ENV) {
         Some(dir) if !dir.is_empty() => PathBuf::from(dir),
-        _ => Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.deps/models"),
+        _ => {
+            let here = Path::new(".deps/models");
+            if here.is_dir() {
+                here.to_path_buf()
+            } else {
+                Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.deps/models")
+            }
+        }
     }
 }
 

@@ -1,0 +1,370 @@
+//! Running an adapted policy: a policy folder (`fiveshot adapt` output) turned into action
+//! chunks from live observations, and overlapping chunks blended into one target stream.
+//!
+//! - [`PolicyRunner`] keeps the observation history exactly as training built it (`L` samples
+//!   `1 / rate` apart, the first repeated before there are `L`), encodes both cameras with the
+//!   frozen backbone, asks the prior for a skill and the policy for a chunk, and maps the chunk
+//!   back to absolute TCP targets with the policy's own normalisation statistics.
+//! - [`Aggregator`] is ACT's temporal ensemble: every chunk that covers a time votes for the
+//!   target there, weighted `exp(-m * i)` with `i = 0` the oldest chunk (ACT, BAKU), so the
+//!   commanded path is smooth across chunk boundaries. Between chunk steps the target is
+//!   interpolated, so it can be streamed faster than the policy runs (the driver stops the arm
+//!   when targets are more than 100 ms apart).
+
+use std::collections::VecDeque;
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use candle_core::{Device, Tensor};
+use fiveshot_backbones::{
+    DefaultWeights, EfficientNetLite0, Fit, RgbFrame, VisionBackbone, frames_to_tensor,
+};
+use fiveshot_models::stage2::{Observation, Stage2};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::actions::{ACTION_DIM, decode_action, proprio};
+use crate::adapt::PolicyInfo;
+
+/// What the policy sees at one sample time.
+#[derive(Debug, Clone, Copy)]
+pub struct LiveObservation<'a> {
+    pub front: RgbFrame<'a>,
+    pub wrist: RgbFrame<'a>,
+    pub joints: [f64; 6],
+    /// `base_link_from_tcp`.
+    pub tcp: Isometry3<f64>,
+    pub gripper_opening_m: f64,
+}
+
+/// One predicted chunk.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Chunk {
+    /// The sample time it was predicted at, s.
+    pub stamp_s: f64,
+    /// Time between steps, s; step `j` (0-based) is the target for `stamp_s + (j + 1) * dt_s`.
+    pub dt_s: f64,
+    /// The steps in robot units, relative to the TCP at `stamp_s` (docs/MODELS.md).
+    pub actions: Vec<[f64; ACTION_DIM]>,
+    /// The same steps as absolute TCP targets and gripper openings.
+    pub targets: Vec<(Isometry3<f64>, f64)>,
+    /// Residual-VQ indices the prior chose (None for behaviour cloning).
+    pub skill: Option<[u32; 2]>,
+    /// Backbone + prior + policy, s.
+    pub inference_s: f64,
+}
+
+/// A policy folder, loaded.
+pub struct PolicyRunner {
+    info: PolicyInfo,
+    model: Stage2,
+    vision: EfficientNetLite0,
+    text: Tensor,
+    history: VecDeque<(Tensor, Vec<f32>)>,
+    rng: ChaCha8Rng,
+    device: Device,
+}
+
+impl std::fmt::Debug for PolicyRunner {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PolicyRunner")
+            .field("task", &self.info.task_id)
+            .field("history", &self.history.len())
+            .finish_non_exhaustive()
+    }
+}
+
+impl PolicyRunner {
+    /// Loads `dir` (`policy.json`, the Stage II checkpoint) and the frozen vision backbone
+    /// (`models_dir`: where the embedded weights are, default [`fiveshot_backbones::models_dir`]).
+    pub fn load(dir: &Path, models_dir: Option<&Path>, seed: u64) -> anyhow::Result<Self> {
+        let device = Device::Cpu;
+        let info = PolicyInfo::load(dir)?;
+        let model = Stage2::load(dir, &device)
+            .with_context(|| format!("loading the policy in {}", dir.display()))?;
+        let weights = DefaultWeights::find(models_dir)?;
+        let vision = EfficientNetLite0::load(&weights.efficientnet, &device)?
+            .with_input_size(info.backbone_input_size)?;
+        let c = model.config();
+        if c.vision_tokens != vision.num_tokens() || c.vision_dim != vision.token_dim() {
+            bail!(
+                "{}: the policy expects {} tokens of width {} per camera, the backbone at {} px gives {} of {}",
+                dir.display(),
+                c.vision_tokens,
+                c.vision_dim,
+                info.backbone_input_size,
+                vision.num_tokens(),
+                vision.token_dim()
+            );
+        }
+        if info.instruction_embedding.len() != c.text_dim {
+            bail!(
+                "{}: instruction_embedding has {} values, the policy expects {}",
+                dir.join(crate::adapt::POLICY_INFO_FILE).display(),
+                info.instruction_embedding.len(),
+                c.text_dim
+            );
+        }
+        let text = Tensor::new(info.instruction_embedding.as_slice(), &device)?.unsqueeze(0)?;
+        Ok(Self {
+            info,
+            model,
+            vision,
+            text,
+            history: VecDeque::new(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            device,
+        })
+    }
+
+    pub fn info(&self) -> &PolicyInfo {
+        &self.info
+    }
+
+    /// Seconds between the samples the policy was trained on (its step period).
+    pub fn period_s(&self) -> f64 {
+        1.0 / self.info.sample_rate_hz
+    }
+
+    pub fn horizon(&self) -> usize {
+        self.model.config().horizon
+    }
+
+    /// Forgets the observation history (a new episode).
+    pub fn reset(&mut self) {
+        self.history.clear();
+    }
+
+    /// One policy step at sample time `stamp_s`. Call it every [`Self::period_s`]: the history
+    /// is counted in steps. A chunk with a non-finite value is an error (the caller holds).
+    pub fn step(&mut self, obs: &LiveObservation<'_>, stamp_s: f64) -> anyhow::Result<Chunk> {
+        let start = Instant::now();
+        let x = frames_to_tensor(
+            &[obs.front, obs.wrist],
+            self.vision.input_size(),
+            Fit::Stretch,
+            &self.device,
+        )?;
+        let tokens = self.vision.encode(&x)?;
+        let p = self
+            .info
+            .proprio
+            .normalize(&proprio(&obs.joints, &obs.tcp, obs.gripper_opening_m));
+        let history = self.model.config().history;
+        while self.history.len() < history {
+            // Before the episode has `L` samples the first one repeats, as in training.
+            self.history.push_back((tokens.clone(), p.clone()));
+        }
+        self.history.push_back((tokens, p));
+        while self.history.len() > history {
+            self.history.pop_front();
+        }
+        let vision: Vec<Tensor> = self.history.iter().map(|(t, _)| t.clone()).collect();
+        let prop: Vec<f32> = self.history.iter().flat_map(|(_, p)| p.clone()).collect();
+        let pdim = self.model.config().proprio_dim;
+        let observation = Observation {
+            vision: Tensor::stack(&vision, 0)?.unsqueeze(0)?,
+            text: self.text.clone(),
+            proprio: Tensor::from_vec(prop, (1, history, pdim), &self.device)?,
+        };
+        let (chunk, skill) = self.model.act(&observation, &mut self.rng)?;
+        let rows: Vec<Vec<f32>> = chunk.squeeze(0)?.to_vec2()?;
+        let skill = match skill {
+            Some(z) => {
+                let z: Vec<u32> = z.flatten_all()?.to_vec1()?;
+                Some([z[0], z.get(1).copied().unwrap_or(0)])
+            }
+            None => None,
+        };
+        let mut actions = Vec::with_capacity(rows.len());
+        let mut targets = Vec::with_capacity(rows.len());
+        for (j, row) in rows.iter().enumerate() {
+            let a = self.info.actions.denormalize(row);
+            if let Some(i) = a.iter().position(|v| !v.is_finite()) {
+                bail!(
+                    "the policy predicted a non-finite action (step {j}, value {i}) at {stamp_s:.3} s"
+                );
+            }
+            let mut step = [0.0; ACTION_DIM];
+            step.copy_from_slice(&a[..ACTION_DIM]);
+            targets.push(decode_action(&obs.tcp, &step));
+            actions.push(step);
+        }
+        Ok(Chunk {
+            stamp_s,
+            dt_s: self.period_s(),
+            actions,
+            targets,
+            skill,
+            inference_s: start.elapsed().as_secs_f64(),
+        })
+    }
+}
+
+/// Temporal ensemble of overlapping chunks.
+#[derive(Debug, Clone)]
+pub struct Aggregator {
+    chunks: VecDeque<Chunk>,
+    /// ACT's `m`: weight `exp(-m * i)`, `i = 0` the oldest chunk covering the time.
+    pub m: f64,
+}
+
+impl Aggregator {
+    /// ACT's and BAKU's default `m = 0.01` (nearly uniform over the covering chunks).
+    pub fn new(m: f64) -> Self {
+        Self {
+            chunks: VecDeque::new(),
+            m,
+        }
+    }
+
+    pub fn clear(&mut self) {
+        self.chunks.clear();
+    }
+
+    pub fn push(&mut self, chunk: Chunk) {
+        self.chunks.push_back(chunk);
+    }
+
+    /// Drops chunks that end before `t`.
+    fn prune(&mut self, t: f64) {
+        while self
+            .chunks
+            .front()
+            .is_some_and(|c| c.stamp_s + c.dt_s * c.targets.len() as f64 <= t)
+        {
+            self.chunks.pop_front();
+        }
+    }
+
+    /// The blended target for time `t`: None when no chunk covers it (the caller holds).
+    pub fn target_at(&mut self, t: f64) -> Option<(Isometry3<f64>, f64)> {
+        self.prune(t);
+        let mut votes = Vec::new();
+        for c in &self.chunks {
+            if c.stamp_s > t + 1e-9 || c.targets.is_empty() {
+                continue;
+            }
+            votes.push(chunk_value(c, t));
+        }
+        if votes.is_empty() {
+            return None;
+        }
+        let weights: Vec<f64> = (0..votes.len())
+            .map(|i| (-self.m * i as f64).exp())
+            .collect();
+        let total: f64 = weights.iter().sum();
+        let mut p = Vector3::zeros();
+        let mut grip = 0.0;
+        let reference = votes[0].0.rotation;
+        let mut q = nalgebra::Vector4::zeros();
+        for ((pose, g), w) in votes.iter().zip(&weights) {
+            p += pose.translation.vector * (*w / total);
+            grip += g * (*w / total);
+            let mut c = pose.rotation.coords;
+            // q and -q are the same rotation: align before averaging.
+            if c.dot(&reference.coords) < 0.0 {
+                c = -c;
+            }
+            q += c * (*w / total);
+        }
+        let rotation = UnitQuaternion::from_quaternion(nalgebra::Quaternion::from(q));
+        Some((Isometry3::from_parts(Translation3::from(p), rotation), grip))
+    }
+
+    /// The most recent chunk.
+    pub fn latest(&self) -> Option<&Chunk> {
+        self.chunks.back()
+    }
+}
+
+/// A chunk's target at `t`: its steps sit at `stamp + (j + 1) dt`; before the first step the
+/// first step (the policy's next target), between steps linear (positions, gripper) and slerp
+/// (rotations), after the last the last.
+fn chunk_value(c: &Chunk, t: f64) -> (Isometry3<f64>, f64) {
+    let u = (t - c.stamp_s) / c.dt_s - 1.0;
+    let last = c.targets.len() - 1;
+    if u <= 0.0 {
+        return c.targets[0];
+    }
+    let j = (u.floor() as usize).min(last);
+    if j >= last {
+        return c.targets[last];
+    }
+    let f = u - j as f64;
+    let (a, ga) = c.targets[j];
+    let (b, gb) = c.targets[j + 1];
+    let p = a.translation.vector.lerp(&b.translation.vector, f);
+    let r = a.rotation.slerp(&b.rotation, f);
+    (
+        Isometry3::from_parts(Translation3::from(p), r),
+        ga + (gb - ga) * f,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn chunk(stamp_s: f64, xs: &[f64]) -> Chunk {
+        Chunk {
+            stamp_s,
+            dt_s: 0.1,
+            actions: vec![[0.0; ACTION_DIM]; xs.len()],
+            targets: xs
+                .iter()
+                .map(|x| {
+                    (
+                        Isometry3::from_parts(
+                            Translation3::new(*x, 0.0, 0.2),
+                            UnitQuaternion::identity(),
+                        ),
+                        0.04,
+                    )
+                })
+                .collect(),
+            skill: None,
+            inference_s: 0.0,
+        }
+    }
+
+    #[test]
+    fn one_chunk_is_interpolated_between_its_steps_and_held_at_the_ends() {
+        let mut agg = Aggregator::new(0.01);
+        assert!(agg.target_at(0.0).is_none());
+        agg.push(chunk(1.0, &[0.1, 0.2, 0.3]));
+        // Before the first step: the first step.
+        assert!((agg.target_at(1.0).unwrap().0.translation.x - 0.1).abs() < 1e-12);
+        // Halfway between steps 1 (t = 1.2) and 2 (t = 1.3).
+        assert!((agg.target_at(1.25).unwrap().0.translation.x - 0.25).abs() < 1e-12);
+        assert!((agg.target_at(1.29).unwrap().0.translation.x - 0.29).abs() < 1e-9);
+        // Past the chunk's end nothing covers the time: hold.
+        assert!(agg.target_at(1.31).is_none());
+    }
+
+    #[test]
+    fn overlapping_chunks_are_blended_with_act_weights() {
+        let m = 0.5;
+        let mut agg = Aggregator::new(m);
+        agg.push(chunk(0.0, &[0.0, 0.0, 0.0, 0.0]));
+        agg.push(chunk(0.1, &[1.0, 1.0, 1.0, 1.0]));
+        // Only the older chunk is out yet at 0.05.
+        assert_eq!(agg.target_at(0.05).unwrap().0.translation.x, 0.0);
+        // Both cover 0.2: weights 1 (oldest) and exp(-m).
+        let w = (-m as f64).exp();
+        let x = agg.target_at(0.2).unwrap().0.translation.x;
+        assert!((x - w / (1.0 + w)).abs() < 1e-12, "{x}");
+        // Rotations of opposite quaternion sign average to the same rotation.
+        let mut c = chunk(0.2, &[0.0]);
+        let r = UnitQuaternion::from_euler_angles(0.1, 0.0, 0.0);
+        c.targets[0].0.rotation = UnitQuaternion::new_unchecked(-r.into_inner());
+        let mut agg = Aggregator::new(0.0);
+        let mut d = chunk(0.2, &[0.0]);
+        d.targets[0].0.rotation = r;
+        agg.push(c);
+        agg.push(d);
+        assert!(agg.target_at(0.25).unwrap().0.rotation.angle_to(&r) < 1e-9);
+    }
+}

@@ -1,0 +1,296 @@
+//! `fiveshot demo`: the five-shot pipeline end to end on the simulated UR3, in one command.
+//!
+//! 1. Starts the simulator (`fiveshot sim`), a live Rerun recording of the whole session
+//!    (`fiveshot review --live ... --save`) and the recorder (`fiveshot record`) as their own
+//!    processes on the loopback bus.
+//! 2. Records five demonstrations of an evaluation task by the scripted expert through the bus
+//!    (`fiveshot teleop --device expert`, a fourth process), exactly as a person would with a
+//!    gamepad.
+//! 3. Adapts BooST Stage II to them with the shipped Stage I skills (`fiveshot adapt`).
+//! 4. Executes the policy on the running simulator over the bus (`fiveshot execute`, recorded,
+//!    with its skill codes), then stops the processes.
+//! 5. Evaluates it in lockstep on seeds the demonstrations never used (`fiveshot eval`).
+//!
+//! Everything lands in `--out`: `demos/`, `policy/`, `rollouts/`, `eval.json`, `session.rrd`.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use fiveshot_bus::BusArgs;
+
+use crate::eval::{EVAL_SEED_BASE, EvalArgs};
+use crate::execute::ExecuteArgs;
+
+/// `fiveshot demo` flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DemoArgs {
+    /// Output folder (emptied of a previous demo's files first).
+    #[arg(long, default_value = "out/demo")]
+    pub out: PathBuf,
+    /// An evaluation task (`fiveshot tasks list`).
+    #[arg(long, default_value = "bowl_red_block")]
+    pub task: String,
+    #[arg(long, default_value_t = 5)]
+    pub demos: u64,
+    /// Stage I checkpoint (default: the shipped one).
+    #[arg(long)]
+    pub skills: Option<PathBuf>,
+    /// Adaptation budget, minutes.
+    #[arg(long, default_value_t = 4.0)]
+    pub minutes: f64,
+    /// Rollouts executed on the bus (real time, recorded).
+    #[arg(long, default_value_t = 2)]
+    pub execute_rollouts: u64,
+    /// Rollouts evaluated in lockstep.
+    #[arg(long, default_value_t = 10)]
+    pub eval_rollouts: u64,
+    /// Robot name on the bus.
+    #[arg(long, default_value = "demo")]
+    pub robot: String,
+    /// Camera frame size (square) of the simulator, as in the Stage I corpus.
+    #[arg(long, default_value_t = 128)]
+    pub image_size: u32,
+}
+
+/// A child process that is interrupted (SIGINT, so it finishes its files) when dropped.
+struct Proc {
+    name: &'static str,
+    child: Child,
+}
+
+impl Proc {
+    fn spawn(name: &'static str, args: &[String], log: &Path) -> anyhow::Result<Self> {
+        let exe = std::env::current_exe().context("finding the fiveshot executable")?;
+        let file =
+            std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
+        let child = Command::new(exe)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(file.try_clone()?)
+            .stderr(file)
+            .spawn()
+            .with_context(|| format!("starting fiveshot {name}"))?;
+        Ok(Self { name, child })
+    }
+
+    /// SIGINT, then waits up to `grace` before killing.
+    fn interrupt(&mut self, grace: Duration) {
+        let _ = Command::new("kill")
+            .args(["-INT", &self.child.id().to_string()])
+            .status();
+        let start = Instant::now();
+        while start.elapsed() < grace {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        tracing::warn!("fiveshot {} did not stop in {grace:?}: killed", self.name);
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    fn wait(&mut self) -> anyhow::Result<std::process::ExitStatus> {
+        Ok(self.child.wait()?)
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            self.interrupt(Duration::from_secs(5));
+        }
+    }
+}
+
+fn strings(xs: &[&str]) -> Vec<String> {
+    xs.iter().map(|s| (*s).to_owned()).collect()
+}
+
+/// Runs the demo.
+pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
+    let start = Instant::now();
+    let out = &args.out;
+    for sub in ["demos", "policy", "rollouts", "logs"] {
+        let dir = out.join(sub);
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
+        }
+    }
+    std::fs::create_dir_all(out.join("logs"))
+        .with_context(|| format!("creating {}", out.display()))?;
+    let logs = out.join("logs");
+    let robot = args.robot.as_str();
+    let size = args.image_size.to_string();
+    let skills = args
+        .skills
+        .clone()
+        .unwrap_or_else(fiveshot_adapt::adapt::shipped_skills);
+    if !skills.join("config.json").is_file() {
+        bail!(
+            "no Stage I checkpoint at {} (pass --skills, or see docs/RESULTS.md for the command that makes it)",
+            skills.display()
+        );
+    }
+    let step = |n: u32, what: &str| {
+        println!("[{:>5.0} s] {n}/5 {what}", start.elapsed().as_secs_f64());
+    };
+
+    step(
+        1,
+        "simulator, live session recording and recorder on the bus",
+    );
+    let mut sim = Proc::spawn(
+        "sim",
+        &strings(&[
+            "sim", "--robot", robot, "--width", &size, "--height", &size, "--fps", "10",
+        ]),
+        &logs.join("sim.log"),
+    )?;
+    let session_rrd = out.join("session.rrd");
+    let mut review = Proc::spawn(
+        "review",
+        &strings(&[
+            "review",
+            "--live",
+            robot,
+            "--save",
+            session_rrd.to_str().unwrap_or("session.rrd"),
+        ]),
+        &logs.join("review.log"),
+    )?;
+    let demos = out.join("demos");
+    let mut recorder = Proc::spawn(
+        "record",
+        &strings(&[
+            "record",
+            "--robot",
+            robot,
+            "--out",
+            demos.to_str().unwrap_or("demos"),
+            "--no-keys",
+        ]),
+        &logs.join("record.log"),
+    )?;
+    std::thread::sleep(Duration::from_secs(2));
+
+    step(
+        2,
+        &format!("{} expert demonstrations of {}", args.demos, args.task),
+    );
+    let mut teleop = Proc::spawn(
+        "teleop",
+        &strings(&[
+            "teleop",
+            "--robot",
+            robot,
+            "--device",
+            "expert",
+            "--task",
+            &args.task,
+            "--seed",
+            "0",
+            "--episodes",
+            &args.demos.to_string(),
+        ]),
+        &logs.join("teleop.log"),
+    )?;
+    let status = teleop.wait()?;
+    if !status.success() {
+        bail!(
+            "the expert demonstrations failed ({status}); see {}",
+            logs.join("teleop.log").display()
+        );
+    }
+    std::thread::sleep(Duration::from_secs(1));
+    recorder.interrupt(Duration::from_secs(10));
+    let recorded = fiveshot_recordings::episode_paths(&demos)?;
+    println!(
+        "         {} demonstrations in {}",
+        recorded.len(),
+        demos.display()
+    );
+
+    step(3, "adapting BooST Stage II to the demonstrations");
+    let policy = out.join("policy");
+    let adapt = fiveshot_adapt::adapt::AdaptArgs {
+        demos: vec![demos.clone()],
+        out: policy.clone(),
+        skills: Some(skills),
+        bc: false,
+        minutes: args.minutes,
+        max_steps: 3000,
+        batch: 32,
+        lr: 3e-4,
+        skill_source: fiveshot_models::stage2::SkillSource::Prior,
+        seed: 0,
+        cache: None,
+    };
+    let summary = fiveshot_adapt::adapt::run(&adapt)?;
+    println!(
+        "         {} samples, {} steps in {:.0} s -> {}",
+        summary.samples,
+        summary.steps,
+        summary.wall_s,
+        policy.display()
+    );
+
+    step(
+        4,
+        "executing the policy on the simulator over the bus (recorded)",
+    );
+    let bus = BusArgs {
+        robot: robot.to_owned(),
+        ..BusArgs::default()
+    };
+    let execute = ExecuteArgs {
+        policy: policy.clone(),
+        task: Some(args.task.clone()),
+        seed: EVAL_SEED_BASE + 1_000,
+        rollouts: args.execute_rollouts,
+        timeout_s: None,
+        aggregation: 0.01,
+        record: Some(out.join("rollouts")),
+        tasks: fiveshot_tasks::cli::TasksArgs::default(),
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let executed = crate::execute::run(&bus, &execute, &stop)?;
+    std::thread::sleep(Duration::from_secs(1));
+    review.interrupt(Duration::from_secs(20));
+    sim.interrupt(Duration::from_secs(5));
+
+    step(
+        5,
+        &format!(
+            "evaluating on {} unseen seeds (lockstep)",
+            args.eval_rollouts
+        ),
+    );
+    let eval = EvalArgs {
+        policy: policy.clone(),
+        task: Some(args.task.clone()),
+        rollouts: args.eval_rollouts,
+        seed: EVAL_SEED_BASE,
+        aggregation: 0.01,
+        json: false,
+        out: Some(out.join("eval.json")),
+        tasks: fiveshot_tasks::cli::TasksArgs::default(),
+    };
+    let report = crate::eval::run(&eval)?;
+    let ok = executed.iter().filter(|r| r.success == Some(true)).count();
+    println!(
+        "demo done in {:.1} min: executed {ok}/{} on the bus, eval {}/{} ({:.0}%), policy {}, session {}",
+        start.elapsed().as_secs_f64() / 60.0,
+        executed.len(),
+        report.successes,
+        report.rollouts.len(),
+        100.0 * report.success_rate,
+        policy.display(),
+        session_rrd.display()
+    );
+    Ok(())
+}

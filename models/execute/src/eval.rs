@@ -1,0 +1,423 @@
+//! `fiveshot eval`: a policy's success rate on the simulated UR3, over seeds the policy never saw.
+//!
+//! Each rollout lays the task out for one seed in a fresh simulator and runs the policy in
+//! lockstep with it, in process (as the corpus and the expert success bench do): the simulator
+//! waits for the policy, so the result does not depend on how loaded the machine is. What the
+//! policy sees and commands is what `fiveshot execute` sees and commands on the bus: both
+//! cameras at the demonstrations' size and the policy's sample rate, proprioception at the frame
+//! time, blended targets streamed at 50 Hz through [`Sim::apply_target`] (the driver's path for
+//! bus targets, with the motion layer's limits). A rollout ends at success (the task's predicates
+//! held 0.3 s), at the task's time limit, or when the policy produces a non-finite action.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use fiveshot_adapt::runtime::{Aggregator, Chunk, LiveObservation, PolicyRunner};
+use fiveshot_backbones::RgbFrame;
+use fiveshot_bus::Camera;
+use fiveshot_msgs::fiveshot_msgs::Target;
+use fiveshot_msgs::geometry_msgs::Pose;
+use fiveshot_msgs::std_msgs::Header;
+use fiveshot_sim::{Frame, Sim, SimConfig, TargetOutcome};
+use fiveshot_tasks::{Gripper, SuccessTracker, Task};
+use serde::Serialize;
+
+/// First evaluation seed. Demonstrations use small seeds (`fiveshot demo` and `.ci/main` record
+/// seeds 0..5), the Stage I corpus seeds from 1,000,000 on; evaluation seeds are neither.
+pub const EVAL_SEED_BASE: u64 = 100_000;
+
+/// Rate targets are streamed at (the driver stops the arm when they are > 100 ms apart).
+pub const TARGET_RATE_HZ: f64 = 50.0;
+
+/// `fiveshot eval` flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EvalArgs {
+    /// A policy folder (`fiveshot adapt` output).
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// The task (default: the one the policy was adapted to).
+    #[arg(long)]
+    pub task: Option<String>,
+    #[arg(long, default_value_t = 20)]
+    pub rollouts: u64,
+    /// First seed; rollouts use seed, seed+1, ... (refused if any was a demonstration seed).
+    #[arg(long, default_value_t = EVAL_SEED_BASE)]
+    pub seed: u64,
+    /// ACT temporal-ensemble weight `m` (weights `exp(-m i)`, `i = 0` the oldest chunk).
+    #[arg(long, default_value_t = 0.01)]
+    pub aggregation: f64,
+    /// Print the report as JSON on stdout (for scripts) instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Also write the JSON report to this file.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    #[command(flatten)]
+    pub tasks: fiveshot_tasks::cli::TasksArgs,
+}
+
+/// How one rollout ended.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Rollout {
+    pub seed: u64,
+    pub success: bool,
+    pub success_at_s: Option<f64>,
+    pub duration_s: f64,
+    pub policy_steps: usize,
+    pub targets_refused: u64,
+    /// Why it stopped early (a non-finite action), if it did.
+    pub error: Option<String>,
+    /// The predicates' last verdicts.
+    pub verdicts: Vec<String>,
+    /// Inference time per policy step, ms: median and 95th percentile.
+    pub inference_ms_p50: f64,
+    pub inference_ms_p95: f64,
+    /// Level-1 skill codes the prior chose, per code (empty for behaviour cloning).
+    pub skills_used: Vec<usize>,
+    pub wall_s: f64,
+}
+
+/// A whole evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EvalReport {
+    pub policy: PathBuf,
+    pub task: String,
+    pub method: String,
+    pub rollouts: Vec<Rollout>,
+    pub successes: usize,
+    pub success_rate: f64,
+    /// Wilson score interval, 95%.
+    pub ci95: [f64; 2],
+    /// Inference time per step over all rollouts, ms, and the rate it allows, Hz.
+    pub inference_ms_p50: f64,
+    pub inference_ms_p95: f64,
+    pub inference_hz_p50: f64,
+    pub wall_s: f64,
+}
+
+/// Wilson score interval for `k` successes in `n` trials at 95%.
+pub fn wilson95(k: usize, n: usize) -> [f64; 2] {
+    if n == 0 {
+        return [0.0, 1.0];
+    }
+    let z = 1.959_963_984_540_054_f64;
+    let n = n as f64;
+    let p = k as f64 / n;
+    let denom = 1.0 + z * z / n;
+    let centre = (p + z * z / (2.0 * n)) / denom;
+    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / denom;
+    [(centre - half).max(0.0), (centre + half).min(1.0)]
+}
+
+/// The `q`-quantile of `xs` (nearest rank; 0 for none).
+pub fn quantile(xs: &[f64], q: f64) -> f64 {
+    if xs.is_empty() {
+        return 0.0;
+    }
+    let mut v = xs.to_vec();
+    v.sort_by(f64::total_cmp);
+    let i = ((v.len() as f64 - 1.0) * q).round() as usize;
+    v[i.min(v.len() - 1)]
+}
+
+/// The simulator settings a policy expects: its demonstrations' frame size, cameras at its
+/// sample rate.
+pub fn sim_config_for(runner: &PolicyRunner) -> SimConfig {
+    let info = runner.info();
+    let (w, h) = if info.image_width > 0 && info.image_height > 0 {
+        (info.image_width, info.image_height)
+    } else {
+        (128, 128)
+    };
+    SimConfig {
+        image_width: w,
+        image_height: h,
+        camera_fps: info.sample_rate_hz,
+        ..SimConfig::default()
+    }
+}
+
+/// A TCP-pose target with a gripper command, as teleop and the expert send them.
+pub fn pose_target(
+    pose: &nalgebra::Isometry3<f64>,
+    gripper_m: f64,
+    stamp_s: f64,
+    source: &str,
+) -> Target {
+    Target {
+        header: Header::at_secs(stamp_s, "base_link"),
+        mode: Target::MODE_TCP_POSE,
+        tcp_pose: Pose::from_isometry(pose),
+        has_gripper: true,
+        gripper_opening_m: gripper_m,
+        source: source.to_owned(),
+        ..Target::default()
+    }
+}
+
+/// Runs one rollout of `runner` on `task` with scene `seed`. `on_chunk` sees every chunk (for
+/// logging); its error stops the rollout.
+pub fn rollout(
+    runner: &mut PolicyRunner,
+    task: &Task,
+    seed: u64,
+    base: &SimConfig,
+    aggregation: f64,
+    mut on_chunk: impl FnMut(&Sim, &Chunk) -> anyhow::Result<()>,
+) -> anyhow::Result<Rollout> {
+    let wall = Instant::now();
+    let layout = task.layout(seed)?;
+    let mut sim = Sim::new(SimConfig {
+        objects: layout.objects.clone(),
+        ..base.clone()
+    })
+    .with_context(|| format!("{} seed {seed}: starting the simulator", task.id()))?;
+    runner.reset();
+    let mut agg = Aggregator::new(aggregation);
+    let mut tracker = SuccessTracker::new();
+    let send_period = 1.0 / TARGET_RATE_HZ;
+    let mut next_send_s = 0.0;
+    let mut next_policy_s = 0.0;
+    let mut pending: [Option<Frame>; 2] = [None, None];
+    let mut inference = Vec::new();
+    let mut skills = vec![0usize; 16];
+    let mut refused = 0;
+    let mut error = None;
+    let mut steps = 0;
+    let period = runner.period_s();
+    loop {
+        let now = sim.time_s();
+        let state = sim.state();
+        let world = sim.world();
+        let gripper = Gripper {
+            tcp_m: state.base_link_from_tcp.translation.vector,
+            opening_m: state.gripper_opening_m,
+        };
+        if tracker.update(task, &world, &gripper) || now >= task.file.time_limit_s {
+            break;
+        }
+        // Both cameras render on the same cycle; the policy steps on each pair that is at
+        // least one sample period after the last (the history is counted in periods).
+        if let (Some(front), Some(wrist)) = (&pending[0], &pending[1])
+            && front.stamp_s + 1e-6 >= next_policy_s
+        {
+            let obs = LiveObservation {
+                front: rgb(front),
+                wrist: rgb(wrist),
+                joints: state.position_rad,
+                tcp: state.base_link_from_tcp,
+                gripper_opening_m: state.gripper_opening_m,
+            };
+            match runner.step(&obs, front.stamp_s) {
+                Ok(chunk) => {
+                    inference.push(chunk.inference_s * 1e3);
+                    if let Some([z1, _]) = chunk.skill
+                        && let Some(slot) = skills.get_mut(z1 as usize)
+                    {
+                        *slot += 1;
+                    }
+                    on_chunk(&sim, &chunk)?;
+                    agg.push(chunk);
+                    steps += 1;
+                }
+                Err(e) => {
+                    // Fail safe: no more targets; the motion layer holds, then stops.
+                    error = Some(e.to_string());
+                    break;
+                }
+            }
+            next_policy_s = front.stamp_s + period - 0.5 * sim.dt_s();
+            pending = [None, None];
+        }
+        if now + 1e-9 >= next_send_s {
+            next_send_s += send_period;
+            if let Some((pose, g)) = agg.target_at(now) {
+                let outcome = sim.apply_target(&pose_target(&pose, g, now, "policy"));
+                if outcome != TargetOutcome::Accepted {
+                    refused += 1;
+                }
+            }
+        }
+        for frame in sim.step_cycle()? {
+            let slot = match frame.camera {
+                Camera::Front => 0,
+                Camera::Wrist => 1,
+            };
+            pending[slot] = Some(frame);
+        }
+        sim.drain_events();
+    }
+    if skills.iter().all(|n| *n == 0) {
+        skills.clear();
+    }
+    Ok(Rollout {
+        seed,
+        success: tracker.succeeded_at_s().is_some(),
+        success_at_s: tracker.succeeded_at_s(),
+        duration_s: sim.time_s(),
+        policy_steps: steps,
+        targets_refused: refused,
+        error,
+        verdicts: tracker
+            .verdicts()
+            .iter()
+            .map(|v| v.detail.clone())
+            .collect(),
+        inference_ms_p50: quantile(&inference, 0.5),
+        inference_ms_p95: quantile(&inference, 0.95),
+        skills_used: skills,
+        wall_s: wall.elapsed().as_secs_f64(),
+    })
+}
+
+fn rgb(frame: &Frame) -> RgbFrame<'_> {
+    RgbFrame {
+        data: &frame.rgb,
+        width: frame.width as usize,
+        height: frame.height as usize,
+    }
+}
+
+/// The method a policy folder holds, for reports.
+pub fn method_of(runner: &PolicyRunner) -> String {
+    let info = runner.info();
+    match &info.skills {
+        Some(_) => format!("boost ({})", info.backbone),
+        None => format!("bc ({})", info.backbone),
+    }
+}
+
+/// Evaluates `args.policy` on `args.rollouts` seeds; `progress` sees each rollout as it ends.
+pub fn evaluate(args: &EvalArgs, mut progress: impl FnMut(&Rollout)) -> anyhow::Result<EvalReport> {
+    let wall = Instant::now();
+    let registry = args.tasks.registry()?;
+    let mut runner = PolicyRunner::load(&args.policy, None, args.seed)?;
+    let task_id = args
+        .task
+        .clone()
+        .unwrap_or_else(|| runner.info().task_id.clone());
+    let task = registry.task(&task_id)?;
+    if args.rollouts == 0 {
+        bail!("--rollouts is 0");
+    }
+    let seeds: Vec<u64> = (args.seed..args.seed + args.rollouts).collect();
+    if task_id == runner.info().task_id
+        && let Some(s) = seeds.iter().find(|s| runner.info().demo_seeds.contains(s))
+    {
+        bail!(
+            "seed {s} is one of the policy's demonstration seeds {:?}: evaluate on seeds it never saw (--seed, default {EVAL_SEED_BASE})",
+            runner.info().demo_seeds
+        );
+    }
+    let base = sim_config_for(&runner);
+    let mut rollouts = Vec::with_capacity(seeds.len());
+    for seed in seeds {
+        let r = rollout(&mut runner, task, seed, &base, args.aggregation, |_, _| {
+            Ok(())
+        })?;
+        progress(&r);
+        rollouts.push(r);
+    }
+    let successes = rollouts.iter().filter(|r| r.success).count();
+    let n = rollouts.len();
+    let p50s: Vec<f64> = rollouts.iter().map(|r| r.inference_ms_p50).collect();
+    let p95s: Vec<f64> = rollouts.iter().map(|r| r.inference_ms_p95).collect();
+    let p50 = quantile(&p50s, 0.5);
+    Ok(EvalReport {
+        policy: args.policy.clone(),
+        task: task_id,
+        method: method_of(&runner),
+        successes,
+        success_rate: successes as f64 / n as f64,
+        ci95: wilson95(successes, n),
+        inference_ms_p50: p50,
+        inference_ms_p95: quantile(&p95s, 0.5),
+        inference_hz_p50: if p50 > 0.0 { 1e3 / p50 } else { 0.0 },
+        rollouts,
+        wall_s: wall.elapsed().as_secs_f64(),
+    })
+}
+
+/// The report as a table.
+pub fn format_report(r: &EvalReport) -> String {
+    let mut s = format!(
+        "{} on {} ({}): {}/{} successes = {:.0}% (95% CI {:.0}-{:.0}%), inference p50 {:.1} ms ({:.0} Hz), {:.0} s\n",
+        r.policy.display(),
+        r.task,
+        r.method,
+        r.successes,
+        r.rollouts.len(),
+        100.0 * r.success_rate,
+        100.0 * r.ci95[0],
+        100.0 * r.ci95[1],
+        r.inference_ms_p50,
+        r.inference_hz_p50,
+        r.wall_s
+    );
+    s.push_str("seed      result   at_s  steps  refused  verdicts\n");
+    for x in &r.rollouts {
+        s.push_str(&format!(
+            "{:<9} {:<8} {:>5} {:>6} {:>8}  {}\n",
+            x.seed,
+            if x.success { "success" } else { "failure" },
+            x.success_at_s.map_or("-".into(), |t| format!("{t:.1}")),
+            x.policy_steps,
+            x.targets_refused,
+            x.error.clone().unwrap_or_else(|| x.verdicts.join("; "))
+        ));
+    }
+    s
+}
+
+/// `fiveshot eval`.
+pub fn run(args: &EvalArgs) -> anyhow::Result<EvalReport> {
+    let report = evaluate(args, |r| {
+        if !args.json {
+            eprintln!(
+                "seed {}: {} ({:.1} s simulated, {} steps, {:.0} s)",
+                r.seed,
+                if r.success { "success" } else { "failure" },
+                r.duration_s,
+                r.policy_steps,
+                r.wall_s
+            );
+        }
+    })?;
+    let json = serde_json::to_string_pretty(&report)?;
+    if let Some(out) = &args.out {
+        std::fs::write(out, &json).with_context(|| format!("writing {}", out.display()))?;
+    }
+    if args.json {
+        println!("{json}");
+    } else {
+        print!("{}", format_report(&report));
+    }
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_interval_matches_known_values() {
+        // 16/20: Wilson 95% = 0.584..0.919.
+        let [lo, hi] = wilson95(16, 20);
+        assert!(
+            (lo - 0.584).abs() < 1e-3 && (hi - 0.919).abs() < 1e-3,
+            "{lo} {hi}"
+        );
+        let [lo, hi] = wilson95(0, 20);
+        assert_eq!(lo, 0.0);
+        assert!((hi - 0.161).abs() < 1e-3, "{hi}");
+        assert_eq!(wilson95(0, 0), [0.0, 1.0]);
+    }
+
+    #[test]
+    fn quantiles() {
+        assert_eq!(quantile(&[], 0.5), 0.0);
+        assert_eq!(quantile(&[3.0, 1.0, 2.0], 0.5), 2.0);
+        assert_eq!(quantile(&[3.0, 1.0, 2.0], 1.0), 3.0);
+    }
+}

@@ -1,0 +1,600 @@
+//! `fiveshot execute`: an adapted policy driving a robot on the bus.
+//!
+//! Closed loop at the policy's sample rate: the latest front + wrist frames (paired when their
+//! stamps are within 20 ms, the dataset reader's tolerance) and the latest joint, TCP and gripper
+//! state go through [`PolicyRunner`]; every chunk is published on `policy/action_chunk` (with the
+//! skill codes the prior chose, so a recording shows them on `fiveshot review`'s timeline) and
+//! blended into the target stream by the temporal ensemble, which goes out at 50 Hz on `target`,
+//! through the driver's own Ruckig motion layer and safety limits.
+//!
+//! Fail safe: on a non-finite action, a state older than [`STALE`], a lost link, a safety stop,
+//! the time limit or Ctrl-C, no further target is sent and a `MODE_STOP` goes out: the driver
+//! holds the last target and stops the arm once targets stop (its 100 ms watchdog).
+//!
+//! With `--task`, a simulator is reset to the task and seed first (`sim/reset`) and success is
+//! checked against its ground truth (`sim/objects`); a real robot has neither and runs until the
+//! time limit or the operator stops it. `--record DIR` runs the recorder in the same process, so
+//! every rollout is saved as an ordinary episode.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use fiveshot_adapt::runtime::{Aggregator, Chunk, LiveObservation, PolicyRunner};
+use fiveshot_backbones::RgbFrame;
+use fiveshot_bus::{Bus, BusArgs, BusError, Camera, control, topics};
+use fiveshot_msgs::fiveshot_msgs::{ActionChunk, EpisodeEvent, SafetyEvent, Target};
+use fiveshot_msgs::sensor_msgs::Image;
+use fiveshot_msgs::std_msgs::Header;
+use fiveshot_tasks::{Gripper, SuccessTracker, Task, WorldState};
+use serde::Serialize;
+
+use crate::eval::{TARGET_RATE_HZ, pose_target, quantile};
+
+/// A robot state older than this (wall clock) stops the policy.
+pub const STALE: Duration = Duration::from_millis(250);
+/// Front and wrist frames closer than this pair into one observation.
+const PAIR_TOLERANCE_S: f64 = 0.02;
+
+/// `fiveshot execute` flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ExecuteArgs {
+    /// A policy folder (`fiveshot adapt` output).
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// Reset a simulator to this task (default: the policy's task when the robot is simulated)
+    /// and check success against its ground truth.
+    #[arg(long)]
+    pub task: Option<String>,
+    /// Scene seed of the first rollout; the next ones use seed+1, ...
+    #[arg(long, default_value_t = crate::eval::EVAL_SEED_BASE)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 1)]
+    pub rollouts: u64,
+    /// Time limit per rollout, s (default: the task's, else 60).
+    #[arg(long)]
+    pub timeout_s: Option<f64>,
+    /// ACT temporal-ensemble weight `m`.
+    #[arg(long, default_value_t = 0.01)]
+    pub aggregation: f64,
+    /// Record every rollout as an episode into this folder.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    #[command(flatten)]
+    pub tasks: fiveshot_tasks::cli::TasksArgs,
+}
+
+/// How one rollout on the bus ended.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct BusRollout {
+    pub seed: Option<u64>,
+    pub success: Option<bool>,
+    pub duration_s: f64,
+    pub policy_steps: usize,
+    pub targets_sent: u64,
+    /// Targets the driver's motion layer refused.
+    pub targets_rejected: u64,
+    /// Why it stopped (success, time limit, safety stop, ...).
+    pub stopped_by: String,
+    pub inference_ms_p50: f64,
+    /// Policy steps per second of robot time.
+    pub control_rate_hz: f64,
+}
+
+#[derive(Default)]
+struct Latest {
+    frames: [Option<Image>; 2],
+    tcp: Option<(nalgebra::Isometry3<f64>, f64, Instant)>,
+    joints: Option<[f64; 6]>,
+    gripper_m: Option<f64>,
+}
+
+fn image_rgb(img: &Image) -> anyhow::Result<Vec<u8>> {
+    let (w, h) = (img.width as usize, img.height as usize);
+    let step = img.step as usize;
+    if step < 3 * w || img.data.len() < step * h {
+        bail!(
+            "image {}x{} step {} has {} bytes",
+            w,
+            h,
+            step,
+            img.data.len()
+        );
+    }
+    let mut out = Vec::with_capacity(3 * w * h);
+    for row in img.data.chunks(step).take(h) {
+        match img.encoding.as_str() {
+            "rgb8" => out.extend_from_slice(&row[..3 * w]),
+            "bgr8" => {
+                for px in row[..3 * w].chunks(3) {
+                    out.extend_from_slice(&[px[2], px[1], px[0]]);
+                }
+            }
+            other => bail!("image encoding {other:?} (rgb8 or bgr8 expected)"),
+        }
+    }
+    Ok(out)
+}
+
+struct Session<'a> {
+    bus: &'a Bus,
+    runner: Arc<Mutex<PolicyRunner>>,
+    args: &'a ExecuteArgs,
+    task: Option<&'a Task>,
+}
+
+async fn world(bus: &Bus) -> Option<WorldState> {
+    let reply = bus
+        .request(control::SIM_OBJECTS, Vec::new(), Duration::from_secs(1))
+        .await
+        .ok()?;
+    serde_json::from_slice(&reply).ok()
+}
+
+impl Session<'_> {
+    fn lock(&self) -> anyhow::Result<std::sync::MutexGuard<'_, PolicyRunner>> {
+        self.runner
+            .lock()
+            .map_err(|_| anyhow::anyhow!("the policy runner is poisoned"))
+    }
+
+    async fn rollout(
+        &mut self,
+        index: u32,
+        seed: u64,
+        stop: &AtomicBool,
+    ) -> anyhow::Result<BusRollout> {
+        let bus = self.bus;
+        let joints = bus.subscriber(&topics::joint_states()).await?;
+        let poses = bus.subscriber(&topics::tcp_pose()).await?;
+        let grippers = bus.subscriber(&topics::gripper_state()).await?;
+        let safety = bus.subscriber(&topics::safety_events()).await?;
+        let cams = [
+            bus.subscriber(&topics::image(Camera::Front)).await?,
+            bus.subscriber(&topics::image(Camera::Wrist)).await?,
+        ];
+        let targets = bus.publisher(&topics::target()).await?;
+        let chunks = bus.publisher(&topics::action_chunk()).await?;
+        let events = bus.publisher(&topics::episode_events()).await?;
+        // The robot is up once it publishes.
+        if tokio::time::timeout(Duration::from_secs(5), poses.recv())
+            .await
+            .ok()
+            .flatten()
+            .is_none()
+        {
+            bail!(
+                "no tcp_pose from robot {:?} within 5 s: is `fiveshot sim --robot {0}` (or `fiveshot ur3`) running?",
+                bus.robot()
+            );
+        }
+        let (mut instruction, period) = {
+            let runner = self.lock()?;
+            (runner.info().instruction.clone(), runner.period_s())
+        };
+        let mut simulated = false;
+        if let Some(task) = self.task {
+            let request = serde_json::json!({ "task": task.id(), "seed": seed });
+            match bus
+                .request(
+                    control::SIM_RESET,
+                    request.to_string().into_bytes(),
+                    Duration::from_secs(10),
+                )
+                .await
+            {
+                Ok(reply) => {
+                    simulated = true;
+                    if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&reply)
+                        && let Some(s) = v["instruction"].as_str()
+                    {
+                        instruction = s.to_owned();
+                    }
+                }
+                Err(BusError::NoReply { .. }) => {
+                    tracing::warn!(
+                        "robot {:?} does not answer sim/reset: a real robot, no reset and no success check",
+                        bus.robot()
+                    );
+                }
+                Err(e) => return Err(e.into()),
+            }
+        }
+        for s in [
+            &joints as &dyn Drain,
+            &poses,
+            &grippers,
+            &safety,
+            &cams[0],
+            &cams[1],
+        ] {
+            s.clear();
+        }
+        let task_id = match self.task {
+            Some(t) => t.id().to_owned(),
+            None => self.lock()?.info().task_id.clone(),
+        };
+        let event = |kind: u8, stamp_s: f64, note: &str| EpisodeEvent {
+            header: Header::at_secs(stamp_s, "base_link"),
+            kind,
+            episode_index: index,
+            task_id: task_id.clone(),
+            instruction: instruction.clone(),
+            seed,
+            operator_name: "policy".into(),
+            note: note.to_owned(),
+        };
+        let limit_s = self
+            .args
+            .timeout_s
+            .or(self.task.map(|t| t.file.time_limit_s))
+            .unwrap_or(60.0);
+        self.lock()?.reset();
+        // The target stream runs as its own task, so neither inference nor the success query
+        // ever delays a target (the driver stops the arm when they are > 100 ms apart).
+        let stream = Arc::new(Mutex::new(Stream {
+            agg: Aggregator::new(self.args.aggregation),
+            now_s: 0.0,
+            running: true,
+            sent: 0,
+        }));
+        let sender = tokio::spawn(stream_targets(stream.clone(), targets));
+        let mut tracker = SuccessTracker::new();
+        let mut latest = Latest::default();
+        let mut start_s: Option<f64> = None;
+        let mut now_s = 0.0;
+        let mut next_policy_s = f64::NEG_INFINITY;
+        let mut next_world_s = f64::NEG_INFINITY;
+        let mut inference = Vec::new();
+        let mut inflight: Option<tokio::task::JoinHandle<anyhow::Result<Chunk>>> = None;
+        let mut steps = 0usize;
+        let mut rejected = 0u64;
+        let mut started = false;
+        let stopped_by = loop {
+            if stop.load(Ordering::Relaxed) {
+                break "operator (Ctrl-C)".to_owned();
+            }
+            for s in joints.drain()? {
+                let mut q = [0.0; 6];
+                for (slot, v) in q.iter_mut().zip(&s.msg.position) {
+                    *slot = *v;
+                }
+                latest.joints = Some(q);
+            }
+            for s in poses.drain()? {
+                now_s = s.msg.header.stamp.to_secs_f64();
+                latest.tcp = Some((s.msg.pose.to_isometry(), now_s, Instant::now()));
+            }
+            lock(&stream)?.now_s = now_s;
+            if let Some(g) = grippers.drain()?.pop() {
+                latest.gripper_m = Some(g.msg.opening_m);
+            }
+            for (slot, sub) in cams.iter().enumerate() {
+                if let Some(img) = sub.drain()?.pop() {
+                    latest.frames[slot] = Some(img.msg);
+                }
+            }
+            let mut safety_stop = None;
+            for ev in safety.drain()? {
+                if ev.msg.action == SafetyEvent::STOPPED {
+                    safety_stop =
+                        Some(format!("safety stop: {} ({})", ev.msg.rule, ev.msg.message));
+                } else {
+                    rejected += 1;
+                    if rejected == 1 || rejected % 50 == 0 {
+                        tracing::warn!(
+                            "target rejected ({rejected} so far): {}: {}",
+                            ev.msg.rule,
+                            ev.msg.message
+                        );
+                    }
+                }
+            }
+            if let Some(why) = safety_stop {
+                break why;
+            }
+            let Some((tcp, tcp_s, received)) = latest.tcp else {
+                tokio::time::sleep(Duration::from_millis(2)).await;
+                continue;
+            };
+            if received.elapsed() > STALE {
+                break format!(
+                    "lost link: no tcp_pose for {:.0} ms",
+                    received.elapsed().as_secs_f64() * 1e3
+                );
+            }
+            if !started {
+                events
+                    .put(&event(EpisodeEvent::START, tcp_s, "policy"))
+                    .await?;
+                started = true;
+            }
+            let start = *start_s.get_or_insert(tcp_s);
+            if now_s - start >= limit_s {
+                break format!("time limit {limit_s} s");
+            }
+            if simulated && now_s >= next_world_s {
+                next_world_s = now_s + 0.1;
+                if let (Some(world), Some(opening_m)) = (world(bus).await, latest.gripper_m)
+                    && let Some(task) = self.task
+                    && tracker.update(
+                        task,
+                        &world,
+                        &Gripper {
+                            tcp_m: tcp.translation.vector,
+                            opening_m,
+                        },
+                    )
+                {
+                    break "success".to_owned();
+                }
+            }
+            // A finished policy step: publish its chunk, blend it in.
+            if inflight
+                .as_ref()
+                .is_some_and(tokio::task::JoinHandle::is_finished)
+            {
+                let handle = inflight.take().context("no policy step in flight")?;
+                let chunk = match handle.await.context("the policy step panicked")? {
+                    Ok(c) => c,
+                    Err(e) => break format!("policy: {e}"),
+                };
+                inference.push(chunk.inference_s * 1e3);
+                chunks.put(&chunk_message(&chunk)).await?;
+                lock(&stream)?.agg.push(chunk);
+                steps += 1;
+            }
+            // A policy step on each new frame pair one period after the last, on a blocking
+            // thread, so the target stream below never waits for inference.
+            if inflight.is_none()
+                && let ([Some(front), Some(wrist)], Some(q), Some(g)) =
+                    (&latest.frames, latest.joints, latest.gripper_m)
+            {
+                let fs = front.header.stamp.to_secs_f64();
+                let ws = wrist.header.stamp.to_secs_f64();
+                let stamp = fs.max(ws);
+                if (fs - ws).abs() <= PAIR_TOLERANCE_S && stamp >= next_policy_s {
+                    let f = (
+                        image_rgb(front).context("front camera")?,
+                        front.width as usize,
+                        front.height as usize,
+                    );
+                    let w = (
+                        image_rgb(wrist).context("wrist camera")?,
+                        wrist.width as usize,
+                        wrist.height as usize,
+                    );
+                    let runner = self.runner.clone();
+                    inflight = Some(tokio::task::spawn_blocking(move || {
+                        let obs = LiveObservation {
+                            front: RgbFrame {
+                                data: &f.0,
+                                width: f.1,
+                                height: f.2,
+                            },
+                            wrist: RgbFrame {
+                                data: &w.0,
+                                width: w.1,
+                                height: w.2,
+                            },
+                            joints: q,
+                            tcp,
+                            gripper_opening_m: g,
+                        };
+                        let mut runner = runner
+                            .lock()
+                            .map_err(|_| anyhow::anyhow!("the policy runner is poisoned"))?;
+                        runner.step(&obs, stamp)
+                    }));
+                    // Slightly early, so camera jitter does not skip a step.
+                    next_policy_s = stamp + period - PAIR_TOLERANCE_S;
+                    latest.frames = [None, None];
+                }
+            }
+            tokio::time::sleep(Duration::from_millis(2)).await;
+        };
+        if let Some(handle) = inflight {
+            // Let a running step finish before the next rollout resets the history.
+            let _ = handle.await;
+        }
+        // Hold: the stream ends, an explicit stop goes out, then nothing more.
+        lock(&stream)?.running = false;
+        let targets = sender.await.context("the target stream panicked")??;
+        let sent = lock(&stream)?.sent;
+        targets
+            .put(&Target {
+                header: Header::at_secs(now_s, "base_link"),
+                mode: Target::MODE_STOP,
+                source: "policy".into(),
+                ..Target::default()
+            })
+            .await?;
+        let success = simulated.then(|| stopped_by == "success");
+        if started {
+            let kind = if success == Some(true) {
+                EpisodeEvent::END_SUCCESS
+            } else {
+                EpisodeEvent::END_FAILURE
+            };
+            events.put(&event(kind, now_s, &stopped_by)).await?;
+        }
+        let duration_s = now_s - start_s.unwrap_or(now_s);
+        Ok(BusRollout {
+            seed: simulated.then_some(seed),
+            success,
+            duration_s,
+            policy_steps: steps,
+            targets_sent: sent,
+            targets_rejected: rejected,
+            stopped_by,
+            inference_ms_p50: quantile(&inference, 0.5),
+            control_rate_hz: if duration_s > 0.0 {
+                steps as f64 / duration_s
+            } else {
+                0.0
+            },
+        })
+    }
+}
+
+/// What the target stream shares with the control loop.
+struct Stream {
+    agg: Aggregator,
+    /// The robot's clock: the latest TCP pose stamp.
+    now_s: f64,
+    running: bool,
+    sent: u64,
+}
+
+fn lock(stream: &Mutex<Stream>) -> anyhow::Result<std::sync::MutexGuard<'_, Stream>> {
+    stream
+        .lock()
+        .map_err(|_| anyhow::anyhow!("the target stream is poisoned"))
+}
+
+/// Sends the blended target every 1 / [`TARGET_RATE_HZ`] until the stream stops; returns the
+/// publisher for the final stop.
+async fn stream_targets(
+    stream: Arc<Mutex<Stream>>,
+    targets: fiveshot_bus::Publisher<Target>,
+) -> anyhow::Result<fiveshot_bus::Publisher<Target>> {
+    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / TARGET_RATE_HZ));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    loop {
+        tick.tick().await;
+        let msg = {
+            let mut s = lock(&stream)?;
+            if !s.running {
+                break;
+            }
+            let now_s = s.now_s;
+            s.agg
+                .target_at(now_s)
+                .map(|(pose, g)| pose_target(&pose, g, now_s, "policy"))
+        };
+        if let Some(msg) = msg {
+            targets.put(&msg).await?;
+            lock(&stream)?.sent += 1;
+        }
+    }
+    Ok(targets)
+}
+
+/// Clears a subscriber's queue (messages from before a reset are of the old scene).
+trait Drain {
+    fn clear(&self);
+}
+
+impl<M: fiveshot_msgs::Message> Drain for fiveshot_bus::Subscriber<M> {
+    fn clear(&self) {
+        let _ = self.drain();
+    }
+}
+
+/// The chunk as published on `policy/action_chunk`.
+pub fn chunk_message(chunk: &Chunk) -> ActionChunk {
+    ActionChunk {
+        header: Header::at_secs(chunk.stamp_s, "tcp"),
+        dt_s: chunk.dt_s,
+        horizon: chunk.actions.len() as u32,
+        action_dim: fiveshot_adapt::actions::ACTION_DIM as u32,
+        action_names: ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
+            .map(str::to_owned)
+            .to_vec(),
+        actions: chunk.actions.iter().flatten().copied().collect(),
+        skill_codes: chunk
+            .skill
+            .map(|z| z.iter().map(|c| *c as i32).collect())
+            .unwrap_or_default(),
+    }
+}
+
+/// Runs `fiveshot execute` on `bus_args`' bus.
+pub fn run(
+    bus_args: &BusArgs,
+    args: &ExecuteArgs,
+    stop: &Arc<AtomicBool>,
+) -> anyhow::Result<Vec<BusRollout>> {
+    let registry = args.tasks.registry()?;
+    let runner = PolicyRunner::load(&args.policy, None, args.seed)?;
+    let task_id = args
+        .task
+        .clone()
+        .unwrap_or_else(|| runner.info().task_id.clone());
+    let task = registry.get(&task_id);
+    if args.task.is_some() && task.is_none() {
+        registry.task(&task_id)?;
+    }
+    let recorder = args.record.as_ref().map(|dir| {
+        let rec_args = fiveshot_recordings::RecordArgs {
+            bus: bus_args.clone(),
+            out: dir.clone(),
+            task: task_id.clone(),
+            instruction: runner.info().instruction.clone(),
+            operator: "policy".into(),
+            no_keys: true,
+            ..fiveshot_recordings::RecordArgs::default()
+        };
+        let rec_stop = Arc::new(AtomicBool::new(false));
+        let handle = {
+            let rec_stop = rec_stop.clone();
+            std::thread::spawn(move || fiveshot_recordings::record_with_stop(&rec_args, &rec_stop))
+        };
+        (handle, rec_stop)
+    });
+    let runtime = tokio::runtime::Runtime::new()?;
+    let result = runtime.block_on(async {
+        let bus = bus_args.open().await?;
+        // Give the recorder a moment to subscribe before the first START.
+        if recorder.is_some() {
+            tokio::time::sleep(Duration::from_millis(1500)).await;
+        }
+        let mut session = Session {
+            bus: &bus,
+            runner: Arc::new(Mutex::new(runner)),
+            args,
+            task,
+        };
+        let mut out = Vec::new();
+        for i in 0..args.rollouts {
+            let seed = args.seed + i;
+            let r = session.rollout(i as u32, seed, stop).await?;
+            println!(
+                "rollout {i} (seed {seed}): {} after {:.1} s, {} policy steps ({:.1} Hz), inference p50 {:.1} ms, {} targets",
+                r.stopped_by,
+                r.duration_s,
+                r.policy_steps,
+                r.control_rate_hz,
+                r.inference_ms_p50,
+                r.targets_sent
+            );
+            let interrupted = stop.load(Ordering::Relaxed);
+            out.push(r);
+            if interrupted {
+                break;
+            }
+        }
+        // Let the recorder write the last END before it stops.
+        if recorder.is_some() {
+            tokio::time::sleep(Duration::from_millis(1000)).await;
+        }
+        anyhow::Ok(out)
+    });
+    if let Some((handle, rec_stop)) = recorder {
+        rec_stop.store(true, Ordering::Relaxed);
+        match handle.join() {
+            Ok(Ok(summary)) => println!(
+                "recorded {} rollout episodes into {}",
+                summary.saved.len(),
+                args.record
+                    .as_ref()
+                    .map_or(String::new(), |d| d.display().to_string())
+            ),
+            Ok(Err(e)) => tracing::error!("recorder: {e:#}"),
+            Err(_) => tracing::error!("the recorder thread panicked"),
+        }
+    }
+    result
+}

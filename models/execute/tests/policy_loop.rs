@@ -1,0 +1,195 @@
+//! An adapted policy in the loop, on real parts: MuJoCo corpus episodes of an evaluation task as
+//! the demonstrations, the real EfficientNet-Lite0 / MiniLM weights (`.ci/setup`), a (briefly
+//! trained) Stage I encoder and Stage II policy, then `eval` in lockstep with the simulator and
+//! `execute` against `fiveshot sim` on a real zenoh bus (loopback), recorded by the recorder.
+//! The policies are barely trained: these tests check the loop (rates, targets, fail-safe,
+//! records), not success; docs/RESULTS.md measures success.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+use fiveshot_adapt::adapt::{AdaptArgs, PolicyInfo};
+use fiveshot_adapt::pretrain::PretrainArgs;
+use fiveshot_bus::BusArgs;
+use fiveshot_corpus::{CorpusArgs, generate};
+use fiveshot_execute::eval::{EVAL_SEED_BASE, EvalArgs};
+use fiveshot_execute::execute::ExecuteArgs;
+use fiveshot_models::stage2::SkillSource;
+use fiveshot_msgs::fiveshot_msgs::ActionChunk;
+use fiveshot_recordings::EpisodeFile;
+
+const TASK: &str = "press_red_button";
+
+/// Two demonstrations of the evaluation task (corpus seeds), Stage I for a few steps, Stage II
+/// for a few steps: a skill-conditioned policy folder.
+fn policy(dir: &Path) -> PathBuf {
+    let demos = dir.join("demos");
+    let args = CorpusArgs {
+        tasks: vec![TASK.into()],
+        episodes_per_task: 2,
+        image_size: 64,
+        jobs: Some(1),
+        ..CorpusArgs::new(&demos)
+    };
+    generate(&args.config().unwrap(), &AtomicBool::new(false)).unwrap();
+    let skills = dir.join("skills");
+    fiveshot_adapt::pretrain::run(&PretrainArgs {
+        corpus: vec![demos.clone()],
+        out: skills.clone(),
+        backbone: Default::default(),
+        steps: 4,
+        batch: 8,
+        lr: 3e-4,
+        checkpoint_every: 4,
+        seed: 0,
+        resume: false,
+    })
+    .unwrap();
+    let policy = dir.join("policy");
+    fiveshot_adapt::adapt::run(&AdaptArgs {
+        demos: vec![demos],
+        out: policy.clone(),
+        skills: Some(skills),
+        bc: false,
+        minutes: 5.0,
+        max_steps: 4,
+        batch: 8,
+        lr: 3e-4,
+        skill_source: SkillSource::Prior,
+        seed: 0,
+        cache: Some(dir.join("cache")),
+    })
+    .unwrap();
+    policy
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+#[test]
+fn eval_and_execute_run_the_policy_in_the_loop() {
+    let dir = tempfile::tempdir().unwrap();
+    let policy = policy(dir.path());
+    let info = PolicyInfo::load(&policy).unwrap();
+    assert_eq!((info.image_width, info.image_height), (64, 64));
+    assert_eq!(info.demo_seeds.len(), 2);
+
+    // Lockstep evaluation: one rollout runs to the task's time limit (or success) with a policy
+    // step every 0.1 s of simulated time and targets accepted by the motion layer.
+    let mut eval = EvalArgs {
+        policy: policy.clone(),
+        task: None,
+        rollouts: 1,
+        seed: EVAL_SEED_BASE,
+        aggregation: 0.01,
+        json: true,
+        out: Some(dir.path().join("eval.json")),
+        tasks: Default::default(),
+    };
+    let report = fiveshot_execute::eval::evaluate(&eval, |_| {}).unwrap();
+    assert_eq!(report.task, TASK);
+    let r = &report.rollouts[0];
+    let expected = (r.duration_s * 10.0).round() as usize;
+    assert!(
+        r.policy_steps.abs_diff(expected) <= 2,
+        "{} policy steps in {:.2} s",
+        r.policy_steps,
+        r.duration_s
+    );
+    assert!(r.error.is_none(), "{:?}", r.error);
+    assert!(r.inference_ms_p50 > 0.0);
+    assert_eq!(r.skills_used.iter().sum::<usize>(), r.policy_steps);
+    assert!(report.ci95[0] <= report.success_rate && report.success_rate <= report.ci95[1]);
+
+    // The demonstrations' own seeds are refused.
+    eval.seed = info.demo_seeds[0];
+    let err = fiveshot_execute::eval::evaluate(&eval, |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("demonstration seeds"), "{err}");
+
+    // On the bus: `fiveshot sim` in a thread, the policy streaming targets, the recorder saving
+    // the rollout with its action chunks and skill codes.
+    let port = free_port();
+    let sim_bus = BusArgs::loopback("exec_test", Some(port), &[]);
+    let sim_args = fiveshot_sim::SimArgs {
+        model: fiveshot_robot::RobotModel::Ur3,
+        fast: false,
+        speed: 1.0,
+        width: 64,
+        height: 64,
+        fps: 10.0,
+        quality: fiveshot_sim::scene::Quality::Fast,
+        no_cameras: false,
+        duration_s: Some(30.0),
+        mjcf: None,
+        task: None,
+        seed: 0,
+        viewer: false,
+        tasks_dir: None,
+    };
+    let sim_stop = Arc::new(AtomicBool::new(false));
+    let driver = {
+        let stop = sim_stop.clone();
+        std::thread::spawn(move || fiveshot_sim::run(&sim_bus, &sim_args, &stop).map(drop))
+    };
+    let rollouts_dir = dir.path().join("rollouts");
+    let execute = ExecuteArgs {
+        policy: policy.clone(),
+        task: Some(TASK.into()),
+        seed: EVAL_SEED_BASE,
+        rollouts: 1,
+        timeout_s: Some(3.0),
+        aggregation: 0.01,
+        record: Some(rollouts_dir.clone()),
+        tasks: Default::default(),
+    };
+    let bus = BusArgs::loopback("exec_test", None, &[port]);
+    let result = fiveshot_execute::execute::run(&bus, &execute, &Arc::new(AtomicBool::new(false)));
+    sim_stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    driver.join().unwrap().unwrap();
+    let rollouts = result.unwrap();
+    let r = &rollouts[0];
+    assert_eq!(r.seed, Some(EVAL_SEED_BASE), "the simulator was reset");
+    assert!(
+        r.stopped_by == "success" || r.stopped_by.starts_with("time limit"),
+        "{}",
+        r.stopped_by
+    );
+    // Real time: about 10 policy steps and 50 targets per simulated second.
+    assert!(
+        r.policy_steps as f64 >= 0.7 * 10.0 * r.duration_s,
+        "{} steps in {:.1} s",
+        r.policy_steps,
+        r.duration_s
+    );
+    assert!(r.targets_sent as f64 >= 0.7 * 50.0 * (r.duration_s - 0.5));
+
+    let episodes = fiveshot_recordings::episode_paths(&rollouts_dir).unwrap();
+    assert_eq!(episodes.len(), 1, "{episodes:?}");
+    let file = EpisodeFile::open(&episodes[0]).unwrap();
+    let mut chunks = 0;
+    for m in file.messages().unwrap() {
+        let m = m.unwrap();
+        if m.channel.topic == "/policy/action_chunk" {
+            let c: ActionChunk = fiveshot_msgs::decode(&m.data).unwrap();
+            assert_eq!(c.skill_codes.len(), 2);
+            assert_eq!(c.actions.len(), (c.horizon * c.action_dim) as usize);
+            chunks += 1;
+        }
+    }
+    assert!(
+        chunks as f64 >= 0.7 * r.policy_steps as f64,
+        "{chunks} chunks recorded of {}",
+        r.policy_steps
+    );
+    let verification = fiveshot_recordings::verify(&episodes[0]);
+    assert!(verification.ok(), "{:?}", verification.problems);
+}
