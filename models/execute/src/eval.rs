@@ -16,6 +16,7 @@ use anyhow::{Context, bail};
 use fiveshot_adapt::runtime::{Aggregator, Chunk, LiveObservation, PolicyRunner};
 use fiveshot_backbones::RgbFrame;
 use fiveshot_bus::Camera;
+use fiveshot_motion::{MotionEventKind, StopCause};
 use fiveshot_msgs::fiveshot_msgs::Target;
 use fiveshot_msgs::geometry_msgs::Pose;
 use fiveshot_msgs::std_msgs::Header;
@@ -66,6 +67,8 @@ pub struct Rollout {
     pub duration_s: f64,
     pub policy_steps: usize,
     pub targets_refused: u64,
+    /// Refusals and stops by the motion layer's rule (`workspace`, `ik`, `watchdog`, ...).
+    pub motion_events: std::collections::BTreeMap<String, u64>,
     /// Why it stopped early (a non-finite action), if it did.
     pub error: Option<String>,
     /// The predicates' last verdicts.
@@ -138,6 +141,22 @@ pub fn sim_config_for(runner: &PolicyRunner) -> SimConfig {
     }
 }
 
+/// Keeps a blended target inside the motion layer's workspace box and above its floor (with
+/// 2 mm to spare): a policy a few millimetres low at a grasp would otherwise have every target
+/// refused there (`below_floor`) and the arm stopped by the watchdog. The motion layer still
+/// checks everything else (reach, joint limits, speed, the arm's own points above the floor).
+pub fn keep_in_workspace(
+    pose: &nalgebra::Isometry3<f64>,
+    motion: &fiveshot_motion::MotionConfig,
+) -> nalgebra::Isometry3<f64> {
+    let mut p = pose.translation.vector;
+    for i in 0..3 {
+        p[i] = p[i].clamp(motion.workspace.min_m[i], motion.workspace.max_m[i]);
+    }
+    p.z = p.z.max(motion.floor.z_m + motion.floor.margin_m + 0.002);
+    nalgebra::Isometry3::from_parts(nalgebra::Translation3::from(p), pose.rotation)
+}
+
 /// A TCP-pose target with a gripper command, as teleop and the expert send them.
 pub fn pose_target(
     pose: &nalgebra::Isometry3<f64>,
@@ -183,6 +202,7 @@ pub fn rollout(
     let mut inference = Vec::new();
     let mut skills = vec![0usize; 16];
     let mut refused = 0;
+    let mut motion_events = std::collections::BTreeMap::new();
     let mut error = None;
     let mut steps = 0;
     let period = runner.period_s();
@@ -233,6 +253,7 @@ pub fn rollout(
         if now + 1e-9 >= next_send_s {
             next_send_s += send_period;
             if let Some((pose, g)) = agg.target_at(now) {
+                let pose = keep_in_workspace(&pose, &base.motion);
                 let outcome = sim.apply_target(&pose_target(&pose, g, now, "policy"));
                 if outcome != TargetOutcome::Accepted {
                     refused += 1;
@@ -246,7 +267,17 @@ pub fn rollout(
             };
             pending[slot] = Some(frame);
         }
-        sim.drain_events();
+        for ev in sim.drain_events() {
+            let rule = match &ev.kind {
+                MotionEventKind::TargetRejected(v) => format!("rejected: {}", v.rule()),
+                MotionEventKind::StopStarted(StopCause::Violation(v)) => {
+                    format!("stop: {}", v.rule())
+                }
+                MotionEventKind::StopStarted(cause) => format!("stop: {cause:?}"),
+                MotionEventKind::Holding | MotionEventKind::Resumed => continue,
+            };
+            *motion_events.entry(rule).or_insert(0) += 1;
+        }
     }
     if skills.iter().all(|n| *n == 0) {
         skills.clear();
@@ -258,6 +289,7 @@ pub fn rollout(
         duration_s: sim.time_s(),
         policy_steps: steps,
         targets_refused: refused,
+        motion_events,
         error,
         verdicts: tracker
             .verdicts()
@@ -364,7 +396,14 @@ pub fn format_report(r: &EvalReport) -> String {
             x.success_at_s.map_or("-".into(), |t| format!("{t:.1}")),
             x.policy_steps,
             x.targets_refused,
-            x.error.clone().unwrap_or_else(|| x.verdicts.join("; "))
+            x.error.clone().unwrap_or_else(|| {
+                let events: Vec<String> = x
+                    .motion_events
+                    .iter()
+                    .map(|(k, n)| format!("{k} x{n}"))
+                    .collect();
+                format!("{} [{}]", x.verdicts.join("; "), events.join(", "))
+            })
         ));
     }
     s

@@ -31,7 +31,7 @@ use fiveshot_msgs::std_msgs::Header;
 use fiveshot_tasks::{Gripper, SuccessTracker, Task, WorldState};
 use serde::Serialize;
 
-use crate::eval::{TARGET_RATE_HZ, pose_target, quantile};
+use crate::eval::{TARGET_RATE_HZ, keep_in_workspace, pose_target, quantile};
 
 /// A robot state older than this (wall clock) stops the policy.
 pub const STALE: Duration = Duration::from_millis(250);
@@ -239,6 +239,7 @@ impl Session<'_> {
             now_s: 0.0,
             running: true,
             sent: 0,
+            motion: fiveshot_motion::MotionConfig::default(),
         }));
         let sender = tokio::spawn(stream_targets(stream.clone(), targets));
         let mut tracker = SuccessTracker::new();
@@ -446,6 +447,8 @@ struct Stream {
     now_s: f64,
     running: bool,
     sent: u64,
+    /// The driver's limits (its defaults: a driver with other limits still enforces its own).
+    motion: fiveshot_motion::MotionConfig,
 }
 
 fn lock(stream: &Mutex<Stream>) -> anyhow::Result<std::sync::MutexGuard<'_, Stream>> {
@@ -470,9 +473,9 @@ async fn stream_targets(
                 break;
             }
             let now_s = s.now_s;
-            s.agg
-                .target_at(now_s)
-                .map(|(pose, g)| pose_target(&pose, g, now_s, "policy"))
+            s.agg.target_at(now_s).map(|(pose, g)| {
+                pose_target(&keep_in_workspace(&pose, &s.motion), g, now_s, "policy")
+            })
         };
         if let Some(msg) = msg {
             targets.put(&msg).await?;

@@ -1,0 +1,104 @@
+//! The shipped Stage I checkpoint (`models/skills/boost-stage1`, docs/RESULTS.md says how it was
+//! made): it loads with the shape the embedded backbones give, stays within the repository's
+//! size budget, and labels real episodes: a pressing episode and a pick-and-place episode get
+//! different skill sequences.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::sync::atomic::AtomicBool;
+
+use candle_core::{Device, Tensor};
+use fiveshot_adapt::adapt::shipped_skills;
+use fiveshot_adapt::features::episode_features;
+use fiveshot_backbones::{DefaultWeights, TextEncoder, VisionBackbone};
+use fiveshot_corpus::{CorpusArgs, generate};
+use fiveshot_models::stage1::SkillEncoder;
+use fiveshot_recordings::dataset::{Dataset, DatasetConfig};
+
+#[test]
+fn shipped_skills_load_and_label_real_episodes() {
+    let dir = shipped_skills();
+    let size: u64 = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().metadata().unwrap().len())
+        .sum();
+    assert!(size <= 20 << 20, "{} is {size} bytes", dir.display());
+    let dev = Device::Cpu;
+    let encoder = SkillEncoder::load(&dir, &dev).unwrap();
+    let (vision, text) = DefaultWeights::find(None)
+        .expect("embedded weights: run .ci/setup")
+        .load(&dev)
+        .unwrap();
+    let c = encoder.config();
+    assert_eq!(c.vision_dim, vision.token_dim());
+    assert_eq!(c.vision_tokens, 2 * vision.num_tokens());
+    assert_eq!(c.text_dim, text.dim());
+    assert_eq!((c.rvq.codes, c.rvq.levels, c.horizon), (16, 2, 10));
+
+    // Two held-out episodes (corpus seeds past the shipped corpus' 20 per task).
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("episodes");
+    let args = CorpusArgs {
+        tasks: vec!["press_blue_button".into(), "bowl_blue_block".into()],
+        episodes_per_task: 1,
+        seed_offset: 50,
+        jobs: Some(1),
+        ..CorpusArgs::new(&out)
+    };
+    generate(&args.config().unwrap(), &AtomicBool::new(false)).unwrap();
+    let cfg = DatasetConfig {
+        front_size: None,
+        wrist_size: None,
+        ..DatasetConfig::default()
+    };
+    let dataset = Dataset::load(std::slice::from_ref(&out), &cfg).unwrap();
+    assert_eq!(dataset.episodes.len(), 2);
+    let mut sequences = Vec::new();
+    for ep in &dataset.episodes {
+        let f = episode_features(ep, &vision, None, &dev).unwrap();
+        let n = f.len();
+        let emb = text.embed(&[f.instruction.as_str()]).unwrap();
+        let now: Vec<Tensor> = (0..n)
+            .map(|k| f.vision.get(k).unwrap().flatten(0, 1).unwrap())
+            .collect();
+        let fut: Vec<Tensor> = (0..n)
+            .map(|k| {
+                f.vision
+                    .get((k + c.horizon).min(n - 1))
+                    .unwrap()
+                    .flatten(0, 1)
+                    .unwrap()
+            })
+            .collect();
+        let labels: Vec<Vec<u32>> = encoder
+            .labels(
+                &Tensor::stack(&now, 0).unwrap(),
+                &Tensor::stack(&fut, 0).unwrap(),
+                &emb.repeat((n, 1)).unwrap(),
+            )
+            .unwrap()
+            .to_vec2()
+            .unwrap();
+        assert!(
+            labels
+                .iter()
+                .all(|z| z.len() == 2 && z.iter().all(|c| *c < 16))
+        );
+        sequences.push(labels.iter().map(|z| z[0]).collect::<Vec<u32>>());
+    }
+    let distinct = |s: &[u32]| s.iter().collect::<std::collections::BTreeSet<_>>().len();
+    assert!(
+        sequences.iter().all(|s| distinct(s) >= 2),
+        "an episode is one skill throughout: {sequences:?}"
+    );
+    // Pressing and pick-and-place use their skills in different proportions.
+    let hist = |s: &[u32]| {
+        let mut h = [0.0f64; 16];
+        for c in s {
+            h[*c as usize] += 1.0 / s.len() as f64;
+        }
+        h
+    };
+    let (a, b) = (hist(&sequences[0]), hist(&sequences[1]));
+    let tv: f64 = 0.5 * a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum::<f64>();
+    assert!(tv > 0.2, "total variation {tv:.2}: {sequences:?}");
+}

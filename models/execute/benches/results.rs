@@ -1,0 +1,198 @@
+//! Five-shot results: for each evaluation task, five expert demonstrations, BooST (the shipped
+//! Stage I skills) and plain behaviour cloning (the same policy network without the skill prior),
+//! each adapted with the same step budget for several training seeds and evaluated in lockstep
+//! on seeds disjoint from the demonstrations'.
+//!
+//!     cargo bench --profile dev -p fiveshot-execute --bench results -- \
+//!         [--tasks bowl_red_block,...] [--seeds 3] [--rollouts 20] [--steps 600] [--methods boost,bc]
+//!
+//! Demonstrations: `fiveshot corpus --split eval --episodes-per-task 5` (corpus seeds from
+//! 1,000,000; the expert as `fiveshot teleop --device expert` would record them). Writes the
+//! `results-<tasks>` section of docs/RESULTS.md and every report as JSON under
+//! `$CARGO_TARGET_DIR/fiveshot-results/`. Under `cargo test --all-targets` (no `--bench`) it
+//! does nothing.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stdout)]
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use fiveshot_adapt::adapt::AdaptArgs;
+use fiveshot_corpus::{CorpusArgs, generate};
+use fiveshot_execute::eval::{EVAL_SEED_BASE, EvalArgs, EvalReport, wilson95};
+use fiveshot_integration::report;
+use fiveshot_models::stage2::SkillSource;
+
+struct Options {
+    tasks: Vec<String>,
+    seeds: u64,
+    rollouts: u64,
+    steps: usize,
+    methods: Vec<String>,
+}
+
+fn options() -> Options {
+    let args: Vec<String> = std::env::args().collect();
+    let value = |name: &str| {
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+            .cloned()
+    };
+    let list = |name: &str, default: &str| -> Vec<String> {
+        value(name)
+            .unwrap_or_else(|| default.to_owned())
+            .split(',')
+            .map(str::to_owned)
+            .collect()
+    };
+    Options {
+        tasks: list(
+            "--tasks",
+            "bowl_red_block,stack_blue_on_red,press_red_button,push_yellow_to_zone",
+        ),
+        seeds: value("--seeds").map_or(3, |s| s.parse().unwrap()),
+        rollouts: value("--rollouts").map_or(20, |s| s.parse().unwrap()),
+        steps: value("--steps").map_or(600, |s| s.parse().unwrap()),
+        methods: list("--methods", "boost,bc"),
+    }
+}
+
+fn target_dir() -> PathBuf {
+    std::env::var_os("CARGO_TARGET_DIR")
+        .map_or_else(|| PathBuf::from("target"), PathBuf::from)
+        .join("fiveshot-results")
+}
+
+fn demos(dir: &Path, task: &str) -> Vec<PathBuf> {
+    let out = dir.join("demos");
+    let args = CorpusArgs {
+        tasks: vec![task.to_owned()],
+        episodes_per_task: 5,
+        jobs: Some(1),
+        ..CorpusArgs::new(&out)
+    };
+    generate(&args.config().unwrap(), &AtomicBool::new(false)).unwrap();
+    let mut files: Vec<PathBuf> = fiveshot_recordings::episode_paths(&out)
+        .unwrap()
+        .into_iter()
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with(&format!("{task}_")))
+        })
+        .collect();
+    files.sort();
+    files.truncate(5);
+    files
+}
+
+fn main() -> anyhow::Result<()> {
+    if !std::env::args().any(|a| a == "--bench") {
+        return Ok(());
+    }
+    let o = options();
+    let dir = target_dir();
+    std::fs::create_dir_all(&dir)?;
+    let start = Instant::now();
+    let mut rows = Vec::new();
+    let mut adapt_s = Vec::new();
+    let mut inference_ms = Vec::new();
+    for task in &o.tasks {
+        let files = demos(&dir, task);
+        for method in &o.methods {
+            let mut reports: Vec<EvalReport> = Vec::new();
+            for seed in 0..o.seeds {
+                let policy = dir.join(format!("policy-{task}-{method}-{seed}"));
+                let t = Instant::now();
+                let summary = fiveshot_adapt::adapt::run(&AdaptArgs {
+                    demos: files.clone(),
+                    out: policy.clone(),
+                    skills: None,
+                    bc: method == "bc",
+                    minutes: 120.0,
+                    max_steps: o.steps,
+                    batch: 32,
+                    lr: 3e-4,
+                    skill_source: SkillSource::Prior,
+                    seed,
+                    cache: Some(dir.join("cache")),
+                })?;
+                adapt_s.push(t.elapsed().as_secs_f64());
+                let eval = EvalArgs {
+                    policy: policy.clone(),
+                    task: Some(task.clone()),
+                    rollouts: o.rollouts,
+                    seed: EVAL_SEED_BASE,
+                    aggregation: 0.01,
+                    json: true,
+                    out: Some(dir.join(format!("eval-{task}-{method}-{seed}.json"))),
+                    tasks: Default::default(),
+                };
+                let r = fiveshot_execute::eval::evaluate(&eval, |_| {})?;
+                std::fs::write(
+                    dir.join(format!("eval-{task}-{method}-{seed}.json")),
+                    serde_json::to_string_pretty(&r)?,
+                )?;
+                println!(
+                    "{task} {method} seed {seed}: {}/{} ({} steps, adapt {:.0} s, eval {:.0} s)",
+                    r.successes,
+                    r.rollouts.len(),
+                    summary.steps,
+                    t.elapsed().as_secs_f64() - r.wall_s,
+                    r.wall_s
+                );
+                inference_ms.push(r.inference_ms_p50);
+                reports.push(r);
+            }
+            let k: usize = reports.iter().map(|r| r.successes).sum();
+            let n: usize = reports.iter().map(|r| r.rollouts.len()).sum();
+            let per_seed: Vec<String> = reports
+                .iter()
+                .map(|r| format!("{}/{}", r.successes, r.rollouts.len()))
+                .collect();
+            let ci = wilson95(k, n);
+            rows.push(format!(
+                "| {task} | {method} | {:.0}% | {:.0}-{:.0}% | {} |",
+                100.0 * k as f64 / n.max(1) as f64,
+                100.0 * ci[0],
+                100.0 * ci[1],
+                per_seed.join(", ")
+            ));
+        }
+    }
+    let mut adapt_sorted = adapt_s.clone();
+    adapt_sorted.sort_by(f64::total_cmp);
+    let mut inf_sorted = inference_ms.clone();
+    inf_sorted.sort_by(f64::total_cmp);
+    let args: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| a != "--bench")
+        .collect();
+    let body = format!(
+        "Command: `cargo bench --profile dev -p fiveshot-execute --bench results -- {}`\n\n\
+         Machine: {}. Five demonstrations per task (corpus seeds 1,000,000-1,000,004), \
+         {} training seeds x {} evaluation rollouts (seeds {EVAL_SEED_BASE}-{}), {} Stage II \
+         steps (batch 32) for every method; {:.0} min in all.\n\n\
+         | task | method | success | 95% CI (Wilson, pooled) | per training seed |\n|---|---|---|---|---|\n{}\n\n\
+         Adaptation wall time (demo encoding + labelling + training, median of runs): {:.0} s. \
+         Policy inference per step (backbone on both cameras + prior + policy, median of rollout medians): \
+         {:.1} ms = {:.0} Hz.",
+        args.join(" "),
+        report::machine(),
+        o.seeds,
+        o.rollouts,
+        EVAL_SEED_BASE + o.rollouts - 1,
+        o.steps,
+        start.elapsed().as_secs_f64() / 60.0,
+        rows.join("\n"),
+        report::percentile(&adapt_sorted, 50.0),
+        report::percentile(&inf_sorted, 50.0),
+        1e3 / report::percentile(&inf_sorted, 50.0),
+    );
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/RESULTS.md");
+    // One section per task list, so runs over different tasks sit side by side.
+    report::write_section(&file, &format!("results-{}", o.tasks.join("+")), &body)?;
+    println!("{body}");
+    Ok(())
+}
