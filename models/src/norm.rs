@@ -54,6 +54,16 @@ impl Normalizer {
         Ok(Self { mean, std })
     }
 
+    /// Raises every standard deviation to at least `min_std`. A dimension that barely varies in
+    /// the data (a wrist joint the demonstrations never turn: std 1e-4 rad) would otherwise turn
+    /// a deviation of a hundredth of a radian at execution into a 100-sigma input.
+    pub fn with_min_std(mut self, min_std: f64) -> Self {
+        for s in &mut self.std {
+            *s = s.max(min_std);
+        }
+        self
+    }
+
     pub fn dim(&self) -> usize {
         self.mean.len()
     }

@@ -19,6 +19,14 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::features::EpisodeFeatures;
 
+/// Floor of every normalisation standard deviation, in robot units (m, rad, rot6d components,
+/// m of gripper opening). Five demonstrations leave some dimensions nearly constant (the
+/// UR3's wrist 2 joint varied by 1e-4 rad over five pick-and-place demos; two rotation-offset
+/// dimensions by 5e-3 rad): z-scored with their own spread, the small deviations of closed-loop
+/// execution became inputs tens of sigmas out, and the rare rotations in the demos made the
+/// training loss jump tenfold between batches.
+pub const MIN_STD: f64 = 0.01;
+
 /// Encoded episodes and their instructions' embeddings.
 #[derive(Debug)]
 pub struct Corpus {
@@ -41,18 +49,21 @@ impl Corpus {
         self.episodes[e].vision.get(k)?.flatten(0, 1)
     }
 
-    /// Normalisation statistics of every action step and proprio vector.
+    /// Normalisation statistics of every action step and proprio vector, each standard deviation
+    /// at least [`MIN_STD`].
     pub fn fit_normalizers(&self) -> std::result::Result<(Normalizer, Normalizer), String> {
         let actions = Normalizer::fit(self.episodes.iter().flat_map(|e| {
             e.actions
                 .iter()
                 .flat_map(|chunk| chunk.iter().map(|a| a.as_slice()))
-        }))?;
+        }))?
+        .with_min_std(MIN_STD);
         let proprio = Normalizer::fit(
             self.episodes
                 .iter()
                 .flat_map(|e| e.proprio.iter().map(|p| p.as_slice())),
-        )?;
+        )?
+        .with_min_std(MIN_STD);
         Ok((actions, proprio))
     }
 }

@@ -125,6 +125,7 @@ fn main() -> anyhow::Result<()> {
                     rollouts: o.rollouts,
                     seed: EVAL_SEED_BASE,
                     aggregation: 0.01,
+                    on_demo_seeds: false,
                     json: true,
                     out: Some(dir.join(format!("eval-{task}-{method}-{seed}.json"))),
                     tasks: Default::default(),

@@ -276,6 +276,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         rollouts: args.eval_rollouts,
         seed: EVAL_SEED_BASE,
         aggregation: 0.01,
+        on_demo_seeds: false,
         json: false,
         out: Some(out.join("eval.json")),
         tasks: fiveshot_tasks::cli::TasksArgs::default(),

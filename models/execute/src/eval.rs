@@ -48,6 +48,10 @@ pub struct EvalArgs {
     /// ACT temporal-ensemble weight `m` (weights `exp(-m i)`, `i = 0` the oldest chunk).
     #[arg(long, default_value_t = 0.01)]
     pub aggregation: f64,
+    /// Diagnostic: roll out on the demonstrations' own seeds instead (training-set success:
+    /// a policy that fails here underfits; never a result).
+    #[arg(long)]
+    pub on_demo_seeds: bool,
     /// Print the report as JSON on stdout (for scripts) instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -87,6 +91,8 @@ pub struct EvalReport {
     pub policy: PathBuf,
     pub task: String,
     pub method: String,
+    /// Rolled out on the demonstrations' own seeds (a diagnostic, not a result).
+    pub on_demo_seeds: bool,
     pub rollouts: Vec<Rollout>,
     pub successes: usize,
     pub success_rate: f64,
@@ -175,10 +181,96 @@ pub fn pose_target(
     }
 }
 
+/// What drives a rollout: a policy, or (for checking the execution path) recorded chunks.
+pub trait ChunkSource {
+    /// A new episode starts.
+    fn reset(&mut self);
+    /// Seconds between steps.
+    fn period_s(&self) -> f64;
+    /// The chunk for the observation at `stamp_s`.
+    fn step(&mut self, obs: &LiveObservation<'_>, stamp_s: f64) -> anyhow::Result<Chunk>;
+}
+
+impl ChunkSource for PolicyRunner {
+    fn reset(&mut self) {
+        PolicyRunner::reset(self);
+    }
+
+    fn period_s(&self) -> f64 {
+        PolicyRunner::period_s(self)
+    }
+
+    fn step(&mut self, obs: &LiveObservation<'_>, stamp_s: f64) -> anyhow::Result<Chunk> {
+        PolicyRunner::step(self, obs, stamp_s)
+    }
+}
+
+/// A recorded episode's own action chunks as a [`ChunkSource`]: step `k` returns sample `k`'s
+/// chunk, relative to the TCP recorded there and re-applied at the live TCP, exactly as a
+/// policy's prediction would be. Replaying a demonstration on its own seed checks the whole
+/// execution path (ensemble, interpolation, target rate, motion layer) without a model.
+#[derive(Debug, Clone)]
+pub struct Replay {
+    chunks: Vec<Vec<[f64; fiveshot_adapt::actions::ACTION_DIM]>>,
+    period_s: f64,
+    next: usize,
+}
+
+impl Replay {
+    pub fn new(episode: &fiveshot_recordings::dataset::Episode, rate_hz: f64) -> Self {
+        use fiveshot_adapt::actions::{encode_action, pose_from_array};
+        let chunks = episode
+            .samples
+            .iter()
+            .map(|s| {
+                let tcp = pose_from_array(&s.tcp);
+                s.actions.iter().map(|a| encode_action(&tcp, a)).collect()
+            })
+            .collect();
+        Self {
+            chunks,
+            period_s: 1.0 / rate_hz,
+            next: 0,
+        }
+    }
+}
+
+impl ChunkSource for Replay {
+    fn reset(&mut self) {
+        self.next = 0;
+    }
+
+    fn period_s(&self) -> f64 {
+        self.period_s
+    }
+
+    fn step(&mut self, obs: &LiveObservation<'_>, stamp_s: f64) -> anyhow::Result<Chunk> {
+        let k = self.next.min(self.chunks.len().saturating_sub(1));
+        self.next += 1;
+        let actions = self
+            .chunks
+            .get(k)
+            .cloned()
+            .context("the replayed episode has no samples")?;
+        let targets = actions
+            .iter()
+            .map(|a| fiveshot_adapt::actions::decode_action(&obs.tcp, a))
+            .collect();
+        Ok(Chunk {
+            stamp_s,
+            dt_s: self.period_s,
+            actions,
+            targets,
+            skill: None,
+            inference_s: 0.0,
+        })
+    }
+}
+
 /// Runs one rollout of `runner` on `task` with scene `seed`. `on_chunk` sees every chunk (for
 /// logging); its error stops the rollout.
 pub fn rollout(
-    runner: &mut PolicyRunner,
+    runner: &mut dyn ChunkSource,
     task: &Task,
     seed: u64,
     base: &SimConfig,
@@ -333,8 +425,13 @@ pub fn evaluate(args: &EvalArgs, mut progress: impl FnMut(&Rollout)) -> anyhow::
     if args.rollouts == 0 {
         bail!("--rollouts is 0");
     }
-    let seeds: Vec<u64> = (args.seed..args.seed + args.rollouts).collect();
-    if task_id == runner.info().task_id
+    let seeds: Vec<u64> = if args.on_demo_seeds {
+        runner.info().demo_seeds.clone()
+    } else {
+        (args.seed..args.seed + args.rollouts).collect()
+    };
+    if !args.on_demo_seeds
+        && task_id == runner.info().task_id
         && let Some(s) = seeds.iter().find(|s| runner.info().demo_seeds.contains(s))
     {
         bail!(
@@ -360,6 +457,7 @@ pub fn evaluate(args: &EvalArgs, mut progress: impl FnMut(&Rollout)) -> anyhow::
         policy: args.policy.clone(),
         task: task_id,
         method: method_of(&runner),
+        on_demo_seeds: args.on_demo_seeds,
         successes,
         success_rate: successes as f64 / n as f64,
         ci95: wilson95(successes, n),

@@ -89,6 +89,7 @@ fn eval_and_execute_run_the_policy_in_the_loop() {
         rollouts: 1,
         seed: EVAL_SEED_BASE,
         aggregation: 0.01,
+        on_demo_seeds: false,
         json: true,
         out: Some(dir.path().join("eval.json")),
         tasks: Default::default(),
@@ -192,4 +193,58 @@ fn eval_and_execute_run_the_policy_in_the_loop() {
     );
     let verification = fiveshot_recordings::verify(&episodes[0]);
     assert!(verification.ok(), "{:?}", verification.problems);
+}
+
+/// The execution path without a model: a demonstration's own chunks, re-applied at the live TCP
+/// through the ensemble, the 50 Hz interpolated targets and the motion layer, on the
+/// demonstration's own seed, redo the task. If this fails, no policy can succeed.
+#[test]
+fn replaying_a_demonstrations_chunks_redoes_the_task() {
+    use fiveshot_execute::eval::{Replay, rollout};
+    use fiveshot_recordings::dataset::{Dataset, DatasetConfig};
+
+    let dir = tempfile::tempdir().unwrap();
+    let demos = dir.path().join("demos");
+    let task_id = "bowl_red_block";
+    let args = CorpusArgs {
+        tasks: vec![task_id.into()],
+        episodes_per_task: 1,
+        image_size: 32,
+        jobs: Some(1),
+        ..CorpusArgs::new(&demos)
+    };
+    generate(&args.config().unwrap(), &AtomicBool::new(false)).unwrap();
+    let cfg = DatasetConfig {
+        front_size: None,
+        wrist_size: None,
+        ..DatasetConfig::default()
+    };
+    let dataset = Dataset::load(std::slice::from_ref(&demos), &cfg).unwrap();
+    let episode = &dataset.episodes[0];
+    let registry = fiveshot_tasks::Registry::embedded().unwrap();
+    let task = registry.task(task_id).unwrap();
+    let base = fiveshot_sim::SimConfig {
+        image_width: 32,
+        image_height: 32,
+        camera_fps: cfg.rate_hz,
+        ..fiveshot_sim::SimConfig::default()
+    };
+    for m in [0.01, 0.5] {
+        let mut replay = Replay::new(episode, cfg.rate_hz);
+        let r = rollout(
+            &mut replay,
+            task,
+            episode.meta.seed,
+            &base,
+            m,
+            |_, _| Ok(()),
+        )
+        .unwrap();
+        assert!(
+            r.success,
+            "aggregation {m}: {:?} {:?} after {} steps",
+            r.verdicts, r.motion_events, r.policy_steps
+        );
+        assert_eq!(r.targets_refused, 0, "{:?}", r.motion_events);
+    }
 }
