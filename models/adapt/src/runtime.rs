@@ -353,7 +353,7 @@ mod tests {
         // Only the older chunk is out yet at 0.05.
         assert_eq!(agg.target_at(0.05).unwrap().0.translation.x, 0.0);
         // Both cover 0.2: weights 1 (oldest) and exp(-m).
-        let w = (-m as f64).exp();
+        let w = (-m).exp();
         let x = agg.target_at(0.2).unwrap().0.translation.x;
         assert!((x - w / (1.0 + w)).abs() < 1e-12, "{x}");
         // Rotations of opposite quaternion sign average to the same rotation.

@@ -39,8 +39,8 @@ pub struct DemoArgs {
     /// Stage I checkpoint (default: the shipped one).
     #[arg(long)]
     pub skills: Option<PathBuf>,
-    /// Adaptation budget, minutes.
-    #[arg(long, default_value_t = 4.0)]
+    /// Adaptation budget, minutes (training stops at 2,000 steps if that comes first).
+    #[arg(long, default_value_t = 6.0)]
     pub minutes: f64,
     /// Rollouts executed on the bus (real time, recorded).
     #[arg(long, default_value_t = 2)]
@@ -223,7 +223,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         skills: Some(skills),
         bc: false,
         minutes: args.minutes,
-        max_steps: 3000,
+        max_steps: 2000,
         batch: 32,
         lr: 3e-4,
         skill_source: fiveshot_models::stage2::SkillSource::Prior,

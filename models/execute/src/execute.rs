@@ -284,7 +284,7 @@ impl Session<'_> {
                         Some(format!("safety stop: {} ({})", ev.msg.rule, ev.msg.message));
                 } else {
                     rejected += 1;
-                    if rejected == 1 || rejected % 50 == 0 {
+                    if rejected == 1 || rejected.is_multiple_of(50) {
                         tracing::warn!(
                             "target rejected ({rejected} so far): {}: {}",
                             ev.msg.rule,

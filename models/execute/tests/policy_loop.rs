@@ -176,7 +176,7 @@ fn eval_and_execute_run_the_policy_in_the_loop() {
     let episodes = fiveshot_recordings::episode_paths(&rollouts_dir).unwrap();
     assert_eq!(episodes.len(), 1, "{episodes:?}");
     let file = EpisodeFile::open(&episodes[0]).unwrap();
-    let mut chunks = 0;
+    let mut chunks = 0usize;
     for m in file.messages().unwrap() {
         let m = m.unwrap();
         if m.channel.topic == "/policy/action_chunk" {
