@@ -253,32 +253,44 @@ impl Session<'_> {
         let mut steps = 0usize;
         let mut rejected = 0u64;
         let mut started = false;
+        // Every error inside the loop ends the rollout the fail-safe way below (the stream stops,
+        // MODE_STOP goes out), never by returning with targets still streaming.
+        macro_rules! or_stop {
+            ($e:expr, $what:expr) => {
+                match $e {
+                    Ok(v) => v,
+                    Err(e) => break format!("{}: {e:#}", $what),
+                }
+            };
+        }
         let stopped_by = loop {
             if stop.load(Ordering::Relaxed) {
                 break "operator (Ctrl-C)".to_owned();
             }
-            for s in joints.drain()? {
+            for s in or_stop!(joints.drain(), "bus") {
                 let mut q = [0.0; 6];
                 for (slot, v) in q.iter_mut().zip(&s.msg.position) {
                     *slot = *v;
                 }
                 latest.joints = Some(q);
             }
-            for s in poses.drain()? {
+            for s in or_stop!(poses.drain(), "bus") {
                 now_s = s.msg.header.stamp.to_secs_f64();
                 latest.tcp = Some((s.msg.pose.to_isometry(), now_s, Instant::now()));
             }
-            lock(&stream)?.now_s = now_s;
-            if let Some(g) = grippers.drain()?.pop() {
+            or_stop!(lock(&stream), "target stream").now_s = now_s;
+            if let Some(g) = or_stop!(grippers.drain(), "bus").pop() {
                 latest.gripper_m = Some(g.msg.opening_m);
             }
-            for (slot, sub) in cams.iter().enumerate() {
-                if let Some(img) = sub.drain()?.pop() {
+            let front = or_stop!(cams[0].drain(), "bus").pop();
+            let wrist = or_stop!(cams[1].drain(), "bus").pop();
+            for (slot, img) in [front, wrist].into_iter().enumerate() {
+                if let Some(img) = img {
                     latest.frames[slot] = Some(img.msg);
                 }
             }
             let mut safety_stop = None;
-            for ev in safety.drain()? {
+            for ev in or_stop!(safety.drain(), "bus") {
                 if ev.msg.action == SafetyEvent::STOPPED {
                     safety_stop =
                         Some(format!("safety stop: {} ({})", ev.msg.rule, ev.msg.message));
@@ -307,9 +319,12 @@ impl Session<'_> {
                 );
             }
             if !started {
-                events
-                    .put(&event(EpisodeEvent::START, tcp_s, "policy"))
-                    .await?;
+                or_stop!(
+                    events
+                        .put(&event(EpisodeEvent::START, tcp_s, "policy"))
+                        .await,
+                    "bus"
+                );
                 started = true;
             }
             let start = *start_s.get_or_insert(tcp_s);
@@ -337,14 +352,16 @@ impl Session<'_> {
                 .as_ref()
                 .is_some_and(tokio::task::JoinHandle::is_finished)
             {
-                let handle = inflight.take().context("no policy step in flight")?;
-                let chunk = match handle.await.context("the policy step panicked")? {
+                let Some(handle) = inflight.take() else {
+                    break "internal: no policy step in flight".to_owned();
+                };
+                let chunk = match or_stop!(handle.await, "the policy step panicked") {
                     Ok(c) => c,
                     Err(e) => break format!("policy: {e}"),
                 };
                 inference.push(chunk.inference_s * 1e3);
-                chunks.put(&chunk_message(&chunk)).await?;
-                lock(&stream)?.agg.push(chunk);
+                or_stop!(chunks.put(&chunk_message(&chunk)).await, "bus");
+                or_stop!(lock(&stream), "target stream").agg.push(chunk);
                 steps += 1;
             }
             // A policy step on each new frame pair one period after the last, on a blocking
@@ -358,12 +375,12 @@ impl Session<'_> {
                 let stamp = fs.max(ws);
                 if (fs - ws).abs() <= PAIR_TOLERANCE_S && stamp >= next_policy_s {
                     let f = (
-                        image_rgb(front).context("front camera")?,
+                        or_stop!(image_rgb(front), "front camera image"),
                         front.width as usize,
                         front.height as usize,
                     );
                     let w = (
-                        image_rgb(wrist).context("wrist camera")?,
+                        or_stop!(image_rgb(wrist), "wrist camera image"),
                         wrist.width as usize,
                         wrist.height as usize,
                     );
