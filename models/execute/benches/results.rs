@@ -100,52 +100,73 @@ fn main() -> anyhow::Result<()> {
     let mut inference_ms = Vec::new();
     for task in &o.tasks {
         let files = demos(&dir, task);
-        for method in &o.methods {
-            let mut reports: Vec<EvalReport> = Vec::new();
-            for seed in 0..o.seeds {
+        let mut reports: Vec<Vec<EvalReport>> = vec![Vec::new(); o.methods.len()];
+        // Seed-major, so an interrupted run still has every method for the seeds it finished;
+        // finished runs (same step budget) are reused, so running the same command again
+        // continues where it stopped.
+        for seed in 0..o.seeds {
+            for (m, method) in o.methods.iter().enumerate() {
                 let policy = dir.join(format!("policy-{task}-{method}-{seed}"));
-                let t = Instant::now();
-                let summary = fiveshot_adapt::adapt::run(&AdaptArgs {
-                    demos: files.clone(),
-                    out: policy.clone(),
-                    skills: None,
-                    bc: method == "bc",
-                    minutes: 120.0,
-                    max_steps: o.steps,
-                    batch: 32,
-                    lr: 3e-4,
-                    skill_source: SkillSource::Prior,
-                    seed,
-                    cache: Some(dir.join("cache")),
-                })?;
-                adapt_s.push(t.elapsed().as_secs_f64());
-                let eval = EvalArgs {
-                    policy: policy.clone(),
-                    task: Some(task.clone()),
-                    rollouts: o.rollouts,
-                    seed: EVAL_SEED_BASE,
-                    aggregation: 0.01,
-                    on_demo_seeds: false,
-                    json: true,
-                    out: Some(dir.join(format!("eval-{task}-{method}-{seed}.json"))),
-                    tasks: Default::default(),
+                let eval_json = dir.join(format!("eval-{task}-{method}-{seed}.json"));
+                let done = fiveshot_adapt::adapt::PolicyInfo::load(&policy)
+                    .is_ok_and(|info| info.train_steps == o.steps);
+                if !done {
+                    let _ = std::fs::remove_file(&eval_json);
+                    let t = Instant::now();
+                    fiveshot_adapt::adapt::run(&AdaptArgs {
+                        demos: files.clone(),
+                        out: policy.clone(),
+                        skills: None,
+                        bc: method == "bc",
+                        minutes: 120.0,
+                        max_steps: o.steps,
+                        batch: 32,
+                        lr: 3e-4,
+                        skill_source: SkillSource::Prior,
+                        seed,
+                        cache: Some(dir.join("cache")),
+                    })?;
+                    println!(
+                        "{task} {method} seed {seed}: adapted in {:.0} s",
+                        t.elapsed().as_secs_f64()
+                    );
+                }
+                if let Ok(info) = fiveshot_adapt::adapt::PolicyInfo::load(&policy) {
+                    adapt_s.push(info.train_wall_s);
+                }
+                let r: EvalReport = match std::fs::read_to_string(&eval_json)
+                    .ok()
+                    .and_then(|t| serde_json::from_str(&t).ok())
+                {
+                    Some(r) => r,
+                    None => {
+                        let eval = EvalArgs {
+                            policy: policy.clone(),
+                            task: Some(task.clone()),
+                            rollouts: o.rollouts,
+                            seed: EVAL_SEED_BASE,
+                            aggregation: 0.01,
+                            on_demo_seeds: false,
+                            json: true,
+                            out: None,
+                            tasks: Default::default(),
+                        };
+                        let r = fiveshot_execute::eval::evaluate(&eval, |_| {})?;
+                        std::fs::write(&eval_json, serde_json::to_string_pretty(&r)?)?;
+                        r
+                    }
                 };
-                let r = fiveshot_execute::eval::evaluate(&eval, |_| {})?;
-                std::fs::write(
-                    dir.join(format!("eval-{task}-{method}-{seed}.json")),
-                    serde_json::to_string_pretty(&r)?,
-                )?;
                 println!(
-                    "{task} {method} seed {seed}: {}/{} ({} steps, adapt {:.0} s, eval {:.0} s)",
+                    "{task} {method} seed {seed}: {}/{} (eval {:.0} s)",
                     r.successes,
                     r.rollouts.len(),
-                    summary.steps,
-                    t.elapsed().as_secs_f64() - r.wall_s,
                     r.wall_s
                 );
                 inference_ms.push(r.inference_ms_p50);
-                reports.push(r);
+                reports[m].push(r);
             }
+        }
+        for (method, reports) in o.methods.iter().zip(&reports) {
             let k: usize = reports.iter().map(|r| r.successes).sum();
             let n: usize = reports.iter().map(|r| r.rollouts.len()).sum();
             let per_seed: Vec<String> = reports
@@ -176,7 +197,8 @@ fn main() -> anyhow::Result<()> {
          {} training seeds x {} evaluation rollouts (seeds {EVAL_SEED_BASE}-{}), {} Stage II \
          steps (batch 32) for every method; {:.0} min in all.\n\n\
          | task | method | success | 95% CI (Wilson, pooled) | per training seed |\n|---|---|---|---|---|\n{}\n\n\
-         Adaptation wall time (demo encoding + labelling + training, median of runs): {:.0} s. \
+         Stage II training wall time (median of runs; the machine was also running the \
+         evaluations' builds at times): {:.0} s. \
          Policy inference per step (backbone on both cameras + prior + policy, median of rollout medians): \
          {:.1} ms = {:.0} Hz.",
         args.join(" "),

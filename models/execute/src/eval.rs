@@ -63,7 +63,7 @@ pub struct EvalArgs {
 }
 
 /// How one rollout ended.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct Rollout {
     pub seed: u64,
     pub success: bool,
@@ -86,7 +86,7 @@ pub struct Rollout {
 }
 
 /// A whole evaluation.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct EvalReport {
     pub policy: PathBuf,
     pub task: String,
