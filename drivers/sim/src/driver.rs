@@ -219,6 +219,8 @@ async fn serve(
         }
     );
     let mut wall_start = Instant::now();
+    // Wall time the simulation has given up catching up on (see the pacing below).
+    let mut slip_s = 0.0;
     // Simulated time of episodes before the last reset (sim time restarts at 0 on reset).
     let mut earlier_episodes_s = 0.0;
     let mut earlier_wall_s = 0.0;
@@ -256,6 +258,7 @@ async fn serve(
                     earlier_episodes_s += before_s;
                     earlier_wall_s += wall_start.elapsed().as_secs_f64();
                     wall_start = Instant::now();
+                    slip_s = 0.0;
                     next_status_s = 0.0;
                     request.reply(reply).await?;
                 }
@@ -294,10 +297,16 @@ async fn serve(
                 .await?;
         }
         if !args.fast {
-            // Real time (or `speed` times it): never run ahead of the wall clock.
-            let ahead_s = now_s / args.speed - wall_start.elapsed().as_secs_f64();
+            // Real time (or `speed` times it): never run ahead of the wall clock, and never
+            // race to catch up either. After a stall (a loaded machine) the simulation slips
+            // instead: bursting through 100 ms of simulated time in a few wall milliseconds
+            // would starve every client's targets of that time and trip the motion layer's
+            // watchdog, which a real robot, living in real time, never does.
+            let ahead_s = now_s / args.speed - (wall_start.elapsed().as_secs_f64() - slip_s);
             if ahead_s > 0.0 {
                 tokio::time::sleep(Duration::from_secs_f64(ahead_s)).await;
+            } else if -ahead_s > MAX_LAG_S {
+                slip_s += -ahead_s - MAX_LAG_S;
             }
         }
     }
@@ -312,6 +321,10 @@ async fn serve(
     );
     Ok(report)
 }
+
+/// How far real-time pacing may fall behind the wall clock before it slips rather than
+/// catching up: less than a quarter of the motion layer's 100 ms watchdog.
+const MAX_LAG_S: f64 = 0.02;
 
 /// The optional on-screen window, refreshed at about 60 Hz of simulated time.
 struct Viewer {

@@ -482,8 +482,17 @@ async fn stream_targets(
 ) -> anyhow::Result<fiveshot_bus::Publisher<Target>> {
     let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / TARGET_RATE_HZ));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut last_sent: Option<Instant> = None;
     loop {
         tick.tick().await;
+        if let Some(t) = last_sent
+            && t.elapsed() > Duration::from_millis(60)
+        {
+            tracing::warn!(
+                "target stream stalled {:.0} ms (the machine is overloaded?)",
+                t.elapsed().as_secs_f64() * 1e3
+            );
+        }
         let msg = {
             let mut s = lock(&stream)?;
             if !s.running {
@@ -497,6 +506,7 @@ async fn stream_targets(
         if let Some(msg) = msg {
             targets.put(&msg).await?;
             lock(&stream)?.sent += 1;
+            last_sent = Some(Instant::now());
         }
     }
     Ok(targets)

@@ -22,6 +22,11 @@ use fiveshot_recordings::EpisodeFile;
 
 const TASK: &str = "press_red_button";
 
+/// The tests here run one at a time: the bus test is real time, and on CI's two cores a
+/// lockstep simulation beside it (plus candle's inference) starved the simulator enough for
+/// 100 ms of simulated time to pass without a target, and the watchdog stopped the arm.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 /// Two demonstrations of the evaluation task (corpus seeds), Stage I for a few steps, Stage II
 /// for a few steps: a skill-conditioned policy folder.
 fn policy(dir: &Path) -> PathBuf {
@@ -75,6 +80,9 @@ fn free_port() -> u16 {
 
 #[test]
 fn eval_and_execute_run_the_policy_in_the_loop() {
+    let _serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let dir = tempfile::tempdir().unwrap();
     let policy = policy(dir.path());
     let info = PolicyInfo::load(&policy).unwrap();
@@ -200,6 +208,9 @@ fn eval_and_execute_run_the_policy_in_the_loop() {
 /// demonstration's own seed, redo the task. If this fails, no policy can succeed.
 #[test]
 fn replaying_a_demonstrations_chunks_redoes_the_task() {
+    let _serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     use fiveshot_execute::eval::{Replay, rollout};
     use fiveshot_recordings::dataset::{Dataset, DatasetConfig};
 
