@@ -195,7 +195,7 @@ fn main() -> anyhow::Result<()> {
         "Command: `cargo bench --profile dev -p fiveshot-execute --bench results -- {}`\n\n\
          Machine: {}. Five demonstrations per task (corpus seeds 1,000,000-1,000,004), \
          {} training seeds x {} evaluation rollouts (seeds {EVAL_SEED_BASE}-{}), {} Stage II \
-         steps (batch 32) for every method; {:.0} min in all.\n\n\
+         steps (batch 32) for every method; {:.0} min this invocation (runs already finished are reused).\n\n\
          | task | method | success | 95% CI (Wilson, pooled) | per training seed |\n|---|---|---|---|---|\n{}\n\n\
          Stage II training wall time (median of runs; the machine was also running the \
          evaluations' builds at times): {:.0} s. \
