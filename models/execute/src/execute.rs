@@ -7,8 +7,9 @@
 //! blended into the target stream by the temporal ensemble, which goes out at 50 Hz on `target`,
 //! through the driver's own Ruckig motion layer and safety limits.
 //!
-//! Fail safe: on a non-finite action, a state older than [`STALE`], a lost link, a safety stop,
-//! the time limit or Ctrl-C, no further target is sent and a `MODE_STOP` goes out: the driver
+//! Fail safe: on a non-finite action, a state older than [`STALE`], a lost link, a safety stop
+//! (a watchdog stop from late targets is ridden through up to [`MAX_WATCHDOG_STOPS`] times: the
+//! arm holds and resumes on the next target), the time limit or Ctrl-C, no further target is sent and a `MODE_STOP` goes out: the driver
 //! holds the last target and stops the arm once targets stop (its 100 ms watchdog).
 //!
 //! With `--task`, a simulator is reset to the task and seed first (`sim/reset`) and success is
@@ -35,6 +36,8 @@ use crate::eval::{TARGET_RATE_HZ, keep_in_workspace, pose_target, quantile};
 
 /// A robot state older than this (wall clock) stops the policy.
 pub const STALE: Duration = Duration::from_millis(250);
+/// Watchdog stops (late targets) a rollout rides through; one more ends it.
+pub const MAX_WATCHDOG_STOPS: u32 = 3;
 /// Front and wrist frames closer than this pair into one observation.
 const PAIR_TOLERANCE_S: f64 = 0.02;
 
@@ -76,6 +79,9 @@ pub struct BusRollout {
     pub targets_sent: u64,
     /// Targets the driver's motion layer refused.
     pub targets_rejected: u64,
+    /// Times the driver's watchdog stopped the arm because targets came late (the arm holds
+    /// and resumes on the next target; more than [`MAX_WATCHDOG_STOPS`] end the rollout).
+    pub watchdog_stops: u32,
     /// Why it stopped (success, time limit, safety stop, ...).
     pub stopped_by: String,
     pub inference_ms_p50: f64,
@@ -252,6 +258,7 @@ impl Session<'_> {
         let mut inflight: Option<tokio::task::JoinHandle<anyhow::Result<Chunk>>> = None;
         let mut steps = 0usize;
         let mut rejected = 0u64;
+        let mut watchdog_stops = 0u32;
         let mut started = false;
         // Every error inside the loop ends the rollout the fail-safe way below (the stream stops,
         // MODE_STOP goes out), never by returning with targets still streaming.
@@ -291,7 +298,19 @@ impl Session<'_> {
             }
             let mut safety_stop = None;
             for ev in or_stop!(safety.drain(), "bus") {
-                if ev.msg.action == SafetyEvent::STOPPED {
+                if ev.msg.action == SafetyEvent::STOPPED && ev.msg.rule == "watchdog" {
+                    // Targets arrived late (a loaded machine, a network hiccup): the arm has
+                    // stopped and holds, and resumes on the next accepted target, as MoveIt
+                    // Servo does. Repeated, it ends the rollout.
+                    watchdog_stops += 1;
+                    tracing::warn!("watchdog stop {watchdog_stops}: {}", ev.msg.message);
+                    if watchdog_stops > MAX_WATCHDOG_STOPS {
+                        safety_stop = Some(format!(
+                            "safety stop: watchdog {watchdog_stops} times ({})",
+                            ev.msg.message
+                        ));
+                    }
+                } else if ev.msg.action == SafetyEvent::STOPPED {
                     safety_stop =
                         Some(format!("safety stop: {} ({})", ev.msg.rule, ev.msg.message));
                 } else {
@@ -446,6 +465,7 @@ impl Session<'_> {
             policy_steps: steps,
             targets_sent: sent,
             targets_rejected: rejected,
+            watchdog_stops,
             stopped_by,
             inference_ms_p50: quantile(&inference, 0.5),
             control_rate_hz: if duration_s > 0.0 {
