@@ -11,8 +11,6 @@ use std::collections::VecDeque;
 use std::f64::consts::{FRAC_PI_2, PI};
 
 use fiveshot_msgs::fiveshot_msgs::Target;
-use fiveshot_msgs::geometry_msgs::Pose;
-use fiveshot_msgs::std_msgs::Header;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -55,15 +53,7 @@ pub struct ExpertCommand {
 impl ExpertCommand {
     /// The bus message for this command (`MODE_TCP_POSE` with a gripper command).
     pub fn to_target(&self, stamp_s: f64, source: &str) -> Target {
-        Target {
-            header: Header::at_secs(stamp_s, "base_link"),
-            mode: Target::MODE_TCP_POSE,
-            tcp_pose: Pose::from_isometry(&self.tcp),
-            has_gripper: true,
-            gripper_opening_m: self.gripper_opening_m,
-            source: source.to_owned(),
-            ..Target::default()
-        }
+        Target::tcp_pose(&self.tcp, self.gripper_opening_m, stamp_s, source)
     }
 }
 

@@ -45,6 +45,25 @@ impl Target {
     pub const MODE_TCP_TWIST: u8 = 2;
     pub const MODE_STOP: u8 = 3;
     pub const MODE_GRIPPER_ONLY: u8 = 4;
+
+    /// A TCP-pose target (`base_link_from_tcp`) with a gripper command, issued at `stamp_s` by
+    /// `source`: what teleop devices, the expert and policies send.
+    pub fn tcp_pose(
+        base_from_tcp: &nalgebra::Isometry3<f64>,
+        gripper_opening_m: f64,
+        stamp_s: f64,
+        source: &str,
+    ) -> Self {
+        Self {
+            header: Header::at_secs(stamp_s, "base_link"),
+            mode: Self::MODE_TCP_POSE,
+            tcp_pose: Pose::from_isometry(base_from_tcp),
+            has_gripper: true,
+            gripper_opening_m,
+            source: source.to_owned(),
+            ..Self::default()
+        }
+    }
 }
 
 /// `fiveshot_msgs/msg/GripperState`.

@@ -18,8 +18,6 @@ use fiveshot_backbones::RgbFrame;
 use fiveshot_bus::Camera;
 use fiveshot_motion::{MotionEventKind, StopCause};
 use fiveshot_msgs::fiveshot_msgs::Target;
-use fiveshot_msgs::geometry_msgs::Pose;
-use fiveshot_msgs::std_msgs::Header;
 use fiveshot_sim::{Frame, Sim, SimConfig, TargetOutcome};
 use fiveshot_tasks::{Gripper, SuccessTracker, Task};
 use serde::Serialize;
@@ -161,24 +159,6 @@ pub fn keep_in_workspace(
     }
     p.z = p.z.max(motion.floor.z_m + motion.floor.margin_m + 0.002);
     nalgebra::Isometry3::from_parts(nalgebra::Translation3::from(p), pose.rotation)
-}
-
-/// A TCP-pose target with a gripper command, as teleop and the expert send them.
-pub fn pose_target(
-    pose: &nalgebra::Isometry3<f64>,
-    gripper_m: f64,
-    stamp_s: f64,
-    source: &str,
-) -> Target {
-    Target {
-        header: Header::at_secs(stamp_s, "base_link"),
-        mode: Target::MODE_TCP_POSE,
-        tcp_pose: Pose::from_isometry(pose),
-        has_gripper: true,
-        gripper_opening_m: gripper_m,
-        source: source.to_owned(),
-        ..Target::default()
-    }
 }
 
 /// What drives a rollout: a policy, or (for checking the execution path) recorded chunks.
@@ -346,7 +326,7 @@ pub fn rollout(
             next_send_s += send_period;
             if let Some((pose, g)) = agg.target_at(now) {
                 let pose = keep_in_workspace(&pose, &base.motion);
-                let outcome = sim.apply_target(&pose_target(&pose, g, now, "policy"));
+                let outcome = sim.apply_target(&Target::tcp_pose(&pose, g, now, "policy"));
                 if outcome != TargetOutcome::Accepted {
                     refused += 1;
                 }

@@ -29,10 +29,11 @@ use fiveshot_bus::{Bus, BusArgs, BusError, Camera, control, topics};
 use fiveshot_msgs::fiveshot_msgs::{ActionChunk, EpisodeEvent, SafetyEvent, Target};
 use fiveshot_msgs::sensor_msgs::Image;
 use fiveshot_msgs::std_msgs::Header;
+use fiveshot_recordings::images::to_rgb;
 use fiveshot_tasks::{Gripper, SuccessTracker, Task, WorldState};
 use serde::Serialize;
 
-use crate::eval::{TARGET_RATE_HZ, keep_in_workspace, pose_target, quantile};
+use crate::eval::{TARGET_RATE_HZ, keep_in_workspace, quantile};
 
 /// A robot state older than this (wall clock) stops the policy.
 pub const STALE: Duration = Duration::from_millis(250);
@@ -95,33 +96,6 @@ struct Latest {
     tcp: Option<(nalgebra::Isometry3<f64>, f64, Instant)>,
     joints: Option<[f64; 6]>,
     gripper_m: Option<f64>,
-}
-
-fn image_rgb(img: &Image) -> anyhow::Result<Vec<u8>> {
-    let (w, h) = (img.width as usize, img.height as usize);
-    let step = img.step as usize;
-    if step < 3 * w || img.data.len() < step * h {
-        bail!(
-            "image {}x{} step {} has {} bytes",
-            w,
-            h,
-            step,
-            img.data.len()
-        );
-    }
-    let mut out = Vec::with_capacity(3 * w * h);
-    for row in img.data.chunks(step).take(h) {
-        match img.encoding.as_str() {
-            "rgb8" => out.extend_from_slice(&row[..3 * w]),
-            "bgr8" => {
-                for px in row[..3 * w].chunks(3) {
-                    out.extend_from_slice(&[px[2], px[1], px[0]]);
-                }
-            }
-            other => bail!("image encoding {other:?} (rgb8 or bgr8 expected)"),
-        }
-    }
-    Ok(out)
 }
 
 struct Session<'a> {
@@ -394,12 +368,12 @@ impl Session<'_> {
                 let stamp = fs.max(ws);
                 if (fs - ws).abs() <= PAIR_TOLERANCE_S && stamp >= next_policy_s {
                     let f = (
-                        or_stop!(image_rgb(front), "front camera image"),
+                        or_stop!(to_rgb(front), "front camera image").into_raw(),
                         front.width as usize,
                         front.height as usize,
                     );
                     let w = (
-                        or_stop!(image_rgb(wrist), "wrist camera image"),
+                        or_stop!(to_rgb(wrist), "wrist camera image").into_raw(),
                         wrist.width as usize,
                         wrist.height as usize,
                     );
@@ -520,7 +494,7 @@ async fn stream_targets(
             }
             let now_s = s.now_s;
             s.agg.target_at(now_s).map(|(pose, g)| {
-                pose_target(&keep_in_workspace(&pose, &s.motion), g, now_s, "policy")
+                Target::tcp_pose(&keep_in_workspace(&pose, &s.motion), g, now_s, "policy")
             })
         };
         if let Some(msg) = msg {

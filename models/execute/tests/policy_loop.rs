@@ -16,6 +16,7 @@ use fiveshot_bus::BusArgs;
 use fiveshot_corpus::{CorpusArgs, generate};
 use fiveshot_execute::eval::{EVAL_SEED_BASE, EvalArgs};
 use fiveshot_execute::execute::ExecuteArgs;
+use fiveshot_integration::free_port;
 use fiveshot_models::stage2::SkillSource;
 use fiveshot_msgs::fiveshot_msgs::ActionChunk;
 use fiveshot_recordings::EpisodeFile;
@@ -68,14 +69,6 @@ fn policy(dir: &Path) -> PathBuf {
     })
     .unwrap();
     policy
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
 }
 
 #[test]
