@@ -36,6 +36,9 @@ fn batch(c: &Stage2Config, b: usize, dev: &Device) -> PolicyBatch {
         .unwrap(),
         text: Tensor::randn(0f32, 1.0, (b, c.text_dim), dev).unwrap(),
         proprio: Tensor::randn(0f32, 1.0, (b, c.history, c.proprio_dim), dev).unwrap(),
+        task: (c.task_tokens > 0).then(|| {
+            Tensor::randn(0f32, 1.0, (b, c.history, c.task_tokens, c.task_dim), dev).unwrap()
+        }),
     };
     let labels: Vec<u32> = (0..2 * b as u32).map(|i| (i * 7) % 16).collect();
     PolicyBatch {
@@ -113,6 +116,9 @@ fn torch(
         ("--horizon", c.horizon),
         ("--width", c.width),
         ("--heads", c.heads),
+        ("--pool-queries", c.pool_queries),
+        ("--task-tokens", c.task_tokens),
+        ("--task-dim", c.task_dim.max(1)),
         ("--prior-layers", c.prior_layers),
         ("--policy-layers", c.policy_layers),
         ("--batch", batch_size),
@@ -155,9 +161,17 @@ fn main() -> anyhow::Result<()> {
     } else {
         (4, 1, 2)
     };
-    let c = Stage2Config::new(tokens, dim, 384, 15, 8, 64);
+    // What `fiveshot adapt` trains: BooST with the shipped Stage I's task tokens (4 x 128), BC
+    // without.
+    let c = Stage2Config {
+        task_tokens: 4,
+        task_dim: 128,
+        ..Stage2Config::new(tokens, dim, 384, 15, 8, 64)
+    };
     let bc = Stage2Config {
         use_skills: false,
+        task_tokens: 0,
+        task_dim: 0,
         ..c.clone()
     };
     println!("measuring candle Stage II ({tokens} x {dim} tokens per camera)...");

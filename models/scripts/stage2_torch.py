@@ -53,23 +53,30 @@ class ObsTokens(nn.Module):
         super().__init__()
         w = c.width
         self.c = c
-        self.vision_proj, self.pool_score = nn.Linear(c.vision_dim, w), nn.Linear(w, 1, bias=False)
-        self.camera = nn.Parameter(torch.randn(c.cameras, w) * 0.02)
+        q = c.pool_queries
+        self.vision_proj, self.pool_score = nn.Linear(c.vision_dim, w), nn.Linear(w, q, bias=False)
+        self.vision_pos = nn.Parameter(torch.randn(c.cameras, c.vision_tokens, w) * 0.02)
+        self.camera = nn.Parameter(torch.randn(c.cameras * q, w) * 0.02)
+        if c.task_tokens:
+            self.task_proj = nn.Linear(c.task_dim, w)
+            self.task_embed = nn.Parameter(torch.randn(c.task_tokens, w) * 0.02)
         self.proprio = nn.Sequential(nn.Linear(c.proprio_dim, w), nn.GELU(approximate="tanh"), nn.Linear(w, w))
         self.text = nn.Linear(c.text_dim, w)
         self.readout = nn.Parameter(torch.randn(1, 1, w) * 0.02)
         self.time = nn.Parameter(torch.randn(c.history, 1, w) * 0.02)
 
-    def forward(self, vision, text, proprio):
+    def forward(self, vision, text, proprio, task):
         b, l, cams, n, dv = vision.shape
-        v = self.vision_proj(vision.reshape(b * l * cams, n, dv))
-        score = F.gelu(v, approximate="tanh")
-        score = self.pool_score(score).softmax(1)
-        pooled = (v * score).sum(1).reshape(b, l, cams, -1) + self.camera
+        v = (self.vision_proj(vision.reshape(b * l, cams, n, dv)) + self.vision_pos).reshape(b * l * cams, n, -1)
+        score = self.pool_score(F.gelu(v, approximate="tanh")).softmax(1)
+        pooled = (score.transpose(1, 2) @ v).reshape(b, l, cams * self.c.pool_queries, -1) + self.camera
+        toks = [pooled]
+        if self.c.task_tokens:
+            toks.append(self.task_proj(task) + self.task_embed)
         p = self.proprio(proprio).unsqueeze(2)
         r = self.readout.expand(b, l, 1, -1)
-        step = torch.cat([pooled, p, r], 2) + self.time
-        return self.text(text).unsqueeze(1), step.reshape(b, l * (cams + 2), -1)
+        step = torch.cat(toks + [p, r], 2) + self.time
+        return self.text(text).unsqueeze(1), step.reshape(b, -1, step.shape[-1])
 
 
 class Stage2(nn.Module):
@@ -88,39 +95,39 @@ class Stage2(nn.Module):
         self.head = nn.Sequential(nn.Linear(w, 2 * w), nn.GELU(approximate="tanh"), nn.Linear(2 * w, c.horizon * c.action_dim))
         self.register_buffer("codebook", torch.randn(2, 16, c.code_dim))
 
-    def prior_feature(self, vision, text, proprio):
-        pre, steps = self.p_obs(vision, text, proprio)
+    def prior_feature(self, vision, text, proprio, task):
+        pre, steps = self.p_obs(vision, text, proprio, task)
         return self.p_trunk(self.p_ln(torch.cat([pre, steps], 1)))[:, -1]
 
-    def policy(self, vision, text, proprio, z):
-        pre, steps = self.a_obs(vision, text, proprio)
+    def policy(self, vision, text, proprio, task, z):
+        pre, steps = self.a_obs(vision, text, proprio, task)
         skill = self.skill(self.codebook[0][z[:, 0]] + self.codebook[1][z[:, 1]]).unsqueeze(1)
         h = self.a_trunk(self.a_ln(torch.cat([pre, skill, steps], 1)))[:, -1]
         return self.head(h).reshape(-1, self.c.horizon, self.c.action_dim)
 
-    def loss(self, vision, text, proprio, actions, labels):
-        h = self.prior_feature(vision, text, proprio)
+    def loss(self, vision, text, proprio, task, actions, labels):
+        h = self.prior_feature(vision, text, proprio, task)
         l1 = self.head1(h)
         l2 = self.head2(torch.cat([h, self.z1(labels[:, 0])], 1))
         ce = F.cross_entropy(l1, labels[:, 0]) + F.cross_entropy(l2, labels[:, 1])
         with torch.no_grad():
             s1 = torch.multinomial(l1.softmax(-1), 1)[:, 0]
             s2 = torch.multinomial(self.head2(torch.cat([h, self.z1(s1)], 1)).softmax(-1), 1)[:, 0]
-        mean = self.policy(vision, text, proprio, torch.stack([s1, s2], 1))
+        mean = self.policy(vision, text, proprio, task, torch.stack([s1, s2], 1))
         return ce + 0.5 / 0.01 * F.mse_loss(mean, actions)
 
     @torch.no_grad()
-    def act(self, vision, text, proprio):
-        h = self.prior_feature(vision, text, proprio)
+    def act(self, vision, text, proprio, task):
+        h = self.prior_feature(vision, text, proprio, task)
         z1 = self.head1(h).argmax(-1)
         z2 = self.head2(torch.cat([h, self.z1(z1)], 1)).argmax(-1)
-        return self.policy(vision, text, proprio, torch.stack([z1, z2], 1))
+        return self.policy(vision, text, proprio, task, torch.stack([z1, z2], 1))
 
 
 def main():
     ap = argparse.ArgumentParser()
     for k, v in dict(vision_tokens=16, vision_dim=1280, text_dim=384, proprio_dim=15, action_dim=8, code_dim=64,
-                     cameras=2, history=2, horizon=10, width=128, heads=4, prior_layers=2, policy_layers=3,
+                     cameras=2, history=2, horizon=10, width=128, pool_queries=4, task_tokens=4, task_dim=128, heads=4, prior_layers=2, policy_layers=3,
                      batch=32, train_steps=20, infer_steps=200, threads=2).items():
         ap.add_argument("--" + k.replace("_", "-"), type=int, default=v)
     c = ap.parse_args()
@@ -131,7 +138,8 @@ def main():
 
     def batch(b):
         return (torch.randn(b, c.history, c.cameras, c.vision_tokens, c.vision_dim), torch.randn(b, c.text_dim),
-                torch.randn(b, c.history, c.proprio_dim), torch.randn(b, c.horizon, c.action_dim),
+                torch.randn(b, c.history, c.proprio_dim), torch.randn(b, c.history, c.task_tokens, c.task_dim),
+                torch.randn(b, c.horizon, c.action_dim),
                 torch.randint(0, 16, (b, 2)))
 
     data = batch(c.batch)
@@ -145,11 +153,11 @@ def main():
         opt.step()
     train = c.train_steps * c.batch / (time.perf_counter() - t0)
     m.eval()
-    v, t, p, _, _ = batch(1)
+    v, t, p, k, _, _ = batch(1)
     lat = []
     for i in range(c.infer_steps + 10):
         s = time.perf_counter()
-        m.act(v, t, p)
+        m.act(v, t, p, k)
         if i >= 10:
             lat.append((time.perf_counter() - s) * 1e3)
     lat.sort()

@@ -54,6 +54,20 @@ pub struct Stage2Config {
     /// Visual tokens per camera and their width (from the frozen backbone).
     pub vision_tokens: usize,
     pub vision_dim: usize,
+    /// Attention-pooling queries per camera: each is a learned softmax over the camera's spatial
+    /// tokens, which carry a learned position embedding, so a query reads *where* as well as
+    /// *what* (a soft keypoint, as spatial-softmax policies do). Older policy folders predate
+    /// the field and used one query.
+    #[serde(default = "one")]
+    pub pool_queries: usize,
+    /// Task tokens per step: the frozen Stage I task-aware encoder's `(f_vl)_t` (its
+    /// instruction queries over both cameras' tokens, eq. 3), given as [`Observation::task`];
+    /// 0 = none (behaviour cloning, and policy folders that predate them).
+    #[serde(default)]
+    pub task_tokens: usize,
+    /// Width of a task token (the Stage I width).
+    #[serde(default)]
+    pub task_dim: usize,
     pub text_dim: usize,
     pub proprio_dim: usize,
     pub action_dim: usize,
@@ -95,6 +109,9 @@ impl Stage2Config {
             cameras: 2,
             vision_tokens,
             vision_dim,
+            pool_queries: 4,
+            task_tokens: 0,
+            task_dim: 0,
             text_dim,
             proprio_dim,
             action_dim,
@@ -121,6 +138,7 @@ impl Stage2Config {
             ("cameras", self.cameras),
             ("vision_tokens", self.vision_tokens),
             ("vision_dim", self.vision_dim),
+            ("pool_queries", self.pool_queries),
             ("text_dim", self.text_dim),
             ("proprio_dim", self.proprio_dim),
             ("action_dim", self.action_dim),
@@ -147,6 +165,12 @@ impl Stage2Config {
                 self.levels
             ));
         }
+        if self.task_tokens > 0 && self.task_dim == 0 {
+            return Err(format!(
+                "task_tokens = {} needs task_dim > 0",
+                self.task_tokens
+            ));
+        }
         if self.policy_std.is_nan() || self.policy_std <= 0.0 {
             return Err(format!("policy_std must be > 0, got {}", self.policy_std));
         }
@@ -160,10 +184,15 @@ impl Stage2Config {
         Ok(())
     }
 
-    /// Tokens per observation step: one per camera, proprio, readout.
+    /// Tokens per observation step: `pool_queries` per camera, the task tokens, proprio,
+    /// readout.
     fn step_tokens(&self) -> usize {
-        self.cameras + 2
+        self.cameras * self.pool_queries + self.task_tokens + 2
     }
+}
+
+fn one() -> usize {
+    1
 }
 
 /// A batch of observation histories.
@@ -175,6 +204,9 @@ pub struct Observation {
     pub text: Tensor,
     /// `[b, history, proprio_dim]` normalised proprioception.
     pub proprio: Tensor,
+    /// `[b, history, task_tokens, task_dim]`: the frozen Stage I `(f_vl)_t` of every step
+    /// (None when the model has no task tokens).
+    pub task: Option<Tensor>,
 }
 
 /// A Stage II training batch.
@@ -191,8 +223,11 @@ pub struct PolicyBatch {
 #[derive(Debug, Clone)]
 struct ObsTokens {
     vision_proj: Linear,
+    vision_pos: Tensor,
     pool_score: Linear,
     camera: Tensor,
+    /// Projection and per-token embedding of the task tokens.
+    task: Option<(Linear, Tensor)>,
     proprio: Mlp,
     text: Linear,
     readout: Tensor,
@@ -204,9 +239,19 @@ impl ObsTokens {
     fn new(c: &Stage2Config, vb: VarBuilder<'_>) -> Result<Self> {
         Ok(Self {
             vision_proj: linear(c.vision_dim, c.width, vb.pp("vision_proj"))?,
+            vision_pos: param(&vb, (c.cameras, c.vision_tokens, c.width), "vision_pos")?,
             // No bias: a softmax over tokens is invariant to it (it would never get a gradient).
-            pool_score: candle_nn::linear_no_bias(c.width, 1, vb.pp("pool_score"))?,
-            camera: param(&vb, (c.cameras, c.width), "camera")?,
+            pool_score: candle_nn::linear_no_bias(c.width, c.pool_queries, vb.pp("pool_score"))?,
+            // One embedding per (camera, query) token.
+            camera: param(&vb, (c.cameras * c.pool_queries, c.width), "camera")?,
+            task: if c.task_tokens > 0 {
+                Some((
+                    linear(c.task_dim, c.width, vb.pp("task_proj"))?,
+                    param(&vb, (c.task_tokens, c.width), "task_embed")?,
+                ))
+            } else {
+                None
+            },
             proprio: Mlp::new(c.proprio_dim, c.width, c.width, vb.pp("proprio"))?,
             text: linear(c.text_dim, c.width, vb.pp("text"))?,
             readout: param(&vb, (1, 1, c.width), "readout")?,
@@ -228,16 +273,46 @@ impl ObsTokens {
                 c.vision_dim
             );
         }
-        // Attention pooling per camera: a learned score per spatial token, softmax over tokens.
+        // Attention pooling per camera: `pool_queries` learned scores per spatial token, each
+        // a softmax over the tokens. The position embedding goes in before pooling, so the
+        // pooled vector carries the expected position of what the query attends to.
+        let q = c.pool_queries;
         let v = self
             .vision_proj
-            .forward(&obs.vision.reshape((b * l * cams, n, dv))?)?;
+            .forward(&obs.vision.reshape((b * l, cams, n, dv))?)?
+            .broadcast_add(&self.vision_pos.unsqueeze(0)?)?
+            .reshape((b * l * cams, n, c.width))?;
         let score = candle_nn::ops::softmax(&self.pool_score.forward(&v.gelu()?)?, 1)?;
-        let pooled = v
-            .broadcast_mul(&score)?
-            .sum(1)?
-            .reshape((b, l, cams, c.width))?;
-        let cams_tok = pooled.broadcast_add(&self.camera.unsqueeze(0)?.unsqueeze(0)?)?;
+        let pooled =
+            score
+                .transpose(1, 2)?
+                .contiguous()?
+                .matmul(&v)?
+                .reshape((b, l, cams * q, c.width))?;
+        let mut cams_tok = pooled.broadcast_add(&self.camera.unsqueeze(0)?.unsqueeze(0)?)?;
+        match (&self.task, &obs.task) {
+            (None, None) => {}
+            (Some((proj, embed)), Some(task)) => {
+                let dims = task.dims4()?;
+                if dims != (b, l, c.task_tokens, c.task_dim) {
+                    candle_core::bail!(
+                        "observation task tokens are {dims:?}, the model expects [{b}, {l}, {}, {}]",
+                        c.task_tokens,
+                        c.task_dim
+                    );
+                }
+                let t = proj
+                    .forward(task)?
+                    .broadcast_add(&embed.unsqueeze(0)?.unsqueeze(0)?)?;
+                cams_tok = Tensor::cat(&[&cams_tok, &t], 2)?;
+            }
+            (Some(_), None) => {
+                candle_core::bail!("the model expects task tokens; the observation has none")
+            }
+            (None, Some(_)) => {
+                candle_core::bail!("the observation has task tokens; the model takes none")
+            }
+        }
         let proprio = self.proprio.forward(&obs.proprio)?.unsqueeze(2)?;
         let readout = self
             .readout

@@ -1,6 +1,7 @@
 //! One execution step of the default BooST policy on the CPU, end to end: two 128x128 camera
 //! frames resized to the backbone input, EfficientNet-Lite0 tokens, the observation history, the
-//! prior's skill and the policy's chunk (`Stage2` with random weights of the default shape).
+//! shipped Stage I encoder's task tokens, the prior's skill and the policy's chunk (`Stage2`
+//! with random weights of the default shape).
 //!
 //!     cargo bench --profile dev -p fiveshot-adapt --bench policy_step
 //!
@@ -12,10 +13,12 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use fiveshot_adapt::actions::{ACTION_DIM, PROPRIO_DIM};
+use fiveshot_adapt::data::task_tokens;
 use fiveshot_backbones::{
     DefaultWeights, Fit, RgbFrame, TextEncoder, VisionBackbone, frames_to_tensor,
 };
 use fiveshot_integration::report;
+use fiveshot_models::stage1::SkillEncoder;
 use fiveshot_models::stage2::{Observation, Stage2, Stage2Config, Stage2Trainer};
 use fiveshot_models::train::OptimConfig;
 use rand::SeedableRng;
@@ -23,9 +26,11 @@ use rand_chacha::ChaCha8Rng;
 
 struct Step<'a> {
     vision: &'a dyn VisionBackbone,
+    /// The shipped Stage I encoder, for the task tokens.
+    skills: &'a SkillEncoder,
     model: &'a Stage2,
     text: Tensor,
-    previous: Option<Tensor>,
+    previous: Option<(Tensor, Tensor)>,
     skill: Option<Tensor>,
     rng: ChaCha8Rng,
 }
@@ -72,18 +77,24 @@ impl Step<'_> {
             .unwrap();
             self.vision.encode(&x).unwrap()
         };
-        let prev = self
+        let task = task_tokens(
+            self.skills,
+            &tokens.unsqueeze(0).unwrap(),
+            &self.text.squeeze(0).unwrap(),
+        )
+        .unwrap()
+        .squeeze(0)
+        .unwrap();
+        let (prev, prev_task) = self
             .previous
-            .replace(tokens.clone())
-            .unwrap_or_else(|| tokens.clone());
-        let vision = Tensor::stack(&[prev, tokens], 0)
-            .unwrap()
-            .unsqueeze(0)
-            .unwrap();
+            .replace((tokens.clone(), task.clone()))
+            .unwrap_or_else(|| (tokens.clone(), task.clone()));
+        let stack = |a: Tensor, b: Tensor| Tensor::stack(&[a, b], 0).unwrap().unsqueeze(0).unwrap();
         let obs = Observation {
-            vision,
+            vision: stack(prev, tokens),
             text: self.text.clone(),
             proprio: Tensor::zeros((1, 2, PROPRIO_DIM), DType::F32, &dev).unwrap(),
+            task: Some(stack(prev_task, task)),
         };
         if step.is_multiple_of(prior_every) || self.skill.is_none() {
             self.skill = self.model.pick_skill(&obs, &mut self.rng).unwrap();
@@ -101,15 +112,21 @@ fn main() -> anyhow::Result<()> {
     };
     let dev = Device::Cpu;
     let (vision, text) = weights.load(&dev)?;
-    let config = Stage2Config::new(
-        vision.num_tokens(),
-        vision.token_dim(),
-        text.dim(),
-        PROPRIO_DIM,
-        ACTION_DIM,
-        64,
-    );
-    let cb = Tensor::randn(0f32, 1.0, (2, 16, 64), &dev)?;
+    let skills = SkillEncoder::load(&fiveshot_adapt::adapt::shipped_skills(), &dev)?;
+    let s1 = skills.config();
+    let config = Stage2Config {
+        task_tokens: s1.queries,
+        task_dim: s1.width,
+        ..Stage2Config::new(
+            vision.num_tokens(),
+            vision.token_dim(),
+            text.dim(),
+            PROPRIO_DIM,
+            ACTION_DIM,
+            s1.rvq.dim,
+        )
+    };
+    let cb = fiveshot_models::stage2::codebooks(skills.rvq())?;
     let trainer = Stage2Trainer::new(&config, Some(&cb), &OptimConfig::default(), 1, 0, &dev)?;
     let dir = tempfile::tempdir()?;
     trainer.save(dir.path())?;
@@ -132,6 +149,7 @@ fn main() -> anyhow::Result<()> {
     ] {
         let mut step = Step {
             vision: &vision,
+            skills: &skills,
             model: &model,
             text: embedding.clone(),
             previous: None,

@@ -25,6 +25,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::actions::{ACTION_DIM, PROPRIO_DIM};
 use crate::data::Stage2Sampler;
+use crate::features::Augment;
 
 /// `fiveshot adapt` flags.
 #[derive(Debug, Clone, clap::Args)]
@@ -59,6 +60,14 @@ pub struct AdaptArgs {
     /// Backbone token cache (default `<out>/features`).
     #[arg(long)]
     pub cache: Option<PathBuf>,
+    /// BooST without the Stage I task tokens: the policy and prior see only the backbone's
+    /// tokens (an ablation; behaviour cloning never has them).
+    #[arg(long)]
+    pub no_task_tokens: bool,
+    /// Augmented views of every demonstration frame (random shifts of up to 4 px, brightness
+    /// and contrast within 10%), encoded once into the cache; 0 trains on the plain frames only.
+    #[arg(long, default_value_t = Augment::ADAPT.views)]
+    pub views: usize,
 }
 
 fn parse_source(s: &str) -> Result<SkillSource, String> {
@@ -94,11 +103,31 @@ pub struct PolicyInfo {
     /// Scene seeds of the demonstrations (evaluation refuses them).
     #[serde(default)]
     pub demo_seeds: Vec<u64>,
+    /// Augmented views per frame it trained on (`--views`).
+    #[serde(default)]
+    pub augment_views: usize,
     pub train_steps: usize,
     pub train_wall_s: f64,
+    /// The whole `adapt`, loading and encoding included, s.
+    #[serde(default)]
+    pub adapt_wall_s: f64,
 }
 
 pub const POLICY_INFO_FILE: &str = "policy.json";
+
+/// Sub-folder of a policy with the frozen Stage I checkpoint its task tokens come from.
+pub const TASK_ENCODER_DIR: &str = "skills";
+
+/// Copies a Stage I checkpoint's config and weights (not its logs) into `to`.
+fn copy_skills(from: &Path, to: &Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(to).with_context(|| format!("creating {}", to.display()))?;
+    for name in ["config.json", "weights.safetensors"] {
+        std::fs::copy(from.join(name), to.join(name)).with_context(|| {
+            format!("copying {} to {}", from.join(name).display(), to.display())
+        })?;
+    }
+    Ok(())
+}
 
 /// Environment variable naming the default Stage I checkpoint.
 pub const SKILLS_ENV: &str = "FIVESHOT_SKILLS";
@@ -171,7 +200,15 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         .cache
         .clone()
         .unwrap_or_else(|| args.out.join("features"));
-    let (corpus, vision, text) = crate::load::encode(&dataset, &cache, &device)?;
+    let (corpus, vision, text) = crate::load::encode(
+        &dataset,
+        &cache,
+        Augment {
+            views: args.views,
+            ..Augment::ADAPT
+        },
+        &device,
+    )?;
     let (image_width, image_height) = dataset
         .episodes
         .iter()
@@ -211,8 +248,12 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         }
         config.codes = c.rvq.codes;
         config.levels = c.rvq.levels;
+        if !args.no_task_tokens {
+            config.task_tokens = c.queries;
+            config.task_dim = c.width;
+        }
     }
-    let sampler = Stage2Sampler::new(
+    let mut sampler = Stage2Sampler::new(
         &corpus,
         encoder.as_ref(),
         config.history,
@@ -220,6 +261,9 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         proprio_norm.clone(),
         &device,
     )?;
+    if let Some(enc) = encoder.as_ref().filter(|_| config.task_tokens > 0) {
+        sampler = sampler.with_task_tokens(enc, &device)?;
+    }
     let codebook = match &encoder {
         Some(enc) => Some(codebooks(enc.rvq())?),
         None => None,
@@ -262,6 +306,11 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     }
     bar.finish_and_clear();
     trainer.save(&args.out)?;
+    if config.task_tokens > 0 {
+        // Execution computes the task tokens with the same frozen encoder: the policy folder
+        // carries its own copy (3.8 MB for the shipped one), so it needs nothing else.
+        copy_skills(&skills, &args.out.join(TASK_ENCODER_DIR))?;
+    }
     let info = PolicyInfo {
         format_version: 1,
         backbone: BackboneKind::EfficientnetMinilm,
@@ -281,8 +330,10 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
             .map(|e| e.path.display().to_string())
             .collect(),
         demo_seeds: corpus.episodes.iter().map(|e| e.seed).collect(),
+        augment_views: args.views,
         train_steps: steps,
         train_wall_s: train_start.elapsed().as_secs_f64(),
+        adapt_wall_s: start.elapsed().as_secs_f64(),
     };
     fiveshot_models::checkpoint::write_atomic(
         &args.out.join(POLICY_INFO_FILE),

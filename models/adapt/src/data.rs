@@ -152,6 +152,8 @@ pub struct Stage2Sampler<'a> {
     corpus: &'a Corpus,
     index: Vec<(usize, usize)>,
     labels: Vec<[u32; 2]>,
+    /// Per episode and view (0 plain): `[samples, queries, width]` Stage I task tokens.
+    task: Option<Vec<Vec<Tensor>>>,
     history: usize,
     actions: Normalizer,
     proprio: Normalizer,
@@ -198,10 +200,27 @@ impl<'a> Stage2Sampler<'a> {
             corpus,
             index,
             labels,
+            task: None,
             history,
             actions,
             proprio,
         })
+    }
+
+    /// Also gives every observation the frozen Stage I task tokens `(f_vl)_t` of each of its
+    /// steps ([`task_tokens`]), in every view.
+    pub fn with_task_tokens(mut self, encoder: &SkillEncoder, device: &Device) -> Result<Self> {
+        let mut all = Vec::with_capacity(self.corpus.episodes.len());
+        for (e, ep) in self.corpus.episodes.iter().enumerate() {
+            let text = self.corpus.text_for(e, device)?;
+            let mut views = Vec::with_capacity(1 + ep.views.len());
+            for tokens in std::iter::once(&ep.vision).chain(&ep.views) {
+                views.push(task_tokens(encoder, tokens, &text)?);
+            }
+            all.push(views);
+        }
+        self.task = Some(all);
+        Ok(self)
     }
 
     pub fn len(&self) -> usize {
@@ -223,30 +242,62 @@ impl<'a> Stage2Sampler<'a> {
         h
     }
 
-    /// The observation history ending at sample `k` of episode `e`: `([L, 2, N, C], [L, P])`.
+    /// The observation history ending at sample `k` of episode `e`: `([L, 2, N, C], [L, P])`,
+    /// the plain view.
     pub fn history_at(&self, e: usize, k: usize, device: &Device) -> Result<(Tensor, Tensor)> {
+        let (v, p, _) = self.history_in_view(e, k, 0, device)?;
+        Ok((v, p))
+    }
+
+    /// As [`Self::history_at`] in view `view` (0: plain, `v > 0`: augmented view `v - 1`).
+    pub fn history_in_view(
+        &self,
+        e: usize,
+        k: usize,
+        view: usize,
+        device: &Device,
+    ) -> Result<(Tensor, Tensor, Option<Tensor>)> {
         let ep = &self.corpus.episodes[e];
+        let tokens = match view {
+            0 => &ep.vision,
+            v => ep.views.get(v - 1).ok_or_else(|| {
+                candle_core::Error::Msg(format!(
+                    "{}: view {v} of {}",
+                    ep.path.display(),
+                    ep.views.len()
+                ))
+            })?,
+        };
+        let task = self.task.as_ref().map(|t| &t[e][view]);
         let mut vision = Vec::with_capacity(self.history);
+        let mut steps = Vec::with_capacity(self.history);
         let mut prop = Vec::with_capacity(self.history * crate::actions::PROPRIO_DIM);
         for j in 0..self.history {
             let idx = (k + j + 1).saturating_sub(self.history);
-            vision.push(ep.vision.get(idx)?);
+            vision.push(tokens.get(idx)?);
+            if let Some(t) = task {
+                steps.push(t.get(idx)?);
+            }
             prop.extend(self.proprio.normalize(&ep.proprio[idx]));
         }
         Ok((
             Tensor::stack(&vision, 0)?,
             Tensor::from_vec(prop, (self.history, crate::actions::PROPRIO_DIM), device)?,
+            task.map(|_| Tensor::stack(&steps, 0)).transpose()?,
         ))
     }
 
-    pub fn batch_of(&self, picks: &[usize], device: &Device) -> Result<PolicyBatch> {
+    /// The samples `picks` (index, view), see [`Self::history_in_view`].
+    pub fn batch_of(&self, picks: &[(usize, usize)], device: &Device) -> Result<PolicyBatch> {
         let (mut vis, mut prop, mut text, mut act, mut lab) =
             (vec![], vec![], vec![], vec![], vec![]);
-        for &i in picks {
+        let mut task = vec![];
+        for &(i, view) in picks {
             let (e, k) = self.index[i];
-            let (v, p) = self.history_at(e, k, device)?;
+            let (v, p, t) = self.history_in_view(e, k, view, device)?;
             vis.push(v);
             prop.push(p);
+            task.extend(t);
             text.push(self.corpus.text_for(e, device)?);
             act.push(chunk_tensor(
                 &self.corpus.episodes[e].actions[k],
@@ -260,16 +311,45 @@ impl<'a> Stage2Sampler<'a> {
                 vision: Tensor::stack(&vis, 0)?,
                 text: Tensor::stack(&text, 0)?,
                 proprio: Tensor::stack(&prop, 0)?,
+                task: self
+                    .task
+                    .is_some()
+                    .then(|| Tensor::stack(&task, 0))
+                    .transpose()?,
             },
             actions: Tensor::stack(&act, 0)?,
             labels: Tensor::from_vec(lab, (picks.len(), 2), device)?,
         })
     }
 
+    /// `b` random samples, each in a random one of its episode's views (the whole history in
+    /// the same view).
     pub fn batch(&self, b: usize, rng: &mut ChaCha8Rng, device: &Device) -> Result<PolicyBatch> {
-        let picks: Vec<usize> = (0..b)
-            .map(|_| rng.random_range(0..self.index.len()))
+        let picks: Vec<(usize, usize)> = (0..b)
+            .map(|_| {
+                let i = rng.random_range(0..self.index.len());
+                let views = self.corpus.episodes[self.index[i].0].views.len();
+                (i, rng.random_range(0..=views))
+            })
             .collect();
         self.batch_of(&picks, device)
     }
+}
+
+/// The frozen Stage I task-aware encoder's `(f_vl)_t` for frames `[n, 2, tokens, dim]` (both
+/// cameras, as in pretraining) and one instruction embedding `[text_dim]`:
+/// `[n, queries, width]`. Training and execution both call this.
+pub fn task_tokens(encoder: &SkillEncoder, vision: &Tensor, text: &Tensor) -> Result<Tensor> {
+    let (n, cams, t, d) = vision.dims4()?;
+    let mut out = Vec::new();
+    for start in (0..n).step_by(256) {
+        let len = (n - start).min(256);
+        let frames = vision.narrow(0, start, len)?.reshape((len, cams * t, d))?;
+        let text = text.unsqueeze(0)?.broadcast_as((len, text.dim(0)?))?;
+        let (fused, _) = encoder
+            .task_encoder()
+            .forward(&frames, &text.contiguous()?)?;
+        out.push(fused);
+    }
+    Tensor::cat(&out, 0)
 }

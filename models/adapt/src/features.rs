@@ -6,6 +6,11 @@
 //! re-encoding the same frames every epoch. The cache is one safetensors file per episode and
 //! backbone, named by the episode's file name, size and modification time, so a re-recorded or
 //! recovered episode is encoded again.
+//!
+//! Five demonstrations are five exact trajectories, so adaptation also caches a few augmented
+//! views of every frame ([`Augment`]: a random shift of a few pixels with edge replication, as
+//! DrQ and BAKU do, and a small brightness and contrast change), each encoded once like the
+//! plain view. The training sampler picks one view per sample.
 
 use std::path::{Path, PathBuf};
 
@@ -13,7 +18,37 @@ use candle_core::{DType, Device, Tensor};
 use fiveshot_backbones::{Fit, RgbFrame, VisionBackbone, frames_to_tensor};
 use fiveshot_recordings::dataset::Episode;
 
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
 use crate::actions::{ACTION_DIM, PROPRIO_DIM, encode_action, pose_from_array, proprio};
+
+/// Augmented views cached beside the plain one.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Augment {
+    /// Number of augmented views (0: none).
+    pub views: usize,
+    /// Largest shift, in pixels of the backbone's input (edges replicated).
+    pub shift_px: usize,
+    /// Largest relative change of brightness and of contrast.
+    pub color: f32,
+}
+
+impl Augment {
+    pub const NONE: Augment = Augment {
+        views: 0,
+        shift_px: 0,
+        color: 0.0,
+    };
+
+    /// What `fiveshot adapt` uses: 4 views, shifts up to 4 px of the 96 px input (DrQ's 4 of
+    /// 84), brightness and contrast within 10%.
+    pub const ADAPT: Augment = Augment {
+        views: 4,
+        shift_px: 4,
+        color: 0.1,
+    };
+}
 
 /// One episode, encoded.
 #[derive(Debug, Clone)]
@@ -24,6 +59,8 @@ pub struct EpisodeFeatures {
     pub seed: u64,
     /// `[samples, 2 (front, wrist), tokens, dim]`.
     pub vision: Tensor,
+    /// Augmented views, each shaped like `vision` (empty without augmentation).
+    pub views: Vec<Tensor>,
     /// Per sample.
     pub proprio: Vec<[f64; PROPRIO_DIM]>,
     /// Per sample: `horizon` relative action steps and whether each is inside the episode.
@@ -66,6 +103,18 @@ pub fn encode_frames(
     batch: usize,
     device: &Device,
 ) -> Result<Tensor, FeatureError> {
+    encode_view(episode, backbone, batch, None, device)
+}
+
+/// One augmented view: `rng` draws every frame's shift and colour change.
+fn encode_view(
+    episode: &Episode,
+    backbone: &dyn VisionBackbone,
+    batch: usize,
+    augment: Option<(Augment, &mut ChaCha8Rng)>,
+    device: &Device,
+) -> Result<Tensor, FeatureError> {
+    let mut augment = augment;
     let candle = |source| FeatureError::Candle {
         path: episode.path.clone(),
         source,
@@ -88,13 +137,53 @@ pub fn encode_frames(
     }
     let mut out = Vec::new();
     for chunk in frames.chunks(batch.max(2)) {
-        let x =
+        let mut x =
             frames_to_tensor(chunk, backbone.input_size(), Fit::Stretch, device).map_err(candle)?;
+        if let Some((aug, rng)) = augment.as_mut() {
+            x = augment_images(&x, *aug, rng).map_err(candle)?;
+        }
         out.push(backbone.encode(&x).map_err(candle)?);
     }
     let tokens = Tensor::cat(&out, 0).map_err(candle)?;
     let (n, t, c) = tokens.dims3().map_err(candle)?;
     tokens.reshape((n / 2, 2, t, c)).map_err(candle)
+}
+
+/// Shifts every image of `[B, 3, S, S]` (0..1) by up to `shift_px` with edge replication and
+/// scales its brightness and contrast by up to `color`.
+pub fn augment_images(
+    x: &Tensor,
+    aug: Augment,
+    rng: &mut ChaCha8Rng,
+) -> candle_core::Result<Tensor> {
+    let (b, _, h, w) = x.dims4()?;
+    let s = aug.shift_px;
+    let padded = if s > 0 {
+        x.pad_with_same(2, s, s)?.pad_with_same(3, s, s)?
+    } else {
+        x.clone()
+    };
+    let mut out = Vec::with_capacity(b);
+    for i in 0..b {
+        let (dy, dx) = (rng.random_range(0..=2 * s), rng.random_range(0..=2 * s));
+        let img = padded.get(i)?.narrow(1, dy, h)?.narrow(2, dx, w)?;
+        let (bright, contrast) = if aug.color > 0.0 {
+            (
+                rng.random_range(-aug.color..aug.color),
+                1.0 + rng.random_range(-aug.color..aug.color),
+            )
+        } else {
+            (0.0, 1.0)
+        };
+        // Contrast about the image mean, then brightness.
+        let mean = img.mean_all()?.to_scalar::<f32>()?;
+        let img = img.affine(
+            f64::from(contrast),
+            f64::from(mean * (1.0 - contrast) + bright),
+        )?;
+        out.push(img.clamp(0f32, 1f32)?);
+    }
+    Tensor::stack(&out, 0)
 }
 
 /// Proprioception, actions and the TCP of every sample.
@@ -132,6 +221,7 @@ fn cache_path(
     cache_dir: &Path,
     episode: &Path,
     backbone: &dyn VisionBackbone,
+    view: &str,
 ) -> Result<PathBuf, FeatureError> {
     let meta = std::fs::metadata(episode).map_err(|source| FeatureError::Io {
         path: episode.into(),
@@ -146,69 +236,42 @@ fn cache_path(
         .file_name()
         .map_or_else(|| "episode".into(), |n| n.to_string_lossy().into_owned());
     Ok(cache_dir.join(format!(
-        "{stem}.{}-{}px.{}-{mtime}.safetensors",
+        "{stem}.{}-{}px.{}-{mtime}{view}.safetensors",
         backbone.name(),
         backbone.input_size(),
         meta.len()
     )))
 }
 
-/// Encodes an episode, reading and writing the token cache in `cache_dir` when given.
+/// Encodes an episode, reading and writing the token cache in `cache_dir` when given, with
+/// `augment.views` augmented views besides the plain one (drawn from the episode's seed, so
+/// they are the same on every run).
 pub fn episode_features(
     episode: &Episode,
     backbone: &dyn VisionBackbone,
     cache_dir: Option<&Path>,
+    augment: Augment,
     device: &Device,
 ) -> Result<EpisodeFeatures, FeatureError> {
-    let expected = (
-        episode.samples.len(),
-        2,
-        backbone.num_tokens(),
-        backbone.token_dim(),
-    );
-    let cached = match cache_dir {
-        Some(dir) => Some(cache_path(dir, &episode.path, backbone)?),
-        None => None,
-    };
-    let from_cache = cached.as_ref().filter(|p| p.exists()).and_then(|p| {
-        candle_core::safetensors::load(p, device)
-            .ok()
-            .and_then(|mut m| m.remove("vision"))
-            .filter(|t| t.dims4().ok() == Some(expected))
-    });
-    let vision = match from_cache {
-        Some(t) => t,
-        None => {
-            let t = encode_frames(episode, backbone, 32, device)?
-                .to_dtype(DType::F32)
-                .map_err(|source| FeatureError::Candle {
-                    path: episode.path.clone(),
-                    source,
-                })?;
-            if let Some(p) = &cached {
-                if let Some(dir) = p.parent() {
-                    std::fs::create_dir_all(dir).map_err(|source| FeatureError::Io {
-                        path: dir.into(),
-                        source,
-                    })?;
-                }
-                let tmp = p.with_extension("tmp");
-                candle_core::safetensors::save(
-                    &std::collections::HashMap::from([("vision".to_string(), t.clone())]),
-                    &tmp,
-                )
-                .map_err(|source| FeatureError::Candle {
-                    path: tmp.clone(),
-                    source,
-                })?;
-                std::fs::rename(&tmp, p).map_err(|source| FeatureError::Io {
-                    path: p.clone(),
-                    source,
-                })?;
-            }
-            t
-        }
-    };
+    let vision = cached_view(episode, backbone, cache_dir, "", device, |dev| {
+        encode_view(episode, backbone, 32, None, dev)
+    })?;
+    let mut rng = ChaCha8Rng::seed_from_u64(episode.meta.seed ^ 0x5eed_a06e);
+    let mut views = Vec::with_capacity(augment.views);
+    for v in 0..augment.views {
+        // Every view's draws are consumed even when it is cached, so view v does not depend on
+        // which others were.
+        let mut view_rng = ChaCha8Rng::seed_from_u64(rng.random());
+        let tag = format!(".view{v}-s{}-c{}", augment.shift_px, augment.color);
+        views.push(cached_view(
+            episode,
+            backbone,
+            cache_dir,
+            &tag,
+            device,
+            |dev| encode_view(episode, backbone, 32, Some((augment, &mut view_rng)), dev),
+        )?);
+    }
     let State {
         proprio,
         actions,
@@ -221,9 +284,143 @@ pub fn episode_features(
         instruction: episode.meta.instruction.clone(),
         seed: episode.meta.seed,
         vision,
+        views,
         proprio,
         actions,
         action_valid,
         tcp,
     })
+}
+
+/// One view's tokens from the cache, or encoded (and cached) by `encode`.
+fn cached_view(
+    episode: &Episode,
+    backbone: &dyn VisionBackbone,
+    cache_dir: Option<&Path>,
+    view: &str,
+    device: &Device,
+    encode: impl FnOnce(&Device) -> Result<Tensor, FeatureError>,
+) -> Result<Tensor, FeatureError> {
+    let expected = (
+        episode.samples.len(),
+        2,
+        backbone.num_tokens(),
+        backbone.token_dim(),
+    );
+    let cached = match cache_dir {
+        Some(dir) => Some(cache_path(dir, &episode.path, backbone, view)?),
+        None => None,
+    };
+    let from_cache = cached.as_ref().filter(|p| p.exists()).and_then(|p| {
+        candle_core::safetensors::load(p, device)
+            .ok()
+            .and_then(|mut m| m.remove("vision"))
+            .filter(|t| t.dims4().ok() == Some(expected))
+    });
+    if let Some(t) = from_cache {
+        return Ok(t);
+    }
+    let t = encode(device)?
+        .to_dtype(DType::F32)
+        .map_err(|source| FeatureError::Candle {
+            path: episode.path.clone(),
+            source,
+        })?;
+    if let Some(p) = &cached {
+        if let Some(dir) = p.parent() {
+            std::fs::create_dir_all(dir).map_err(|source| FeatureError::Io {
+                path: dir.into(),
+                source,
+            })?;
+        }
+        let tmp = p.with_extension("tmp");
+        candle_core::safetensors::save(
+            &std::collections::HashMap::from([("vision".to_string(), t.clone())]),
+            &tmp,
+        )
+        .map_err(|source| FeatureError::Candle {
+            path: tmp.clone(),
+            source,
+        })?;
+        std::fs::rename(&tmp, p).map_err(|source| FeatureError::Io {
+            path: p.clone(),
+            source,
+        })?;
+    }
+    Ok(t)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ramp(b: usize, s: usize) -> Tensor {
+        let v: Vec<f32> = (0..b * 3 * s * s)
+            .map(|i| (i % (s * s)) as f32 / (s * s) as f32)
+            .collect();
+        Tensor::from_vec(v, (b, 3, s, s), &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn no_shift_no_colour_is_the_identity() {
+        let x = ramp(2, 8);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let y = augment_images(&x, Augment::NONE, &mut rng).unwrap();
+        let d = (x - y).unwrap().abs().unwrap().max_all().unwrap();
+        assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0);
+    }
+
+    #[test]
+    fn shifts_move_pixels_and_stay_in_range() {
+        let x = ramp(8, 16);
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let aug = Augment {
+            views: 1,
+            shift_px: 3,
+            color: 0.0,
+        };
+        let y = augment_images(&x, aug, &mut rng).unwrap();
+        assert_eq!(y.dims4().unwrap(), (8, 3, 16, 16));
+        let (lo, hi) = (
+            y.min_all().unwrap().to_scalar::<f32>().unwrap(),
+            y.max_all().unwrap().to_scalar::<f32>().unwrap(),
+        );
+        assert!(
+            (0.0..=1.0).contains(&lo) && (0.0..=1.0).contains(&hi),
+            "{lo} {hi}"
+        );
+        // At least one of eight images moved (the chance that none did is (1/49)^8).
+        let moved = (0..8).any(|i| {
+            let d = (x.get(i).unwrap() - y.get(i).unwrap())
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            d > 0.0
+        });
+        assert!(moved);
+        // A shifted image is the original moved by whole pixels: its interior holds values of
+        // the ramp, row steps of 1/S^2 * S.
+        let row = y.get(0).unwrap().get(0).unwrap().to_vec2::<f32>().unwrap();
+        let step = row[8][4] - row[7][4];
+        assert!(step == 0.0 || (step - 16.0 / 256.0).abs() < 1e-6, "{step}");
+    }
+
+    #[test]
+    fn colour_changes_keep_the_range() {
+        let x = ramp(4, 8);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let aug = Augment {
+            views: 1,
+            shift_px: 0,
+            color: 0.1,
+        };
+        let y = augment_images(&x, aug, &mut rng).unwrap();
+        let d = (&x - &y).unwrap().abs().unwrap().max_all().unwrap();
+        let d = d.to_scalar::<f32>().unwrap();
+        assert!(d > 0.0 && d < 0.25, "{d}");
+    }
 }

@@ -11,7 +11,7 @@ use fiveshot_recordings::dataset::{Dataset, DatasetConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::data::Corpus;
-use crate::features::episode_features;
+use crate::features::{Augment, episode_features};
 
 /// Samples at the reader's default rate and horizon, frames at their recorded size (the
 /// backbone resizes them).
@@ -33,17 +33,19 @@ pub fn load_dataset(paths: &[PathBuf], what: &str) -> anyhow::Result<Dataset> {
     Ok(dataset)
 }
 
-/// The dataset encoded with the embedded backbones, which are returned for the model shapes.
+/// The dataset encoded with the embedded backbones (and `augment`'s views), which are returned
+/// for the model shapes.
 pub fn encode(
     dataset: &Dataset,
     cache: &Path,
+    augment: Augment,
     device: &Device,
 ) -> anyhow::Result<(Corpus, EfficientNetLite0, MiniLm)> {
     let (vision, text) = DefaultWeights::find(None)?.load(device)?;
     let bar = progress(dataset.episodes.len() as u64, "episodes encoded");
     let mut episodes = Vec::with_capacity(dataset.episodes.len());
     for ep in &dataset.episodes {
-        episodes.push(episode_features(ep, &vision, Some(cache), device)?);
+        episodes.push(episode_features(ep, &vision, Some(cache), augment, device)?);
         bar.inc(1);
     }
     bar.finish_and_clear();

@@ -69,8 +69,12 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
     let device = Device::Cpu;
     let dataset_cfg = crate::load::dataset_config();
     let dataset = crate::load::load_dataset(&args.corpus, "the corpus")?;
-    let (corpus, vision, text) =
-        crate::load::encode(&dataset, &args.out.join("features"), &device)?;
+    let (corpus, vision, text) = crate::load::encode(
+        &dataset,
+        &args.out.join("features"),
+        crate::features::Augment::NONE,
+        &device,
+    )?;
     let (action_norm, _) = corpus.fit_normalizers().map_err(anyhow::Error::msg)?;
     let mut config = Stage1Config::new(
         vision.token_dim(),

@@ -20,6 +20,7 @@ use candle_core::{Device, Tensor};
 use fiveshot_backbones::{
     DefaultWeights, EfficientNetLite0, Fit, RgbFrame, VisionBackbone, frames_to_tensor,
 };
+use fiveshot_models::stage1::SkillEncoder;
 use fiveshot_models::stage2::{Observation, Stage2};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::SeedableRng;
@@ -61,8 +62,11 @@ pub struct PolicyRunner {
     info: PolicyInfo,
     model: Stage2,
     vision: EfficientNetLite0,
+    /// The frozen Stage I encoder of the policy's task tokens (the folder's `skills/`).
+    task_encoder: Option<SkillEncoder>,
     text: Tensor,
-    history: VecDeque<(Tensor, Vec<f32>)>,
+    /// Backbone tokens, task tokens (if any) and normalised proprio of the last `L` samples.
+    history: VecDeque<(Tensor, Option<Tensor>, Vec<f32>)>,
     rng: ChaCha8Rng,
     device: Device,
 }
@@ -107,11 +111,35 @@ impl PolicyRunner {
                 c.text_dim
             );
         }
+        let task_encoder = if c.task_tokens > 0 {
+            let skills = dir.join(crate::adapt::TASK_ENCODER_DIR);
+            let enc = SkillEncoder::load(&skills, &device).with_context(|| {
+                format!(
+                    "loading the policy's Stage I task encoder from {}",
+                    skills.display()
+                )
+            })?;
+            let e = enc.config();
+            if e.queries != c.task_tokens || e.width != c.task_dim {
+                bail!(
+                    "{}: the policy expects {} task tokens of width {}, the encoder gives {} of {}",
+                    skills.display(),
+                    c.task_tokens,
+                    c.task_dim,
+                    e.queries,
+                    e.width
+                );
+            }
+            Some(enc)
+        } else {
+            None
+        };
         let text = Tensor::new(info.instruction_embedding.as_slice(), &device)?.unsqueeze(0)?;
         Ok(Self {
             info,
             model,
             vision,
+            task_encoder,
             text,
             history: VecDeque::new(),
             rng: ChaCha8Rng::seed_from_u64(seed),
@@ -148,6 +176,13 @@ impl PolicyRunner {
             &self.device,
         )?;
         let tokens = self.vision.encode(&x)?;
+        let task = match &self.task_encoder {
+            Some(enc) => Some(
+                crate::data::task_tokens(enc, &tokens.unsqueeze(0)?, &self.text.squeeze(0)?)?
+                    .squeeze(0)?,
+            ),
+            None => None,
+        };
         let p = self
             .info
             .proprio
@@ -155,19 +190,28 @@ impl PolicyRunner {
         let history = self.model.config().history;
         while self.history.len() < history {
             // Before the episode has `L` samples the first one repeats, as in training.
-            self.history.push_back((tokens.clone(), p.clone()));
+            self.history
+                .push_back((tokens.clone(), task.clone(), p.clone()));
         }
-        self.history.push_back((tokens, p));
+        self.history.push_back((tokens, task, p));
         while self.history.len() > history {
             self.history.pop_front();
         }
-        let vision: Vec<Tensor> = self.history.iter().map(|(t, _)| t.clone()).collect();
-        let prop: Vec<f32> = self.history.iter().flat_map(|(_, p)| p.clone()).collect();
+        let vision: Vec<Tensor> = self.history.iter().map(|(t, _, _)| t.clone()).collect();
+        let task: Option<Vec<Tensor>> = self.history.iter().map(|(_, t, _)| t.clone()).collect();
+        let prop: Vec<f32> = self
+            .history
+            .iter()
+            .flat_map(|(_, _, p)| p.clone())
+            .collect();
         let pdim = self.model.config().proprio_dim;
         let observation = Observation {
             vision: Tensor::stack(&vision, 0)?.unsqueeze(0)?,
             text: self.text.clone(),
             proprio: Tensor::from_vec(prop, (1, history, pdim), &self.device)?,
+            task: task
+                .map(|t| Tensor::stack(&t, 0)?.unsqueeze(0))
+                .transpose()?,
         };
         let (chunk, skill) = self.model.act(&observation, &mut self.rng)?;
         let rows: Vec<Vec<f32>> = chunk.squeeze(0)?.to_vec2()?;

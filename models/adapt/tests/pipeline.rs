@@ -9,7 +9,7 @@ use std::sync::atomic::AtomicBool;
 use candle_core::Device;
 use fiveshot_adapt::actions::{ACTION_DIM, PROPRIO_DIM};
 use fiveshot_adapt::data::{Corpus, Stage1Sampler, Stage2Sampler};
-use fiveshot_adapt::features::episode_features;
+use fiveshot_adapt::features::{Augment, episode_features};
 use fiveshot_backbones::{DefaultWeights, TextEncoder, VisionBackbone};
 use fiveshot_corpus::{CorpusArgs, generate};
 use fiveshot_models::stage1::{Stage1Config, Stage1Trainer};
@@ -44,7 +44,7 @@ fn corpus_to_features_to_stage1_labels_to_stage2() {
     let (vision, text) = weights.load(&dev).unwrap();
     let cache = dir.path().join("cache");
     let ep = &dataset.episodes[0];
-    let features = episode_features(ep, &vision, Some(&cache), &dev).unwrap();
+    let features = episode_features(ep, &vision, Some(&cache), Augment::NONE, &dev).unwrap();
     let n = ep.samples.len();
     assert!(n > 20, "{n} samples");
     assert_eq!(
@@ -54,7 +54,7 @@ fn corpus_to_features_to_stage1_labels_to_stage2() {
     assert_eq!(features.actions[0].len(), cfg.horizon);
     // The cache answers the second time with the same tokens.
     assert_eq!(std::fs::read_dir(&cache).unwrap().count(), 1);
-    let again = episode_features(ep, &vision, Some(&cache), &dev).unwrap();
+    let again = episode_features(ep, &vision, Some(&cache), Augment::NONE, &dev).unwrap();
     let diff = (&again.vision - &features.vision)
         .unwrap()
         .abs()
@@ -119,6 +119,8 @@ fn corpus_to_features_to_stage1_labels_to_stage2() {
         s1.rvq.dim,
     );
     s2.horizon = cfg.horizon;
+    s2.task_tokens = s1.queries;
+    s2.task_dim = s1.width;
     let sampler2 = Stage2Sampler::new(
         &corpus,
         Some(trainer.model()),
@@ -127,6 +129,8 @@ fn corpus_to_features_to_stage1_labels_to_stage2() {
         proprio_norm,
         &dev,
     )
+    .unwrap()
+    .with_task_tokens(trainer.model(), &dev)
     .unwrap();
     assert_eq!(sampler2.len(), n);
     assert_eq!(sampler2.label_histogram(16).iter().sum::<usize>(), n);
@@ -197,6 +201,8 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         skill_source: SkillSource::Prior,
         seed: 0,
         cache: None,
+        views: 1,
+        no_task_tokens: false,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt).unwrap();
     assert_eq!(summary.steps, 4);

@@ -8,7 +8,7 @@ use std::sync::atomic::AtomicBool;
 
 use candle_core::{Device, Tensor};
 use fiveshot_adapt::adapt::shipped_skills;
-use fiveshot_adapt::features::episode_features;
+use fiveshot_adapt::features::{Augment, episode_features};
 use fiveshot_backbones::{DefaultWeights, TextEncoder, VisionBackbone};
 use fiveshot_corpus::{CorpusArgs, generate};
 use fiveshot_models::stage1::SkillEncoder;
@@ -54,7 +54,7 @@ fn shipped_skills_load_and_label_real_episodes() {
     assert_eq!(dataset.episodes.len(), 2);
     let mut sequences = Vec::new();
     for ep in &dataset.episodes {
-        let f = episode_features(ep, &vision, None, &dev).unwrap();
+        let f = episode_features(ep, &vision, None, Augment::NONE, &dev).unwrap();
         let n = f.len();
         let emb = text.embed(&[f.instruction.as_str()]).unwrap();
         let now: Vec<Tensor> = (0..n)

@@ -103,70 +103,107 @@ fn main() -> anyhow::Result<()> {
         let mut reports: Vec<Vec<EvalReport>> = vec![Vec::new(); o.methods.len()];
         // Seed-major, so an interrupted run still has every method for the seeds it finished;
         // finished runs (same step budget) are reused, so running the same command again
-        // continues where it stopped.
+        // continues where it stopped. The section is rewritten after every seed.
         for seed in 0..o.seeds {
             for (m, method) in o.methods.iter().enumerate() {
-                let policy = dir.join(format!("policy-{task}-{method}-{seed}"));
-                let eval_json = dir.join(format!("eval-{task}-{method}-{seed}.json"));
-                let done = fiveshot_adapt::adapt::PolicyInfo::load(&policy)
-                    .is_ok_and(|info| info.train_steps == o.steps);
-                if !done {
-                    let _ = std::fs::remove_file(&eval_json);
-                    let t = Instant::now();
-                    fiveshot_adapt::adapt::run(&AdaptArgs {
-                        demos: files.clone(),
-                        out: policy.clone(),
-                        skills: None,
-                        bc: method == "bc",
-                        minutes: 120.0,
-                        max_steps: o.steps,
-                        batch: 32,
-                        lr: 3e-4,
-                        skill_source: SkillSource::Prior,
-                        seed,
-                        cache: Some(dir.join("cache")),
-                    })?;
-                    println!(
-                        "{task} {method} seed {seed}: adapted in {:.0} s",
-                        t.elapsed().as_secs_f64()
-                    );
-                }
-                if let Ok(info) = fiveshot_adapt::adapt::PolicyInfo::load(&policy) {
-                    adapt_s.push(info.train_wall_s);
-                }
-                let r: EvalReport = match std::fs::read_to_string(&eval_json)
-                    .ok()
-                    .and_then(|t| serde_json::from_str(&t).ok())
-                {
-                    Some(r) => r,
-                    None => {
-                        let eval = EvalArgs {
-                            policy: policy.clone(),
-                            task: Some(task.clone()),
-                            rollouts: o.rollouts,
-                            seed: EVAL_SEED_BASE,
-                            aggregation: 0.01,
-                            on_demo_seeds: false,
-                            json: true,
-                            out: None,
-                            tasks: Default::default(),
-                        };
-                        let r = fiveshot_execute::eval::evaluate(&eval, |_| {})?;
-                        std::fs::write(&eval_json, serde_json::to_string_pretty(&r)?)?;
-                        r
-                    }
-                };
-                println!(
-                    "{task} {method} seed {seed}: {}/{} (eval {:.0} s)",
-                    r.successes,
-                    r.rollouts.len(),
-                    r.wall_s
-                );
+                let r = run_one(&o, &dir, &files, task, method, seed, &mut adapt_s)?;
                 inference_ms.push(r.inference_ms_p50);
                 reports[m].push(r);
             }
+            let mut current = rows.clone();
+            current.extend(task_rows(task, &o.methods, &reports));
+            let progress = Progress {
+                rows: &current,
+                task,
+                seeds_done: seed + 1,
+                adapt_s: &adapt_s,
+                inference_ms: &inference_ms,
+                minutes: start.elapsed().as_secs_f64() / 60.0,
+            };
+            write_results(&o, &progress)?;
         }
-        for (method, reports) in o.methods.iter().zip(&reports) {
+        rows.extend(task_rows(task, &o.methods, &reports));
+    }
+    Ok(())
+}
+
+/// Adapts (unless a finished run with the same budget exists) and evaluates one run.
+fn run_one(
+    o: &Options,
+    dir: &Path,
+    files: &[PathBuf],
+    task: &str,
+    method: &str,
+    seed: u64,
+    adapt_s: &mut Vec<(f64, f64)>,
+) -> anyhow::Result<EvalReport> {
+    let policy = dir.join(format!("policy-{task}-{method}-{seed}"));
+    let eval_json = dir.join(format!("eval-{task}-{method}-{seed}.json"));
+    let done = fiveshot_adapt::adapt::PolicyInfo::load(&policy)
+        .is_ok_and(|info| info.train_steps == o.steps);
+    if !done {
+        let _ = std::fs::remove_file(&eval_json);
+        let t = Instant::now();
+        fiveshot_adapt::adapt::run(&AdaptArgs {
+            demos: files.to_vec(),
+            out: policy.clone(),
+            skills: None,
+            bc: method == "bc",
+            minutes: 120.0,
+            max_steps: o.steps,
+            batch: 32,
+            lr: 3e-4,
+            skill_source: SkillSource::Prior,
+            seed,
+            cache: Some(dir.join("cache")),
+            views: fiveshot_adapt::features::Augment::ADAPT.views,
+            no_task_tokens: method == "boost-no-task-tokens",
+        })?;
+        println!(
+            "{task} {method} seed {seed}: adapted in {:.0} s",
+            t.elapsed().as_secs_f64()
+        );
+    }
+    if let Ok(info) = fiveshot_adapt::adapt::PolicyInfo::load(&policy) {
+        adapt_s.push((info.train_wall_s, info.adapt_wall_s));
+    }
+    let r: EvalReport = match std::fs::read_to_string(&eval_json)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+    {
+        Some(r) => r,
+        None => {
+            let eval = EvalArgs {
+                policy: policy.clone(),
+                task: Some(task.to_owned()),
+                rollouts: o.rollouts,
+                seed: EVAL_SEED_BASE,
+                aggregation: 0.01,
+                on_demo_seeds: false,
+                json: true,
+                out: None,
+                tasks: Default::default(),
+            };
+            let r = fiveshot_execute::eval::evaluate(&eval, |_| {})?;
+            std::fs::write(&eval_json, serde_json::to_string_pretty(&r)?)?;
+            r
+        }
+    };
+    println!(
+        "{task} {method} seed {seed}: {}/{} (eval {:.0} s)",
+        r.successes,
+        r.rollouts.len(),
+        r.wall_s
+    );
+    Ok(r)
+}
+
+/// One table row per method of `task`.
+fn task_rows(task: &str, methods: &[String], reports: &[Vec<EvalReport>]) -> Vec<String> {
+    methods
+        .iter()
+        .zip(reports)
+        .map(|(method, reports)| {
             let k: usize = reports.iter().map(|r| r.successes).sum();
             let n: usize = reports.iter().map(|r| r.rollouts.len()).sum();
             let per_seed: Vec<String> = reports
@@ -174,32 +211,58 @@ fn main() -> anyhow::Result<()> {
                 .map(|r| format!("{}/{}", r.successes, r.rollouts.len()))
                 .collect();
             let ci = wilson95(k, n);
-            rows.push(format!(
+            format!(
                 "| {task} | {method} | {:.0}% | {:.0}-{:.0}% | {} |",
                 100.0 * k as f64 / n.max(1) as f64,
                 100.0 * ci[0],
                 100.0 * ci[1],
                 per_seed.join(", ")
-            ));
-        }
-    }
-    let mut adapt_sorted = adapt_s.clone();
+            )
+        })
+        .collect()
+}
+
+struct Progress<'a> {
+    rows: &'a [String],
+    /// The task in progress and how many of its training seeds are done.
+    task: &'a str,
+    seeds_done: u64,
+    /// (training, whole adapt) wall time of every run, s.
+    adapt_s: &'a [(f64, f64)],
+    inference_ms: &'a [f64],
+    minutes: f64,
+}
+
+fn write_results(o: &Options, p: &Progress<'_>) -> anyhow::Result<()> {
+    let mut train_sorted: Vec<f64> = p.adapt_s.iter().map(|a| a.0).collect();
+    train_sorted.sort_by(f64::total_cmp);
+    let mut adapt_sorted: Vec<f64> = p.adapt_s.iter().map(|a| a.1).collect();
     adapt_sorted.sort_by(f64::total_cmp);
-    let mut inf_sorted = inference_ms.clone();
+    let mut inf_sorted = p.inference_ms.to_vec();
     inf_sorted.sort_by(f64::total_cmp);
     let args: Vec<String> = std::env::args()
         .skip(1)
         .filter(|a| a != "--bench")
         .collect();
+    let last_task = o.tasks.last().map(String::as_str) == Some(p.task);
+    let progress = if last_task && p.seeds_done == o.seeds {
+        String::new()
+    } else {
+        format!(
+            " **In progress**: {} of {} training seeds of `{}` done; the command continues it.",
+            p.seeds_done, o.seeds, p.task
+        )
+    };
     let body = format!(
         "Command: `cargo bench --profile dev -p fiveshot-execute --bench results -- {}`\n\n\
          Machine: {}. Five demonstrations per task (corpus seeds 1,000,000-1,000,004), \
          {} training seeds x {} evaluation rollouts (seeds {EVAL_SEED_BASE}-{}), {} Stage II \
-         steps (batch 32) for every method; {:.0} min this invocation (runs already finished are reused).\n\n\
+         steps (batch 32) for every method; {:.0} min this invocation (runs already finished are reused).{progress}\n\n\
          | task | method | success | 95% CI (Wilson, pooled) | per training seed |\n|---|---|---|---|---|\n{}\n\n\
-         Stage II training wall time (median of runs; the machine was also running the \
-         evaluations' builds at times): {:.0} s. \
-         Policy inference per step (backbone on both cameras + prior + policy, median of rollout medians): \
+         Adaptation wall time (median of runs): {:.0} s of Stage II training, {:.0} s for the \
+         whole `adapt` including encoding the demonstrations and their augmented views. \
+         Policy inference per step (backbone on both cameras + task tokens + prior + policy, \
+         median of rollout medians; the evaluation simulates and renders in the same process): \
          {:.1} ms = {:.0} Hz.",
         args.join(" "),
         report::machine(),
@@ -207,8 +270,9 @@ fn main() -> anyhow::Result<()> {
         o.rollouts,
         EVAL_SEED_BASE + o.rollouts - 1,
         o.steps,
-        start.elapsed().as_secs_f64() / 60.0,
-        rows.join("\n"),
+        p.minutes,
+        p.rows.join("\n"),
+        report::percentile(&train_sorted, 50.0),
         report::percentile(&adapt_sorted, 50.0),
         report::percentile(&inf_sorted, 50.0),
         1e3 / report::percentile(&inf_sorted, 50.0),

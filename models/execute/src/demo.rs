@@ -229,6 +229,8 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         skill_source: fiveshot_models::stage2::SkillSource::Prior,
         seed: 0,
         cache: None,
+        views: fiveshot_adapt::features::Augment::ADAPT.views,
+        no_task_tokens: false,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt)?;
     println!(

@@ -66,6 +66,8 @@ fn policy(dir: &Path) -> PathBuf {
         skill_source: SkillSource::Prior,
         seed: 0,
         cache: Some(dir.join("cache")),
+        views: 0,
+        no_task_tokens: false,
     })
     .unwrap();
     policy

@@ -41,6 +41,9 @@ pub fn stage2_config(use_skills: bool, source: SkillSource) -> Stage2Config {
         cameras: 2,
         vision_tokens: 4,
         vision_dim: 16,
+        pool_queries: 2,
+        task_tokens: 2,
+        task_dim: 6,
         text_dim: 8,
         proprio_dim: 5,
         action_dim: 3,
@@ -175,6 +178,9 @@ pub fn policy_batch(cfg: &Stage2Config, b: usize, rng: &mut ChaCha8Rng) -> Polic
             .unwrap(),
             text: Tensor::ones((b, cfg.text_dim), DType::F32, &dev).unwrap(),
             proprio: Tensor::from_vec(proprio, (b, l, cfg.proprio_dim), &dev).unwrap(),
+            task: (cfg.task_tokens > 0).then(|| {
+                Tensor::randn(0f32, 1.0, (b, l, cfg.task_tokens, cfg.task_dim), &dev).unwrap()
+            }),
         },
         actions: Tensor::from_vec(actions, (b, cfg.horizon, cfg.action_dim), &dev).unwrap(),
         labels: Tensor::from_vec(labels, (b, 2), &dev).unwrap(),
