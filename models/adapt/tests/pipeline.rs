@@ -212,7 +212,12 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     );
     let model = Stage2::load(&policy, &Device::Cpu).unwrap();
     assert!(model.config().use_skills);
+    // BooST's task tokens come with their own copy of the Stage I encoder.
+    assert_eq!(model.config().task_tokens, 4);
+    SkillEncoder::load(&policy.join("skills"), &Device::Cpu).unwrap();
     let info = PolicyInfo::load(&policy).unwrap();
+    assert_eq!(info.augment_views, 1);
+    assert!(info.adapt_wall_s >= info.train_wall_s);
     assert_eq!(info.task_id, "press_green_button");
     assert_eq!(info.instruction_embedding.len(), 384);
     assert_eq!(info.skills.as_deref(), Some(skills.as_path()));
@@ -221,12 +226,21 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     adapt.skills = None;
     adapt.out = dir.path().join("bc");
     fiveshot_adapt::adapt::run(&adapt).unwrap();
-    assert!(
-        !Stage2::load(&adapt.out, &Device::Cpu)
-            .unwrap()
-            .config()
-            .use_skills
-    );
+    let bc = Stage2::load(&adapt.out, &Device::Cpu).unwrap();
+    assert!(!bc.config().use_skills);
+    assert_eq!(bc.config().task_tokens, 0, "BC uses nothing from Stage I");
+    assert!(!adapt.out.join("skills").exists());
+
+    // The ablation: BooST without task tokens.
+    adapt.bc = false;
+    adapt.skills = Some(skills.clone());
+    adapt.no_task_tokens = true;
+    adapt.out = dir.path().join("boost-no-task-tokens");
+    fiveshot_adapt::adapt::run(&adapt).unwrap();
+    let plain = Stage2::load(&adapt.out, &Device::Cpu).unwrap();
+    assert!(plain.config().use_skills);
+    assert_eq!(plain.config().task_tokens, 0);
+    adapt.no_task_tokens = false;
 
     adapt.bc = false;
     adapt.skills = Some(dir.path().join("no-such-skills"));

@@ -229,7 +229,9 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         skill_source: fiveshot_models::stage2::SkillSource::Prior,
         seed: 0,
         cache: None,
-        views: fiveshot_adapt::features::Augment::ADAPT.views,
+        // Two augmented views, not four: encoding them costs about 30 s per view here, and the
+        // demo has a 15-minute budget.
+        views: 2,
         no_task_tokens: false,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt)?;
