@@ -56,17 +56,14 @@ pub struct Stage2Config {
     pub vision_dim: usize,
     /// Attention-pooling queries per camera: each is a learned softmax over the camera's spatial
     /// tokens, which carry a learned position embedding, so a query reads *where* as well as
-    /// *what* (a soft keypoint, as spatial-softmax policies do). Older policy folders predate
-    /// the field and used one query.
-    #[serde(default = "one")]
+    /// *what* (a soft keypoint, as spatial-softmax policies do). Policy folders from before
+    /// this field pooled once without positions; loading one fails naming the field.
     pub pool_queries: usize,
     /// Task tokens per step: the frozen Stage I task-aware encoder's `(f_vl)_t` (its
     /// instruction queries over both cameras' tokens, eq. 3), given as [`Observation::task`];
-    /// 0 = none (behaviour cloning, and policy folders that predate them).
-    #[serde(default)]
+    /// 0 = none (behaviour cloning, the `--no-task-tokens` ablation).
     pub task_tokens: usize,
     /// Width of a task token (the Stage I width).
-    #[serde(default)]
     pub task_dim: usize,
     pub text_dim: usize,
     pub proprio_dim: usize,
@@ -189,10 +186,6 @@ impl Stage2Config {
     fn step_tokens(&self) -> usize {
         self.cameras * self.pool_queries + self.task_tokens + 2
     }
-}
-
-fn one() -> usize {
-    1
 }
 
 /// A batch of observation histories.

@@ -6,6 +6,9 @@
 //!     cargo bench --profile dev -p fiveshot-execute --bench results -- \
 //!         [--tasks bowl_red_block,...] [--seeds 3] [--rollouts 20] [--steps 600] [--methods boost,bc]
 //!
+//! Methods: `boost` (the default `fiveshot adapt`), `bc` (`--bc`) and `boost-no-task-tokens`
+//! (`--no-task-tokens`, the ablation).
+//!
 //! Demonstrations: `fiveshot corpus --split eval --episodes-per-task 5` (corpus seeds from
 //! 1,000,000; the expert as `fiveshot teleop --device expert` would record them). Writes the
 //! `results-<tasks>` section of docs/RESULTS.md and every report as JSON under
@@ -92,6 +95,13 @@ fn main() -> anyhow::Result<()> {
         return Ok(());
     }
     let o = options();
+    if let Some(m) = o
+        .methods
+        .iter()
+        .find(|m| !["boost", "bc", "boost-no-task-tokens"].contains(&m.as_str()))
+    {
+        anyhow::bail!("--methods: unknown method `{m}` (boost, bc, boost-no-task-tokens)");
+    }
     let dir = target_dir();
     std::fs::create_dir_all(&dir)?;
     let start = Instant::now();
