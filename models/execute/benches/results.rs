@@ -145,13 +145,16 @@ fn run_one(
     task: &str,
     method: &str,
     seed: u64,
-    adapt_s: &mut Vec<(f64, f64)>,
+    adapt_s: &mut Vec<(String, f64, f64)>,
 ) -> anyhow::Result<EvalReport> {
     let policy = dir.join(format!("policy-{task}-{method}-{seed}"));
     let eval_json = dir.join(format!("eval-{task}-{method}-{seed}.json"));
-    let done = fiveshot_adapt::adapt::PolicyInfo::load(&policy)
-        .is_ok_and(|info| info.train_steps == o.steps);
-    if !done {
+    let finished = fiveshot_adapt::adapt::PolicyInfo::load(&policy)
+        .ok()
+        .filter(|info| info.train_steps == o.steps);
+    let info = if let Some(info) = finished {
+        info
+    } else {
         let _ = std::fs::remove_file(&eval_json);
         let t = Instant::now();
         fiveshot_adapt::adapt::run(&AdaptArgs {
@@ -173,10 +176,9 @@ fn run_one(
             "{task} {method} seed {seed}: adapted in {:.0} s",
             t.elapsed().as_secs_f64()
         );
-    }
-    if let Ok(info) = fiveshot_adapt::adapt::PolicyInfo::load(&policy) {
-        adapt_s.push((info.train_wall_s, info.adapt_wall_s));
-    }
+        fiveshot_adapt::adapt::PolicyInfo::load(&policy)?
+    };
+    adapt_s.push((method.to_owned(), info.train_wall_s, info.adapt_wall_s));
     let r: EvalReport = match std::fs::read_to_string(&eval_json)
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
@@ -237,17 +239,34 @@ struct Progress<'a> {
     /// The task in progress and how many of its training seeds are done.
     task: &'a str,
     seeds_done: u64,
-    /// (training, whole adapt) wall time of every run, s.
-    adapt_s: &'a [(f64, f64)],
+    /// (method, training, whole adapt) wall time of every run, s.
+    adapt_s: &'a [(String, f64, f64)],
     inference_ms: &'a [f64],
     minutes: f64,
 }
 
 fn write_results(o: &Options, p: &Progress<'_>) -> anyhow::Result<()> {
-    let mut train_sorted: Vec<f64> = p.adapt_s.iter().map(|a| a.0).collect();
-    train_sorted.sort_by(f64::total_cmp);
-    let mut adapt_sorted: Vec<f64> = p.adapt_s.iter().map(|a| a.1).collect();
-    adapt_sorted.sort_by(f64::total_cmp);
+    let median = |method: &str, pick: fn(&(String, f64, f64)) -> f64| {
+        let mut v: Vec<f64> = p
+            .adapt_s
+            .iter()
+            .filter(|a| a.0 == method)
+            .map(pick)
+            .collect();
+        v.sort_by(f64::total_cmp);
+        report::percentile(&v, 50.0)
+    };
+    let times: Vec<String> = o
+        .methods
+        .iter()
+        .map(|m| {
+            format!(
+                "{m} {:.0} s training, {:.0} s in all",
+                median(m, |a| a.1),
+                median(m, |a| a.2)
+            )
+        })
+        .collect();
     let mut inf_sorted = p.inference_ms.to_vec();
     inf_sorted.sort_by(f64::total_cmp);
     let args: Vec<String> = std::env::args()
@@ -269,8 +288,8 @@ fn write_results(o: &Options, p: &Progress<'_>) -> anyhow::Result<()> {
          {} training seeds x {} evaluation rollouts (seeds {EVAL_SEED_BASE}-{}), {} Stage II \
          steps (batch 32) for every method; {:.0} min this invocation (runs already finished are reused).{progress}\n\n\
          | task | method | success | 95% CI (Wilson, pooled) | per training seed |\n|---|---|---|---|---|\n{}\n\n\
-         Adaptation wall time (median of runs): {:.0} s of Stage II training, {:.0} s for the \
-         whole `adapt` including encoding the demonstrations and their augmented views. \
+         Adaptation wall time per method (median over training seeds; \"in all\" includes \
+         encoding the demonstrations and their augmented views): {}. \
          Policy inference per step (backbone on both cameras + task tokens + prior + policy, \
          median of rollout medians; the evaluation simulates and renders in the same process): \
          {:.1} ms = {:.0} Hz.",
@@ -282,8 +301,7 @@ fn write_results(o: &Options, p: &Progress<'_>) -> anyhow::Result<()> {
         o.steps,
         p.minutes,
         p.rows.join("\n"),
-        report::percentile(&train_sorted, 50.0),
-        report::percentile(&adapt_sorted, 50.0),
+        times.join("; "),
         report::percentile(&inf_sorted, 50.0),
         1e3 / report::percentile(&inf_sorted, 50.0),
     );
