@@ -176,7 +176,7 @@ fn main() -> anyhow::Result<()> {
     if full {
         let body = format!(
             "## Policy step, end to end (CPU)\n\n`cargo bench --profile dev -p fiveshot-adapt --bench policy_step` on {}.\n\
-             Two 128x128 frames -> {size} px -> EfficientNet-Lite0 ({tokens} tokens x {dim}) -> history 2 -> skill prior -> policy chunk (default Stage II shape, random weights), batch 1, {runs} steps per row.\n\n\
+             Two 128x128 frames -> {size} px -> EfficientNet-Lite0 ({tokens} tokens x {dim}) -> shipped Stage I task tokens (4 x 128) -> history 2 -> skill prior -> policy chunk (default BooST Stage II shape: 4 pooling queries per camera, random weights), batch 1, {runs} steps per row.\n\n\
              | variant | p50 ms | p90 ms | Hz at p50 |\n|---|---|---|---|\n{}\n\nGoal >= 60 Hz with both cameras: {} (best {best_hz:.0} Hz). The backbone is about half of the step \
              (docs/BACKBONES.md: ~14 ms for both frames at 96 px), the two transformers the rest; a second thread per camera \
              does not help, candle's matmuls already use both cores.\n",
