@@ -254,7 +254,7 @@ pub fn episode_features(
     device: &Device,
 ) -> Result<EpisodeFeatures, FeatureError> {
     let vision = cached_view(episode, backbone, cache_dir, "", device, |dev| {
-        encode_view(episode, backbone, 32, None, dev)
+        encode_frames(episode, backbone, 32, dev)
     })?;
     let mut rng = ChaCha8Rng::seed_from_u64(episode.meta.seed ^ 0x5eed_a06e);
     let mut views = Vec::with_capacity(augment.views);
