@@ -244,31 +244,57 @@ impl TemporalEncoder {
     }
 }
 
-/// `D_act(z, (f_vl)_t)`.
+/// `D_act(z, (f_vl)_t)`. Stage II may carry a frozen copy (`Stage2Config::decoder_hidden`).
 #[derive(Debug, Clone)]
-struct ActionDecoder {
+pub struct ActionDecoder {
     context: Linear,
     mlp: Mlp,
     horizon: usize,
     action_dim: usize,
 }
 
+/// The shape of an [`ActionDecoder`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DecoderShape {
+    /// Task-aware queries in `(f_vl)_t` and their width.
+    pub queries: usize,
+    pub width: usize,
+    pub code_dim: usize,
+    pub hidden: usize,
+    pub horizon: usize,
+    pub action_dim: usize,
+}
+
+impl Stage1Config {
+    pub fn decoder_shape(&self) -> DecoderShape {
+        DecoderShape {
+            queries: self.queries,
+            width: self.width,
+            code_dim: self.rvq.dim,
+            hidden: self.hidden,
+            horizon: self.horizon,
+            action_dim: self.action_dim,
+        }
+    }
+}
+
 impl ActionDecoder {
-    fn new(c: &Stage1Config, vb: VarBuilder<'_>) -> Result<Self> {
+    pub fn new(s: DecoderShape, vb: VarBuilder<'_>) -> Result<Self> {
         Ok(Self {
-            context: linear(c.queries * c.width, c.width, vb.pp("context"))?,
+            context: linear(s.queries * s.width, s.width, vb.pp("context"))?,
             mlp: Mlp::new(
-                c.rvq.dim + c.width,
-                c.hidden,
-                c.horizon * c.action_dim,
+                s.code_dim + s.width,
+                s.hidden,
+                s.horizon * s.action_dim,
                 vb.pp("mlp"),
             )?,
-            horizon: c.horizon,
-            action_dim: c.action_dim,
+            horizon: s.horizon,
+            action_dim: s.action_dim,
         })
     }
 
-    fn forward(&self, z: &Tensor, f_vl_now: &Tensor) -> Result<Tensor> {
+    /// `[b, code_dim]` skill and `[b, queries, width]` context -> `[b, horizon, action_dim]`.
+    pub fn forward(&self, z: &Tensor, f_vl_now: &Tensor) -> Result<Tensor> {
         let b = z.dim(0)?;
         let ctx = self.context.forward(&f_vl_now.flatten_from(1)?)?.gelu()?;
         self.mlp
@@ -326,7 +352,7 @@ impl SkillEncoder {
                 c.rvq.dim,
                 vb.pp(groups::ACT),
             )?,
-            decoder: ActionDecoder::new(c, vb.pp(groups::DECODER))?,
+            decoder: ActionDecoder::new(c.decoder_shape(), vb.pp(groups::DECODER))?,
             rvq: ResidualVq::new(&c.rvq, vb.pp(groups::RVQ))?,
         })
     }

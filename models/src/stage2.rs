@@ -15,6 +15,11 @@
 //! Loss: `CE(prior, z^q) + alpha * NLL(policy | sg(z))`, where z is sampled from the prior
 //! ([`SkillSource::Prior`], the paper's choice) or the encoder's label ([`SkillSource::Encoder`],
 //! teacher forcing). `use_skills = false` gives plain behaviour cloning with the same network.
+//!
+//! With `decoder_hidden > 0` the model also carries a frozen copy of the Stage I action decoder
+//! `D_act`, and the policy's mean chunk is `D_act(z, (f_vl)_t)` (mapped from the corpus's action
+//! statistics into the demonstrations') plus the head's output: the policy learns a residual on
+//! what the pretrained decoder already makes of the skill and the scene (docs/MODELS.md).
 
 use candle_core::{D, DType, Device, Module, Result, Tensor};
 use candle_nn::{Embedding, Linear, VarBuilder, embedding, linear};
@@ -23,6 +28,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::nn::{LayerNorm, Mlp, Transformer, mse, param};
+use crate::stage1::{ActionDecoder, DecoderShape};
 
 /// Where the policy's skill comes from during training.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -89,6 +95,12 @@ pub struct Stage2Config {
     pub policy_std: f64,
     /// Weight alpha of the policy NLL.
     pub alpha: f64,
+    /// Hidden width of the frozen copy of Stage I's action decoder `D_act` whose chunk the
+    /// policy head refines (0 = none: the head predicts the chunk alone). Needs skills and the
+    /// task tokens (the decoder reads the current step's `(f_vl)_t`); policy folders from
+    /// before this field have none.
+    #[serde(default)]
+    pub decoder_hidden: usize,
 }
 
 impl Stage2Config {
@@ -127,6 +139,7 @@ impl Stage2Config {
             sampling: SkillSampling::Argmax,
             policy_std: 0.1,
             alpha: 1.0,
+            decoder_hidden: 0,
         }
     }
 
@@ -166,6 +179,12 @@ impl Stage2Config {
             return Err(format!(
                 "task_tokens = {} needs task_dim > 0",
                 self.task_tokens
+            ));
+        }
+        if self.decoder_hidden > 0 && (!self.use_skills || self.task_tokens == 0) {
+            return Err(format!(
+                "decoder_hidden = {} needs skills and task tokens (use_skills = {}, task_tokens = {})",
+                self.decoder_hidden, self.use_skills, self.task_tokens
             ));
         }
         if self.policy_std.is_nan() || self.policy_std <= 0.0 {
@@ -495,6 +514,51 @@ pub mod groups {
     pub const POLICY: &str = "policy";
     /// The frozen Stage I codebooks, copied in so the policy folder is self-contained.
     pub const CODEBOOK: &str = "codebook";
+    /// The frozen copy of Stage I's action decoder (`context.*`, `mlp.*`, as in Stage I's
+    /// `decoder.*`) and the affine map `scale`, `shift` from its normalised action space into
+    /// the policy's.
+    pub const DECODER: &str = "skill_decoder";
+}
+
+/// Stage I's `D_act`, frozen, with the map between the two action normalisations.
+#[derive(Debug, Clone)]
+struct SkillDecoder {
+    decoder: ActionDecoder,
+    /// `[action_dim]`: `a_policy = a_stage1 * scale + shift` per dimension.
+    scale: Tensor,
+    shift: Tensor,
+}
+
+impl SkillDecoder {
+    fn new(c: &Stage2Config, vb: VarBuilder<'_>) -> Result<Self> {
+        let shape = DecoderShape {
+            queries: c.task_tokens,
+            width: c.task_dim,
+            code_dim: c.code_dim,
+            hidden: c.decoder_hidden,
+            horizon: c.horizon,
+            action_dim: c.action_dim,
+        };
+        Ok(Self {
+            decoder: ActionDecoder::new(shape, vb.clone())?,
+            scale: vb.get_with_hints(c.action_dim, "scale", candle_nn::Init::Const(1.0))?,
+            shift: vb.get_with_hints(c.action_dim, "shift", candle_nn::Init::Const(0.0))?,
+        })
+    }
+
+    /// `[b, horizon, action_dim]` in the policy's normalisation, no gradient.
+    fn forward(&self, obs: &Observation, skill: &Tensor) -> Result<Tensor> {
+        let Some(task) = &obs.task else {
+            candle_core::bail!("the skill decoder reads the task tokens; the observation has none")
+        };
+        let last = task.dim(1)? - 1;
+        let now = task.narrow(1, last, 1)?.squeeze(1)?;
+        let chunk = self.decoder.forward(&skill.detach(), &now)?;
+        Ok(chunk
+            .broadcast_mul(&self.scale)?
+            .broadcast_add(&self.shift)?
+            .detach())
+    }
 }
 
 /// Loss terms of one Stage II step.
@@ -519,6 +583,7 @@ pub struct Stage2 {
     policy: Policy,
     /// `[levels, codes, code_dim]`.
     codebook: Tensor,
+    decoder: Option<SkillDecoder>,
 }
 
 impl Stage2 {
@@ -542,6 +607,11 @@ impl Stage2 {
             },
             policy: Policy::new(c, vb.pp(groups::POLICY))?,
             codebook,
+            decoder: if c.decoder_hidden > 0 {
+                Some(SkillDecoder::new(c, vb.pp(groups::DECODER))?)
+            } else {
+                None
+            },
         })
     }
 
@@ -559,6 +629,31 @@ impl Stage2 {
             .map(|l| self.codebook.get(l))
             .collect::<Result<Vec<_>>>()?;
         crate::rvq::sum_codes(levels, indices)
+    }
+
+    /// The policy's mean chunk: the head's output, plus the frozen decoder's chunk for the same
+    /// skill when the model has one.
+    fn policy_mean(
+        &self,
+        obs: &Observation,
+        skill: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
+        let head = self.policy.forward(obs, skill, train)?;
+        match (&self.decoder, skill) {
+            (Some(d), Some(z)) => head + d.forward(obs, z)?,
+            (Some(_), None) => candle_core::bail!("the skill decoder needs a skill"),
+            (None, _) => Ok(head),
+        }
+    }
+
+    /// The frozen decoder's chunk alone for skills `[b, 2]` (None without a decoder): what the
+    /// policy head refines.
+    pub fn decoder_chunk(&self, obs: &Observation, skills: &Tensor) -> Result<Option<Tensor>> {
+        match &self.decoder {
+            None => Ok(None),
+            Some(d) => d.forward(obs, &self.skill_vector(skills)?).map(Some),
+        }
     }
 
     /// The training loss (eq. 7).
@@ -611,7 +706,7 @@ impl Stage2 {
                 (ce, Some(self.skill_vector(&indices)?), accuracy)
             }
         };
-        let mean = self.policy.forward(&batch.obs, skill.as_ref(), train)?;
+        let mean = self.policy_mean(&batch.obs, skill.as_ref(), train)?;
         let action_mse = mse(&mean, &batch.actions)?;
         let policy_nll = (&action_mse * (0.5 / (c.policy_std * c.policy_std)))?;
         let total = (&prior_ce + (&policy_nll * c.alpha)?)?;
@@ -636,10 +731,8 @@ impl Stage2 {
     /// The policy's mean chunk for given skills `[b, 2]` (ignored by the BC baseline).
     pub fn act_with(&self, obs: &Observation, skills: Option<&Tensor>) -> Result<Tensor> {
         match (&self.prior, skills) {
-            (None, _) => self.policy.forward(obs, None, false),
-            (Some(_), Some(z)) => self
-                .policy
-                .forward(obs, Some(&self.skill_vector(z)?), false),
+            (None, _) => self.policy_mean(obs, None, false),
+            (Some(_), Some(z)) => self.policy_mean(obs, Some(&self.skill_vector(z)?), false),
             (Some(_), None) => candle_core::bail!("this policy is skill-conditioned: pass skills"),
         }
     }
@@ -648,14 +741,33 @@ impl Stage2 {
     /// `[b, horizon, action_dim]` and the skills `[b, 2]` (None for the BC baseline).
     pub fn act(&self, obs: &Observation, rng: &mut ChaCha8Rng) -> Result<(Tensor, Option<Tensor>)> {
         match &self.prior {
-            None => Ok((self.policy.forward(obs, None, false)?, None)),
+            None => Ok((self.policy_mean(obs, None, false)?, None)),
             Some(prior) => {
                 let z = prior.sample(obs, self.cfg.sampling, rng)?;
                 let skill = self.skill_vector(&z)?;
-                Ok((self.policy.forward(obs, Some(&skill), false)?, Some(z)))
+                Ok((self.policy_mean(obs, Some(&skill), false)?, Some(z)))
             }
         }
     }
+}
+
+/// Sets the variable `key` of `varmap` to `value` (same shape; converted to f32).
+fn set_var(varmap: &candle_nn::VarMap, key: &str, value: &Tensor) -> Result<()> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| candle_core::Error::Msg("varmap poisoned".into()))?;
+    let var = data
+        .get(key)
+        .ok_or_else(|| candle_core::Error::Msg(format!("the model has no tensor {key}")))?;
+    if var.dims() != value.dims() {
+        candle_core::bail!(
+            "{key}: shape {:?} does not match the config's {:?}",
+            value.dims(),
+            var.dims()
+        );
+    }
+    var.set(&value.to_dtype(DType::F32)?.to_device(var.device())?)
 }
 
 /// Kind tag of Stage II checkpoints.
@@ -697,21 +809,7 @@ impl Stage2Trainer {
         let varmap = candle_nn::VarMap::new();
         let model = Stage2::new(config, VarBuilder::from_varmap(&varmap, DType::F32, device))?;
         if let Some(cb) = codebook {
-            let data = varmap
-                .data()
-                .lock()
-                .map_err(|_| candle_core::Error::Msg("varmap poisoned".into()))?;
-            let key = format!("{}.codes", groups::CODEBOOK);
-            if let Some(var) = data.get(&key) {
-                if var.dims() != cb.dims() {
-                    candle_core::bail!(
-                        "codebook shape {:?} does not match the config's {:?}",
-                        cb.dims(),
-                        var.dims()
-                    );
-                }
-                var.set(&cb.to_dtype(DType::F32)?)?;
-            }
+            set_var(&varmap, &format!("{}.codes", groups::CODEBOOK), cb)?;
         } else if config.use_skills {
             candle_core::bail!("a skill-conditioned policy needs the Stage I codebooks");
         }
@@ -729,6 +827,45 @@ impl Stage2Trainer {
 
     pub fn model(&self) -> &Stage2 {
         &self.model
+    }
+
+    /// Copies the frozen Stage I decoder in: `decoder` maps Stage I's `decoder.*` names without
+    /// that prefix (`context.weight`, `mlp.fc1.bias`, ...) to their tensors; `scale` and `shift`
+    /// (`[action_dim]`) map its normalised actions into the policy's. Every decoder tensor must
+    /// be given, with the config's shapes.
+    pub fn set_decoder(
+        &mut self,
+        decoder: &std::collections::HashMap<String, Tensor>,
+        scale: &Tensor,
+        shift: &Tensor,
+    ) -> Result<()> {
+        if self.model.decoder.is_none() {
+            candle_core::bail!("this Stage II config has no skill decoder (decoder_hidden = 0)");
+        }
+        let prefix = format!("{}.", groups::DECODER);
+        let names: Vec<String> = {
+            let data = self
+                .varmap
+                .data()
+                .lock()
+                .map_err(|_| candle_core::Error::Msg("varmap poisoned".into()))?;
+            data.keys()
+                .filter_map(|k| k.strip_prefix(&prefix).map(str::to_string))
+                .collect()
+        };
+        for name in names {
+            let t = match name.as_str() {
+                "scale" => scale,
+                "shift" => shift,
+                n => decoder.get(n).ok_or_else(|| {
+                    candle_core::Error::Msg(format!(
+                        "the Stage I decoder has no tensor decoder.{n}"
+                    ))
+                })?,
+            };
+            set_var(&self.varmap, &format!("{prefix}{name}"), t)?;
+        }
+        Ok(())
     }
 
     pub fn varmap(&self) -> &candle_nn::VarMap {

@@ -78,8 +78,14 @@ fn stage1_each_pathway_trains_its_own_groups() {
 
 #[test]
 fn stage2_prior_and_policy_get_gradients_and_codebook_stays_frozen() {
-    for source in [SkillSource::Prior, SkillSource::Encoder] {
-        let cfg = common::stage2_config(true, source);
+    let mut with_decoder = common::stage2_config(true, SkillSource::Prior);
+    with_decoder.decoder_hidden = 24;
+    let configs = [
+        common::stage2_config(true, SkillSource::Prior),
+        common::stage2_config(true, SkillSource::Encoder),
+        with_decoder,
+    ];
+    for cfg in configs {
         let varmap = VarMap::new();
         let model = Stage2::new(
             &cfg,
@@ -94,7 +100,7 @@ fn stage2_prior_and_policy_get_gradients_and_codebook_stays_frozen() {
             &varmap,
             &grads,
             &[stage2::groups::PRIOR, stage2::groups::POLICY],
-            &[stage2::groups::CODEBOOK],
+            &[stage2::groups::CODEBOOK, stage2::groups::DECODER],
         );
         // Stop-gradient: the policy loss alone reaches no prior weight.
         let grads = losses.policy_nll.backward().unwrap();
@@ -102,7 +108,11 @@ fn stage2_prior_and_policy_get_gradients_and_codebook_stays_frozen() {
             &varmap,
             &grads,
             &[stage2::groups::POLICY],
-            &[stage2::groups::PRIOR, stage2::groups::CODEBOOK],
+            &[
+                stage2::groups::PRIOR,
+                stage2::groups::CODEBOOK,
+                stage2::groups::DECODER,
+            ],
         );
     }
 }

@@ -68,6 +68,11 @@ pub struct AdaptArgs {
     /// and contrast within 10%), encoded once into the cache; 0 trains on the plain frames only.
     #[arg(long, default_value_t = Augment::ADAPT.views)]
     pub views: usize,
+    /// BooST's policy refines the frozen Stage I action decoder's chunk `D_act(z, (f_vl)_t)`
+    /// instead of predicting the chunk alone (docs/MODELS.md). Needs the Stage I checkpoint's
+    /// action statistics (`actions.json`) and the task tokens.
+    #[arg(long)]
+    pub skill_decoder: bool,
 }
 
 fn parse_source(s: &str) -> Result<SkillSource, String> {
@@ -118,6 +123,11 @@ pub const POLICY_INFO_FILE: &str = "policy.json";
 /// Sub-folder of a policy with the frozen Stage I checkpoint its task tokens come from.
 pub const TASK_ENCODER_DIR: &str = "skills";
 
+/// File of a Stage I checkpoint with the corpus's action normalisation statistics
+/// ([`fiveshot_models::norm::Normalizer`] as JSON): the space its action decoder `D_act` works
+/// in. `fiveshot pretrain` writes it.
+pub const SKILL_ACTIONS_FILE: &str = "actions.json";
+
 /// Copies a Stage I checkpoint's config and weights (not its logs) into `to`.
 fn copy_skills(from: &Path, to: &Path) -> anyhow::Result<()> {
     std::fs::create_dir_all(to).with_context(|| format!("creating {}", to.display()))?;
@@ -126,7 +136,71 @@ fn copy_skills(from: &Path, to: &Path) -> anyhow::Result<()> {
             format!("copying {} to {}", from.join(name).display(), to.display())
         })?;
     }
+    let stats = from.join(SKILL_ACTIONS_FILE);
+    if stats.exists() {
+        std::fs::copy(&stats, to.join(SKILL_ACTIONS_FILE))
+            .with_context(|| format!("copying {} to {}", stats.display(), to.display()))?;
+    }
     Ok(())
+}
+
+/// Stage I's action decoder tensors (`decoder.*`, the prefix stripped) and the per-dimension
+/// affine map from its normalised actions (the corpus's statistics, `actions.json`) into
+/// `policy`'s: `a_policy = a_stage1 * scale + shift`.
+#[allow(clippy::type_complexity)]
+pub fn stage1_decoder(
+    skills: &Path,
+    policy: &Normalizer,
+    device: &Device,
+) -> anyhow::Result<(
+    std::collections::HashMap<String, candle_core::Tensor>,
+    candle_core::Tensor,
+    candle_core::Tensor,
+)> {
+    let stats_path = skills.join(SKILL_ACTIONS_FILE);
+    let text = std::fs::read_to_string(&stats_path).with_context(|| {
+        format!(
+            "reading {} (a Stage I checkpoint from before pretrain saved its action statistics: \
+             `fiveshot pretrain --corpus CORPUS --out {} --stats-only` writes them)",
+            stats_path.display(),
+            skills.display()
+        )
+    })?;
+    let stage1: Normalizer =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", stats_path.display()))?;
+    if stage1.mean.len() != policy.mean.len() || stage1.std.len() != policy.std.len() {
+        bail!(
+            "{}: {} action dimensions, the policy has {}",
+            stats_path.display(),
+            stage1.mean.len(),
+            policy.mean.len()
+        );
+    }
+    let scale: Vec<f32> = stage1
+        .std
+        .iter()
+        .zip(&policy.std)
+        .map(|(s1, s2)| (s1 / s2) as f32)
+        .collect();
+    let shift: Vec<f32> = stage1
+        .mean
+        .iter()
+        .zip(&policy.mean)
+        .zip(&policy.std)
+        .map(|((m1, m2), s2)| ((m1 - m2) / s2) as f32)
+        .collect();
+    let weights = skills.join(fiveshot_models::checkpoint::WEIGHTS_FILE);
+    let tensors = candle_core::safetensors::load(&weights, device)
+        .with_context(|| format!("reading {}", weights.display()))?;
+    let decoder = tensors
+        .into_iter()
+        .filter_map(|(k, v)| k.strip_prefix("decoder.").map(|k| (k.to_string(), v)))
+        .collect();
+    Ok((
+        decoder,
+        candle_core::Tensor::new(scale, device)?,
+        candle_core::Tensor::new(shift, device)?,
+    ))
 }
 
 /// Environment variable naming the default Stage I checkpoint.
@@ -174,6 +248,12 @@ pub struct AdaptSummary {
 
 pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     let start = Instant::now();
+    if args.skill_decoder && args.bc {
+        bail!("--skill-decoder is BooST's: behaviour cloning (--bc) has no skills to decode");
+    }
+    if args.skill_decoder && args.no_task_tokens {
+        bail!("--skill-decoder reads the task tokens: it cannot go with --no-task-tokens");
+    }
     let device = Device::Cpu;
     let dataset_cfg = crate::load::dataset_config();
     let dataset = crate::load::load_dataset(&args.demos, "the demonstrations")?;
@@ -252,6 +332,9 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
             config.task_tokens = c.queries;
             config.task_dim = c.width;
         }
+        if args.skill_decoder {
+            config.decoder_hidden = c.hidden;
+        }
     }
     let mut sampler = Stage2Sampler::new(
         &corpus,
@@ -280,6 +363,10 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         args.seed,
         &device,
     )?;
+    if config.decoder_hidden > 0 {
+        let (decoder, scale, shift) = stage1_decoder(&skills, &action_norm, &device)?;
+        trainer.set_decoder(&decoder, &scale, &shift)?;
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let log_path = args.out.join("train.jsonl");

@@ -52,12 +52,7 @@ impl Corpus {
     /// Normalisation statistics of every action step and proprio vector, each standard deviation
     /// at least [`MIN_STD`].
     pub fn fit_normalizers(&self) -> std::result::Result<(Normalizer, Normalizer), String> {
-        let actions = Normalizer::fit(self.episodes.iter().flat_map(|e| {
-            e.actions
-                .iter()
-                .flat_map(|chunk| chunk.iter().map(|a| a.as_slice()))
-        }))?
-        .with_min_std(MIN_STD);
+        let actions = fit_action_normalizer(self.episodes.iter().map(|e| e.actions.as_slice()))?;
         let proprio = Normalizer::fit(
             self.episodes
                 .iter()
@@ -66,6 +61,20 @@ impl Corpus {
         .with_min_std(MIN_STD);
         Ok((actions, proprio))
     }
+}
+
+/// Normalisation statistics of every step of every chunk of `episodes` (each a list of
+/// per-sample chunks), each standard deviation at least [`MIN_STD`]. Stage I's are saved with
+/// its checkpoint ([`crate::adapt::SKILL_ACTIONS_FILE`]): its decoder speaks in them.
+pub fn fit_action_normalizer<'a>(
+    episodes: impl IntoIterator<Item = &'a [Vec<[f64; crate::actions::ACTION_DIM]>]>,
+) -> std::result::Result<Normalizer, String> {
+    Ok(Normalizer::fit(episodes.into_iter().flat_map(|chunks| {
+        chunks
+            .iter()
+            .flat_map(|chunk| chunk.iter().map(|a| a.as_slice()))
+    }))?
+    .with_min_std(MIN_STD))
 }
 
 fn chunk_tensor(

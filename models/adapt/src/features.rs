@@ -194,6 +194,11 @@ struct State {
     tcp: Vec<[f64; 7]>,
 }
 
+/// Every sample's action chunk, relative to the TCP at the sample (as training sees it).
+pub fn action_chunks(episode: &Episode) -> Vec<Vec<[f64; ACTION_DIM]>> {
+    state(episode).actions
+}
+
 fn state(episode: &Episode) -> State {
     let mut st = State {
         proprio: Vec::new(),

@@ -46,6 +46,10 @@ pub struct PretrainArgs {
     /// Continue from the checkpoint in --out.
     #[arg(long)]
     pub resume: bool,
+    /// Only write the corpus's action statistics (`actions.json`) into --out and stop: for a
+    /// checkpoint trained before pretrain wrote them (the statistics depend on the corpus alone).
+    #[arg(long)]
+    pub stats_only: bool,
 }
 
 /// What a pretraining run did.
@@ -69,13 +73,34 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
     let device = Device::Cpu;
     let dataset_cfg = crate::load::dataset_config();
     let dataset = crate::load::load_dataset(&args.corpus, "the corpus")?;
+    let chunks: Vec<_> = dataset
+        .episodes
+        .iter()
+        .map(crate::features::action_chunks)
+        .collect();
+    let action_norm = crate::data::fit_action_normalizer(chunks.iter().map(Vec::as_slice))
+        .map_err(|e| anyhow::anyhow!("fitting the corpus's action statistics: {e}"))?;
+    drop(chunks);
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let stats_path = args.out.join(crate::adapt::SKILL_ACTIONS_FILE);
+    std::fs::write(&stats_path, serde_json::to_string_pretty(&action_norm)?)
+        .with_context(|| format!("writing {}", stats_path.display()))?;
+    if args.stats_only {
+        return Ok(PretrainSummary {
+            episodes: dataset.episodes.len(),
+            samples: 0,
+            steps: 0,
+            wall_s: start.elapsed().as_secs_f64(),
+            last: None,
+        });
+    }
     let (corpus, vision, text) = crate::load::encode(
         &dataset,
         &args.out.join("features"),
         crate::features::Augment::NONE,
         &device,
     )?;
-    let (action_norm, _) = corpus.fit_normalizers().map_err(anyhow::Error::msg)?;
     let mut config = Stage1Config::new(
         vision.token_dim(),
         2 * vision.num_tokens(),
@@ -104,8 +129,6 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
     } else {
         Stage1Trainer::new(&config, &optim, args.steps, args.seed, &device)?
     };
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
     let log_path = args.out.join("train.jsonl");
     let mut log = std::fs::OpenOptions::new()
         .create(true)

@@ -177,12 +177,25 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         checkpoint_every: 3,
         seed: 0,
         resume: false,
+        stats_only: false,
     };
     let summary = fiveshot_adapt::pretrain::run(&pre).unwrap();
     assert_eq!(summary.steps, 6);
     SkillEncoder::load(&skills, &Device::Cpu).unwrap();
     let logged = std::fs::read_to_string(skills.join("train.jsonl")).unwrap();
     assert!(logged.contains("\"codebook\""), "{logged}");
+    // The corpus's action statistics, which the decoder's outputs are in.
+    let stats: fiveshot_models::norm::Normalizer = serde_json::from_str(
+        &std::fs::read_to_string(skills.join(fiveshot_adapt::adapt::SKILL_ACTIONS_FILE)).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(stats.mean.len(), fiveshot_adapt::actions::ACTION_DIM);
+    assert!(
+        stats
+            .std
+            .iter()
+            .all(|s| *s >= fiveshot_adapt::data::MIN_STD)
+    );
     // --resume continues the step count.
     pre.resume = true;
     pre.steps = 8;
@@ -203,6 +216,7 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         cache: None,
         views: 1,
         no_task_tokens: false,
+        skill_decoder: false,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt).unwrap();
     assert_eq!(summary.steps, 4);
@@ -240,7 +254,38 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     let plain = Stage2::load(&adapt.out, &Device::Cpu).unwrap();
     assert!(plain.config().use_skills);
     assert_eq!(plain.config().task_tokens, 0);
+    let err = format!(
+        "{:#}",
+        fiveshot_adapt::adapt::run(&AdaptArgs {
+            skill_decoder: true,
+            ..adapt.clone()
+        })
+        .unwrap_err()
+    );
+    assert!(err.contains("--no-task-tokens"), "{err}");
     adapt.no_task_tokens = false;
+
+    // The policy that refines the frozen Stage I decoder's chunk.
+    adapt.skill_decoder = true;
+    adapt.out = dir.path().join("boost-decoder");
+    fiveshot_adapt::adapt::run(&adapt).unwrap();
+    let refined = Stage2::load(&adapt.out, &Device::Cpu).unwrap();
+    assert_eq!(refined.config().decoder_hidden, 256);
+    assert!(
+        adapt
+            .out
+            .join("skills")
+            .join(fiveshot_adapt::adapt::SKILL_ACTIONS_FILE)
+            .exists()
+    );
+    // A Stage I checkpoint without its action statistics is refused, naming the file and the fix.
+    std::fs::remove_file(skills.join(fiveshot_adapt::adapt::SKILL_ACTIONS_FILE)).unwrap();
+    let err = format!("{:#}", fiveshot_adapt::adapt::run(&adapt).unwrap_err());
+    assert!(
+        err.contains("actions.json") && err.contains("--stats-only"),
+        "{err}"
+    );
+    adapt.skill_decoder = false;
 
     adapt.bc = false;
     adapt.skills = Some(dir.path().join("no-such-skills"));

@@ -6,8 +6,8 @@
 //!     cargo bench --profile dev -p fiveshot-execute --bench results -- \
 //!         [--tasks bowl_red_block,...] [--seeds 3] [--rollouts 20] [--steps 600] [--methods boost,bc]
 //!
-//! Methods: `boost` (the default `fiveshot adapt`), `bc` (`--bc`) and `boost-no-task-tokens`
-//! (`--no-task-tokens`, the ablation).
+//! Methods: `boost` (the default `fiveshot adapt`), `bc` (`--bc`), `boost-no-task-tokens`
+//! (`--no-task-tokens`, the ablation) and `boost-decoder` (`--skill-decoder`).
 //!
 //! Demonstrations: `fiveshot corpus --split eval --episodes-per-task 5` (corpus seeds from
 //! 1,000,000; the expert as `fiveshot teleop --device expert` would record them). Writes the
@@ -98,9 +98,11 @@ fn main() -> anyhow::Result<()> {
     if let Some(m) = o
         .methods
         .iter()
-        .find(|m| !["boost", "bc", "boost-no-task-tokens"].contains(&m.as_str()))
+        .find(|m| !["boost", "bc", "boost-no-task-tokens", "boost-decoder"].contains(&m.as_str()))
     {
-        anyhow::bail!("--methods: unknown method `{m}` (boost, bc, boost-no-task-tokens)");
+        anyhow::bail!(
+            "--methods: unknown method `{m}` (boost, bc, boost-no-task-tokens, boost-decoder)"
+        );
     }
     let dir = target_dir();
     std::fs::create_dir_all(&dir)?;
@@ -171,6 +173,7 @@ fn run_one(
             cache: Some(dir.join("cache")),
             views: fiveshot_adapt::features::Augment::ADAPT.views,
             no_task_tokens: method == "boost-no-task-tokens",
+            skill_decoder: method == "boost-decoder",
         })?;
         println!(
             "{task} {method} seed {seed}: adapted in {:.0} s",

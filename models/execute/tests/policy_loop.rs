@@ -51,6 +51,7 @@ fn policy(dir: &Path) -> PathBuf {
         checkpoint_every: 4,
         seed: 0,
         resume: false,
+        stats_only: false,
     })
     .unwrap();
     let policy = dir.join("policy");
@@ -68,6 +69,7 @@ fn policy(dir: &Path) -> PathBuf {
         cache: Some(dir.join("cache")),
         views: 0,
         no_task_tokens: false,
+        skill_decoder: false,
     })
     .unwrap();
     policy

@@ -62,6 +62,7 @@ pub fn stage2_config(use_skills: bool, source: SkillSource) -> Stage2Config {
         sampling: SkillSampling::Argmax,
         policy_std: 0.1,
         alpha: 1.0,
+        decoder_hidden: 0,
     }
 }
 
