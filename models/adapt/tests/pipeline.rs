@@ -189,7 +189,7 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         &std::fs::read_to_string(skills.join(fiveshot_adapt::adapt::SKILL_ACTIONS_FILE)).unwrap(),
     )
     .unwrap();
-    assert_eq!(stats.mean.len(), fiveshot_adapt::actions::ACTION_DIM);
+    assert_eq!(stats.mean.len(), ACTION_DIM);
     assert!(
         stats
             .std
