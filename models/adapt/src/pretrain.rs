@@ -84,8 +84,11 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let stats_path = args.out.join(crate::adapt::SKILL_ACTIONS_FILE);
-    std::fs::write(&stats_path, serde_json::to_string_pretty(&action_norm)?)
-        .with_context(|| format!("writing {}", stats_path.display()))?;
+    fiveshot_models::checkpoint::write_atomic(
+        &stats_path,
+        serde_json::to_string_pretty(&action_norm)?.as_bytes(),
+    )
+    .with_context(|| format!("writing {}", stats_path.display()))?;
     if args.stats_only {
         return Ok(PretrainSummary {
             episodes: dataset.episodes.len(),
