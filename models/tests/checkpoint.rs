@@ -13,17 +13,6 @@ use fiveshot_models::train::OptimConfig;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap()
-}
-
 fn trained_stage1(dir: &std::path::Path) -> (Stage1Trainer, common::Synthetic) {
     let cfg = common::stage1_config();
     let mut trainer =
@@ -46,7 +35,7 @@ fn stage1_save_load_is_identical_and_resumes() {
         let a = trainer.model().reconstruct(&batch, pathway).unwrap();
         let b = loaded.reconstruct(&batch, pathway).unwrap();
         assert_eq!(
-            max_diff(&a, &b),
+            common::max_diff(&a, &b),
             0.0,
             "{pathway:?} reconstruction differs after load"
         );
@@ -63,7 +52,7 @@ fn stage1_save_load_is_identical_and_resumes() {
         Stage1Trainer::resume(dir.path(), &OptimConfig::default(), 10, 0, &Device::Cpu).unwrap();
     assert_eq!(resumed.steps_done(), 6);
     assert_eq!(
-        max_diff(
+        common::max_diff(
             &resumed
                 .model()
                 .reconstruct(&batch, Pathway::Action)
@@ -105,7 +94,7 @@ fn stage2_save_load_is_identical() {
         .act(&obs, &mut ChaCha8Rng::seed_from_u64(1))
         .unwrap();
     let (b, zb) = loaded.act(&obs, &mut ChaCha8Rng::seed_from_u64(1)).unwrap();
-    assert_eq!(max_diff(&a, &b), 0.0);
+    assert_eq!(common::max_diff(&a, &b), 0.0);
     assert_eq!(
         za.unwrap().to_vec2::<u32>().unwrap(),
         zb.unwrap().to_vec2::<u32>().unwrap()

@@ -15,17 +15,6 @@ use fiveshot_models::train::OptimConfig;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap()
-}
-
 /// A random Stage I encoder and a Stage II config whose task tokens and decoder fit it.
 fn setup() -> (SkillEncoder, HashMap<String, Tensor>, Stage2Config) {
     let s1 = common::stage1_config();
@@ -101,7 +90,7 @@ fn the_policy_refines_stage1s_decoder_mapped_into_its_normalisation() {
         .unwrap()
         .unwrap();
     assert_eq!(chunk.dims(), &[5, cfg.horizon, cfg.action_dim]);
-    assert!(max_abs_diff(&chunk, &expected) < 1e-5);
+    assert!(common::max_diff(&chunk, &expected) < 1e-5);
 
     // The policy's chunk is the head's plus the decoder's: moving the decoder's shift moves
     // the policy's output by exactly that much.
@@ -114,7 +103,7 @@ fn the_policy_refines_stage1s_decoder_mapped_into_its_normalisation() {
         .unwrap()
         .broadcast_as(delta.shape())
         .unwrap();
-    assert!(max_abs_diff(&delta, &want) < 1e-5);
+    assert!(common::max_diff(&delta, &want) < 1e-5);
 
     // Training moves the policy, never the decoder.
     let frozen = t
@@ -127,7 +116,7 @@ fn the_policy_refines_stage1s_decoder_mapped_into_its_normalisation() {
     }
     let trained = t.model();
     assert_eq!(
-        max_abs_diff(
+        common::max_diff(
             &trained
                 .decoder_chunk(&batch.obs, &batch.labels)
                 .unwrap()
@@ -137,7 +126,7 @@ fn the_policy_refines_stage1s_decoder_mapped_into_its_normalisation() {
         0.0
     );
     assert!(
-        max_abs_diff(
+        common::max_diff(
             &trained.act_with(&batch.obs, Some(&batch.labels)).unwrap(),
             &after
         ) > 0.0
@@ -149,7 +138,7 @@ fn the_policy_refines_stage1s_decoder_mapped_into_its_normalisation() {
     let loaded = Stage2::load(dir.path(), &dev).unwrap();
     assert_eq!(loaded.config().decoder_hidden, cfg.decoder_hidden);
     assert_eq!(
-        max_abs_diff(
+        common::max_diff(
             &loaded.act_with(&batch.obs, Some(&batch.labels)).unwrap(),
             &t.model().act_with(&batch.obs, Some(&batch.labels)).unwrap()
         ),

@@ -192,9 +192,10 @@ pub fn stage1_decoder(
     let weights = skills.join(fiveshot_models::checkpoint::WEIGHTS_FILE);
     let tensors = candle_core::safetensors::load(&weights, device)
         .with_context(|| format!("reading {}", weights.display()))?;
+    let prefix = format!("{}.", fiveshot_models::stage1::groups::DECODER);
     let decoder = tensors
         .into_iter()
-        .filter_map(|(k, v)| k.strip_prefix("decoder.").map(|k| (k.to_string(), v)))
+        .filter_map(|(k, v)| k.strip_prefix(&prefix).map(|k| (k.to_string(), v)))
         .collect();
     Ok((
         decoder,

@@ -198,3 +198,15 @@ pub fn codebook(cfg: &Stage2Config) -> Tensor {
     )
     .unwrap()
 }
+
+/// Largest absolute element-wise difference of two same-shape tensors.
+pub fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap()
+}
