@@ -18,6 +18,10 @@ use fiveshot_models::train::OptimConfig;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+/// The same allocator as the `fiveshot` binary, so the figures are the ones users get.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn env(name: &str, default: usize) -> usize {
     std::env::var(name)
         .ok()

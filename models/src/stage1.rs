@@ -296,7 +296,7 @@ impl ActionDecoder {
     /// `[b, code_dim]` skill and `[b, queries, width]` context -> `[b, horizon, action_dim]`.
     pub fn forward(&self, z: &Tensor, f_vl_now: &Tensor) -> Result<Tensor> {
         let b = z.dim(0)?;
-        let ctx = self.context.forward(&f_vl_now.flatten_from(1)?)?.gelu()?;
+        let ctx = crate::nn::gelu(&self.context.forward(&f_vl_now.flatten_from(1)?)?)?;
         self.mlp
             .forward(&Tensor::cat(&[z, &ctx], 1)?)?
             .reshape((b, self.horizon, self.action_dim))

@@ -294,7 +294,7 @@ impl ObsTokens {
             .forward(&obs.vision.reshape((b * l, cams, n, dv))?)?
             .broadcast_add(&self.vision_pos.unsqueeze(0)?)?
             .reshape((b * l * cams, n, c.width))?;
-        let score = candle_nn::ops::softmax(&self.pool_score.forward(&v.gelu()?)?, 1)?;
+        let score = candle_nn::ops::softmax(&self.pool_score.forward(&crate::nn::gelu(&v)?)?, 1)?;
         let pooled =
             score
                 .transpose(1, 2)?

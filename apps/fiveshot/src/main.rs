@@ -8,6 +8,11 @@ use clap::{Parser, Subcommand};
 use fiveshot_bus::BusArgs;
 use fiveshot_robot::{RobotDescription, RobotModel};
 
+/// candle allocates a fresh buffer per tensor op; mimalloc keeps freed ones for reuse where
+/// glibc returned them to the kernel (Stage II training: 1.3x steps/s, docs/BENCHMARKS.md).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Debug, Parser)]
 #[command(
     name = "fiveshot",

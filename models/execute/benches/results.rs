@@ -4,7 +4,12 @@
 //! on seeds disjoint from the demonstrations'.
 //!
 //!     cargo bench --profile dev -p fiveshot-execute --bench results -- \
-//!         [--tasks bowl_red_block,...] [--seeds 3] [--rollouts 20] [--steps 600] [--methods boost,bc]
+//!         [--tasks bowl_red_block,...] [--seeds 3] [--rollouts 20] [--steps 600] [--methods boost,bc] \
+//!         [--jobs 2]
+//!
+//! `--jobs N` runs N (seed, method) runs at once. A Stage II step on this 2-core machine is as
+//! fast on one thread as on two (small ops, synchronisation), so two jobs nearly double the
+//! throughput; each job's wall time is then measured beside the other's.
 //!
 //! Methods: `boost` (the default `fiveshot adapt`), `bc` (`--bc`), `boost-no-task-tokens`
 //! (`--no-task-tokens`, the ablation) and `boost-decoder` (`--skill-decoder`).
@@ -16,8 +21,10 @@
 //! does nothing.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stdout)]
 
+use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::AtomicBool;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use fiveshot_adapt::adapt::AdaptArgs;
@@ -26,12 +33,17 @@ use fiveshot_execute::eval::{EVAL_SEED_BASE, EvalArgs, EvalReport, wilson95};
 use fiveshot_integration::report;
 use fiveshot_models::stage2::SkillSource;
 
+/// The same allocator as the `fiveshot` binary, so the figures are the ones users get.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 struct Options {
     tasks: Vec<String>,
     seeds: u64,
     rollouts: u64,
     steps: usize,
     methods: Vec<String>,
+    jobs: usize,
 }
 
 fn options() -> Options {
@@ -58,6 +70,7 @@ fn options() -> Options {
         rollouts: value("--rollouts").map_or(20, |s| s.parse().unwrap()),
         steps: value("--steps").map_or(600, |s| s.parse().unwrap()),
         methods: list("--methods", "boost,bc"),
+        jobs: value("--jobs").map_or(1, |v| v.parse().expect("--jobs: a number")),
     }
 }
 
@@ -112,31 +125,119 @@ fn main() -> anyhow::Result<()> {
     let mut inference_ms = Vec::new();
     for task in &o.tasks {
         let files = demos(&dir, task);
-        let mut reports: Vec<Vec<EvalReport>> = vec![Vec::new(); o.methods.len()];
         // Seed-major, so an interrupted run still has every method for the seeds it finished;
         // finished runs (same step budget) are reused, so running the same command again
-        // continues where it stopped. The section is rewritten after every seed.
-        for seed in 0..o.seeds {
-            for (m, method) in o.methods.iter().enumerate() {
-                let r = run_one(&o, &dir, &files, task, method, seed, &mut adapt_s)?;
-                inference_ms.push(r.inference_ms_p50);
-                reports[m].push(r);
+        // continues where it stopped. The section is rewritten whenever a seed completes.
+        let queue: Mutex<VecDeque<(u64, usize)>> = Mutex::new(
+            (0..o.seeds)
+                .flat_map(|seed| (0..o.methods.len()).map(move |m| (seed, m)))
+                .collect(),
+        );
+        let done: Mutex<TaskRuns> = Mutex::new(TaskRuns::default());
+        let failed = AtomicBool::new(false);
+        std::thread::scope(|scope| -> anyhow::Result<()> {
+            let workers: Vec<_> = (0..o.jobs.max(1))
+                .map(|_| {
+                    scope.spawn(|| -> anyhow::Result<()> {
+                        while !failed.load(Ordering::Relaxed) {
+                            let Some((seed, m)) = queue.lock().unwrap().pop_front() else {
+                                break;
+                            };
+                            let run = run_one(&o, &dir, &files, task, &o.methods[m], seed);
+                            let (report, times) = match run {
+                                Ok(r) => r,
+                                Err(e) => {
+                                    failed.store(true, Ordering::Relaxed);
+                                    return Err(e);
+                                }
+                            };
+                            let mut done = done.lock().unwrap();
+                            done.runs.insert((seed, m), (report, times));
+                            // The longest prefix of seeds with every method finished.
+                            let complete = (0..o.seeds)
+                                .take_while(|&s| {
+                                    (0..o.methods.len()).all(|m| done.runs.contains_key(&(s, m)))
+                                })
+                                .count() as u64;
+                            if complete > done.written {
+                                done.written = complete;
+                                let (current, times, inference) = done.summary(
+                                    task,
+                                    &o.methods,
+                                    complete,
+                                    &rows,
+                                    &adapt_s,
+                                    &inference_ms,
+                                );
+                                write_results(
+                                    &o,
+                                    &Progress {
+                                        rows: &current,
+                                        task,
+                                        seeds_done: complete,
+                                        adapt_s: &times,
+                                        inference_ms: &inference,
+                                        minutes: start.elapsed().as_secs_f64() / 60.0,
+                                    },
+                                )?;
+                            }
+                        }
+                        Ok(())
+                    })
+                })
+                .collect();
+            for w in workers {
+                w.join().expect("a results job panicked")?;
             }
-            let mut current = rows.clone();
-            current.extend(task_rows(task, &o.methods, &reports));
-            let progress = Progress {
-                rows: &current,
-                task,
-                seeds_done: seed + 1,
-                adapt_s: &adapt_s,
-                inference_ms: &inference_ms,
-                minutes: start.elapsed().as_secs_f64() / 60.0,
-            };
-            write_results(&o, &progress)?;
-        }
-        rows.extend(task_rows(task, &o.methods, &reports));
+            Ok(())
+        })?;
+        let done = done.into_inner().unwrap();
+        let (current, times, inference) =
+            done.summary(task, &o.methods, o.seeds, &rows, &adapt_s, &inference_ms);
+        rows = current;
+        adapt_s = times;
+        inference_ms = inference;
     }
     Ok(())
+}
+
+/// (method, training, whole adapt) wall time of one run, s.
+type AdaptTimes = (String, f64, f64);
+
+/// The finished runs of one task, by (training seed, method index).
+#[derive(Default)]
+struct TaskRuns {
+    runs: BTreeMap<(u64, usize), (EvalReport, AdaptTimes)>,
+    /// Training seeds already written to the results section.
+    written: u64,
+}
+
+impl TaskRuns {
+    /// The table rows, adaptation times and inference medians of the earlier tasks plus this
+    /// task's first `seeds` training seeds.
+    fn summary(
+        &self,
+        task: &str,
+        methods: &[String],
+        seeds: u64,
+        rows: &[String],
+        adapt_s: &[AdaptTimes],
+        inference_ms: &[f64],
+    ) -> (Vec<String>, Vec<AdaptTimes>, Vec<f64>) {
+        let mut reports: Vec<Vec<EvalReport>> = vec![Vec::new(); methods.len()];
+        let mut times = adapt_s.to_vec();
+        let mut inference = inference_ms.to_vec();
+        for ((seed, m), (report, t)) in &self.runs {
+            if *seed < seeds {
+                reports[*m].push(report.clone());
+                times.push(t.clone());
+                inference.push(report.inference_ms_p50);
+            }
+        }
+        let mut current = rows.to_vec();
+        current.extend(task_rows(task, methods, &reports));
+        (current, times, inference)
+    }
 }
 
 /// Adapts (unless a finished run with the same budget exists) and evaluates one run.
@@ -147,8 +248,7 @@ fn run_one(
     task: &str,
     method: &str,
     seed: u64,
-    adapt_s: &mut Vec<(String, f64, f64)>,
-) -> anyhow::Result<EvalReport> {
+) -> anyhow::Result<(EvalReport, AdaptTimes)> {
     let policy = dir.join(format!("policy-{task}-{method}-{seed}"));
     let eval_json = dir.join(format!("eval-{task}-{method}-{seed}.json"));
     let finished = fiveshot_adapt::adapt::PolicyInfo::load(&policy)
@@ -181,7 +281,7 @@ fn run_one(
         );
         fiveshot_adapt::adapt::PolicyInfo::load(&policy)?
     };
-    adapt_s.push((method.to_owned(), info.train_wall_s, info.adapt_wall_s));
+    let times = (method.to_owned(), info.train_wall_s, info.adapt_wall_s);
     let r: EvalReport = match std::fs::read_to_string(&eval_json)
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
@@ -210,7 +310,7 @@ fn run_one(
         r.rollouts.len(),
         r.wall_s
     );
-    Ok(r)
+    Ok((r, times))
 }
 
 /// One table row per method of `task`.
@@ -243,13 +343,13 @@ struct Progress<'a> {
     task: &'a str,
     seeds_done: u64,
     /// (method, training, whole adapt) wall time of every run, s.
-    adapt_s: &'a [(String, f64, f64)],
+    adapt_s: &'a [AdaptTimes],
     inference_ms: &'a [f64],
     minutes: f64,
 }
 
 fn write_results(o: &Options, p: &Progress<'_>) -> anyhow::Result<()> {
-    let median = |method: &str, pick: fn(&(String, f64, f64)) -> f64| {
+    let median = |method: &str, pick: fn(&AdaptTimes) -> f64| {
         let mut v: Vec<f64> = p
             .adapt_s
             .iter()
@@ -292,7 +392,7 @@ fn write_results(o: &Options, p: &Progress<'_>) -> anyhow::Result<()> {
          steps (batch 32) for every method; {:.0} min this invocation (runs already finished are reused).{progress}\n\n\
          | task | method | success | 95% CI (Wilson, pooled) | per training seed |\n|---|---|---|---|---|\n{}\n\n\
          Adaptation wall time per method (median over training seeds; \"in all\" includes \
-         encoding the demonstrations and their augmented views): {}. \
+         encoding the demonstrations and their augmented views{}): {}. \
          Policy inference per step (backbone on both cameras + task tokens + prior + policy, \
          median of rollout medians; the evaluation simulates and renders in the same process): \
          {:.1} ms = {:.0} Hz.",
@@ -304,6 +404,11 @@ fn write_results(o: &Options, p: &Progress<'_>) -> anyhow::Result<()> {
         o.steps,
         p.minutes,
         p.rows.join("\n"),
+        if o.jobs > 1 {
+            format!("; {} runs at a time, so each shared the cores", o.jobs)
+        } else {
+            String::new()
+        },
         times.join("; "),
         report::percentile(&inf_sorted, 50.0),
         1e3 / report::percentile(&inf_sorted, 50.0),
