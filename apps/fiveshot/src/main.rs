@@ -142,7 +142,24 @@ enum RobotCommand {
     },
 }
 
+/// Mesa's llvmpipe hands every frame to worker threads in tiles. Our frames are small and the
+/// cores are busy with physics and models, so the hand-offs cost more than they save:
+/// rasterising in the calling thread (`LP_NUM_THREADS=0`) is faster here
+/// (docs/BENCHMARKS.md, simulator speed). A value the user set wins. Child processes
+/// (`fiveshot demo` starts the simulator as one) inherit it.
+fn prefer_inline_rasterizer() {
+    if std::env::var_os("LP_NUM_THREADS").is_none() {
+        // SAFETY: the first thing `main` does, before any thread exists (no runtime, no
+        // logger yet), so nothing reads or writes the environment concurrently.
+        #[allow(unsafe_code)]
+        unsafe {
+            std::env::set_var("LP_NUM_THREADS", "0");
+        }
+    }
+}
+
 fn main() -> Result<()> {
+    prefer_inline_rasterizer();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

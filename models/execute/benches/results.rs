@@ -7,9 +7,11 @@
 //!         [--tasks bowl_red_block,...] [--seeds 3] [--rollouts 20] [--steps 600] [--methods boost,bc] \
 //!         [--jobs 2]
 //!
-//! `--jobs N` runs N (seed, method) runs at once. A Stage II step on this 2-core machine is as
-//! fast on one thread as on two (small ops, synchronisation), so two jobs nearly double the
-//! throughput; each job's wall time is then measured beside the other's.
+//! `--jobs N` runs N (seed, method) runs at once, each in a child process on one thread
+//! (`RAYON_NUM_THREADS=1`). A Stage II step on this 2-core machine is as fast on one thread as
+//! on two (small ops, synchronisation), so two jobs nearly double the throughput; each run's
+//! wall time is then measured beside the other's. (Two runs as threads of one process share
+//! one thread pool and were slower than one run at a time.)
 //!
 //! Methods: `boost` (the default `fiveshot adapt`), `bc` (`--bc`), `boost-no-task-tokens`
 //! (`--no-task-tokens`, the ablation) and `boost-decoder` (`--skill-decoder`).
@@ -108,6 +110,16 @@ fn main() -> anyhow::Result<()> {
         return Ok(());
     }
     let o = options();
+    if let Some(i) = std::env::args().position(|a| a == "--child-run") {
+        let args: Vec<String> = std::env::args().skip(i + 1).take(3).collect();
+        let [task, method, seed] = args.as_slice() else {
+            anyhow::bail!("--child-run TASK METHOD SEED");
+        };
+        let dir = target_dir();
+        let files = demos(&dir, task);
+        run_one(&o, &dir, &files, task, method, seed.parse()?)?;
+        return Ok(());
+    }
     if let Some(m) = o
         .methods
         .iter()
@@ -143,7 +155,14 @@ fn main() -> anyhow::Result<()> {
                             let Some((seed, m)) = queue.lock().unwrap().pop_front() else {
                                 break;
                             };
-                            let run = run_one(&o, &dir, &files, task, &o.methods[m], seed);
+                            let run = if o.jobs > 1 {
+                                run_in_child(&o, task, &o.methods[m], seed).and_then(|()| {
+                                    // Finished by the child: this only loads its results.
+                                    run_one(&o, &dir, &files, task, &o.methods[m], seed)
+                                })
+                            } else {
+                                run_one(&o, &dir, &files, task, &o.methods[m], seed)
+                            };
                             let (report, times) = match run {
                                 Ok(r) => r,
                                 Err(e) => {
@@ -198,6 +217,21 @@ fn main() -> anyhow::Result<()> {
         adapt_s = times;
         inference_ms = inference;
     }
+    Ok(())
+}
+
+/// Adapts and evaluates one run in a child process on one thread.
+fn run_in_child(o: &Options, task: &str, method: &str, seed: u64) -> anyhow::Result<()> {
+    let status = std::process::Command::new(std::env::current_exe()?)
+        .args(["--bench", "--steps", &o.steps.to_string()])
+        .args(["--rollouts", &o.rollouts.to_string()])
+        .args(["--child-run", task, method, &seed.to_string()])
+        .env("RAYON_NUM_THREADS", "1")
+        .status()?;
+    anyhow::ensure!(
+        status.success(),
+        "{task} {method} seed {seed}: the child run failed ({status})"
+    );
     Ok(())
 }
 
