@@ -142,15 +142,23 @@ enum RobotCommand {
     },
 }
 
-/// Mesa's llvmpipe hands every frame to worker threads in tiles. Our frames are small and the
-/// cores are busy with physics and models, so the hand-offs cost more than they save:
-/// rasterising in the calling thread (`LP_NUM_THREADS=0`) is faster here
-/// (docs/BENCHMARKS.md, simulator speed). A value the user set wins. Child processes
-/// (`fiveshot demo` starts the simulator as one) inherit it.
-fn prefer_inline_rasterizer() {
-    if std::env::var_os("LP_NUM_THREADS").is_none() {
-        // SAFETY: the first thing `main` does, before any thread exists (no runtime, no
-        // logger yet), so nothing reads or writes the environment concurrently.
+/// Largest camera frame (pixels) for which `fiveshot` rasterises in the calling thread.
+const INLINE_RASTER_MAX_PIXELS: u32 = 224 * 224;
+
+/// Mesa's llvmpipe hands every frame to worker threads in tiles. For small frames (the 128 px
+/// of the corpus, evaluation and policies) the hand-offs cost more than they save, and
+/// rasterising in the calling thread (`LP_NUM_THREADS=0`) is faster; at 640x480 the threads
+/// win (docs/BENCHMARKS.md, simulator speed). So every command but a `sim` with large frames
+/// rasterises inline. A value the user set wins; child processes (`fiveshot demo` starts the
+/// simulator as one) inherit it.
+fn prefer_inline_rasterizer(command: &Command) {
+    let large = match command {
+        Command::Sim { sim, .. } => sim.width * sim.height > INLINE_RASTER_MAX_PIXELS,
+        _ => false,
+    };
+    if !large && std::env::var_os("LP_NUM_THREADS").is_none() {
+        // SAFETY: called before any thread exists (no runtime, no logger, no renderer yet),
+        // so nothing reads or writes the environment concurrently.
         #[allow(unsafe_code)]
         unsafe {
             std::env::set_var("LP_NUM_THREADS", "0");
@@ -159,7 +167,8 @@ fn prefer_inline_rasterizer() {
 }
 
 fn main() -> Result<()> {
-    prefer_inline_rasterizer();
+    let cli = Cli::parse();
+    prefer_inline_rasterizer(&cli.command);
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -167,7 +176,7 @@ fn main() -> Result<()> {
         )
         .with_writer(std::io::stderr)
         .init();
-    match Cli::parse().command {
+    match cli.command {
         Command::Topics { bus, duration_s } => {
             let runtime = tokio::runtime::Runtime::new()?;
             runtime.block_on(async {

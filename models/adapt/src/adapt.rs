@@ -68,11 +68,12 @@ pub struct AdaptArgs {
     /// and contrast within 10%), encoded once into the cache; 0 trains on the plain frames only.
     #[arg(long, default_value_t = Augment::ADAPT.views)]
     pub views: usize,
-    /// BooST's policy refines the frozen Stage I action decoder's chunk `D_act(z, (f_vl)_t)`
-    /// instead of predicting the chunk alone (docs/MODELS.md). Needs the Stage I checkpoint's
-    /// action statistics (`actions.json`) and the task tokens.
+    /// BooST's policy predicts the chunk alone, as in the paper, instead of refining the frozen
+    /// Stage I action decoder's chunk `D_act(z, (f_vl)_t)` (the default, which needs the
+    /// Stage I checkpoint's action statistics `actions.json`; docs/MODELS.md). Without task
+    /// tokens there is no decoder either.
     #[arg(long)]
-    pub skill_decoder: bool,
+    pub no_skill_decoder: bool,
 }
 
 fn parse_source(s: &str) -> Result<SkillSource, String> {
@@ -158,16 +159,7 @@ pub fn stage1_decoder(
     candle_core::Tensor,
 )> {
     let stats_path = skills.join(SKILL_ACTIONS_FILE);
-    let text = std::fs::read_to_string(&stats_path).with_context(|| {
-        format!(
-            "reading {} (a Stage I checkpoint from before pretrain saved its action statistics: \
-             `fiveshot pretrain --corpus CORPUS --out {} --stats-only` writes them)",
-            stats_path.display(),
-            skills.display()
-        )
-    })?;
-    let stage1: Normalizer =
-        serde_json::from_str(&text).with_context(|| format!("parsing {}", stats_path.display()))?;
+    let stage1 = read_skill_actions(skills)?;
     if stage1.mean.len() != policy.mean.len() || stage1.std.len() != policy.std.len() {
         bail!(
             "{}: {} action dimensions, the policy has {}",
@@ -206,6 +198,21 @@ pub fn stage1_decoder(
 
 /// Environment variable naming the default Stage I checkpoint.
 pub const SKILLS_ENV: &str = "FIVESHOT_SKILLS";
+
+/// The Stage I corpus's action statistics (`<skills>/actions.json`).
+fn read_skill_actions(skills: &Path) -> anyhow::Result<Normalizer> {
+    let path = skills.join(SKILL_ACTIONS_FILE);
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "reading {} (a Stage I checkpoint from before pretrain saved its action statistics: \
+             `fiveshot pretrain --corpus CORPUS --out {} --stats-only` writes them; \
+             `--no-skill-decoder` adapts without Stage I's decoder)",
+            path.display(),
+            skills.display()
+        )
+    })?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+}
 
 /// At most this many data-parallel shards of a training batch (one per thread of rayon's pool,
 /// `RAYON_NUM_THREADS`); batches of 32 split further only add merging.
@@ -253,12 +260,6 @@ pub struct AdaptSummary {
 
 pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     let start = Instant::now();
-    if args.skill_decoder && args.bc {
-        bail!("--skill-decoder is BooST's: behaviour cloning (--bc) has no skills to decode");
-    }
-    if args.skill_decoder && args.no_task_tokens {
-        bail!("--skill-decoder reads the task tokens: it cannot go with --no-task-tokens");
-    }
     let device = Device::Cpu;
     let dataset_cfg = crate::load::dataset_config();
     let dataset = crate::load::load_dataset(&args.demos, "the demonstrations")?;
@@ -281,6 +282,11 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
             )
         })?)
     };
+    let uses_decoder = !args.bc && !args.no_task_tokens && !args.no_skill_decoder;
+    if uses_decoder {
+        // Before encoding the demonstrations (minutes), so a missing file costs nothing.
+        read_skill_actions(&skills)?;
+    }
     let cache = args
         .cache
         .clone()
@@ -337,7 +343,8 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
             config.task_tokens = c.queries;
             config.task_dim = c.width;
         }
-        if args.skill_decoder {
+        // The decoder reads the task tokens, so the no-task-tokens ablation has none.
+        if uses_decoder {
             config.decoder_hidden = c.hidden;
         }
     }

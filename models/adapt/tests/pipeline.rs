@@ -216,7 +216,7 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         cache: None,
         views: 1,
         no_task_tokens: false,
-        skill_decoder: false,
+        no_skill_decoder: false,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt).unwrap();
     assert_eq!(summary.steps, 4);
@@ -226,8 +226,16 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     );
     let model = Stage2::load(&policy, &Device::Cpu).unwrap();
     assert!(model.config().use_skills);
-    // BooST's task tokens come with their own copy of the Stage I encoder.
+    // BooST's task tokens come with their own copy of the Stage I encoder, and by default the
+    // policy refines the frozen Stage I decoder's chunk.
     assert_eq!(model.config().task_tokens, 4);
+    assert_eq!(model.config().decoder_hidden, 256);
+    assert!(
+        policy
+            .join("skills")
+            .join(fiveshot_adapt::adapt::SKILL_ACTIONS_FILE)
+            .exists()
+    );
     SkillEncoder::load(&policy.join("skills"), &Device::Cpu).unwrap();
     let info = PolicyInfo::load(&policy).unwrap();
     assert_eq!(info.augment_views, 1);
@@ -254,38 +262,33 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     let plain = Stage2::load(&adapt.out, &Device::Cpu).unwrap();
     assert!(plain.config().use_skills);
     assert_eq!(plain.config().task_tokens, 0);
-    let err = format!(
-        "{:#}",
-        fiveshot_adapt::adapt::run(&AdaptArgs {
-            skill_decoder: true,
-            ..adapt.clone()
-        })
-        .unwrap_err()
+    assert_eq!(
+        plain.config().decoder_hidden,
+        0,
+        "the decoder reads task tokens"
     );
-    assert!(err.contains("--no-task-tokens"), "{err}");
     adapt.no_task_tokens = false;
 
-    // The policy that refines the frozen Stage I decoder's chunk.
-    adapt.skill_decoder = true;
-    adapt.out = dir.path().join("boost-decoder");
+    // The paper's policy: the head predicts the chunk alone.
+    adapt.no_skill_decoder = true;
+    adapt.out = dir.path().join("boost-no-decoder");
     fiveshot_adapt::adapt::run(&adapt).unwrap();
-    let refined = Stage2::load(&adapt.out, &Device::Cpu).unwrap();
-    assert_eq!(refined.config().decoder_hidden, 256);
-    assert!(
-        adapt
-            .out
-            .join("skills")
-            .join(fiveshot_adapt::adapt::SKILL_ACTIONS_FILE)
-            .exists()
-    );
-    // A Stage I checkpoint without its action statistics is refused, naming the file and the fix.
+    let head_only = Stage2::load(&adapt.out, &Device::Cpu).unwrap();
+    assert!(head_only.config().use_skills);
+    assert_eq!(head_only.config().decoder_hidden, 0);
+    adapt.no_skill_decoder = false;
+
+    // A Stage I checkpoint without its action statistics is refused, naming the file and the
+    // fixes.
     std::fs::remove_file(skills.join(fiveshot_adapt::adapt::SKILL_ACTIONS_FILE)).unwrap();
+    adapt.out = dir.path().join("boost-old-skills");
     let err = format!("{:#}", fiveshot_adapt::adapt::run(&adapt).unwrap_err());
     assert!(
-        err.contains("actions.json") && err.contains("--stats-only"),
+        err.contains("actions.json")
+            && err.contains("--stats-only")
+            && err.contains("--no-skill-decoder"),
         "{err}"
     );
-    adapt.skill_decoder = false;
 
     adapt.bc = false;
     adapt.skills = Some(dir.path().join("no-such-skills"));

@@ -13,8 +13,9 @@
 //! wall time is then measured beside the other's. (Two runs as threads of one process share
 //! one thread pool and were slower than one run at a time.)
 //!
-//! Methods: `boost` (the default `fiveshot adapt`), `bc` (`--bc`), `boost-no-task-tokens`
-//! (`--no-task-tokens`, the ablation) and `boost-decoder` (`--skill-decoder`).
+//! Methods: `boost` (the default `fiveshot adapt`: the policy refines Stage I's decoder),
+//! `boost-no-decoder` (`--no-skill-decoder`, the paper's policy head alone), `bc` (`--bc`) and
+//! `boost-no-task-tokens` (`--no-task-tokens`, the ablation, which has no decoder either).
 //!
 //! Demonstrations: `fiveshot corpus --split eval --episodes-per-task 5` (corpus seeds from
 //! 1,000,000; the expert as `fiveshot teleop --device expert` would record them). Writes the
@@ -38,6 +39,8 @@ use fiveshot_models::stage2::SkillSource;
 /// The same allocator as the `fiveshot` binary, so the figures are the ones users get.
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+const METHODS: [&str; 4] = ["boost", "boost-no-decoder", "bc", "boost-no-task-tokens"];
 
 struct Options {
     tasks: Vec<String>,
@@ -120,14 +123,8 @@ fn main() -> anyhow::Result<()> {
         run_one(&o, &dir, &files, task, method, seed.parse()?)?;
         return Ok(());
     }
-    if let Some(m) = o
-        .methods
-        .iter()
-        .find(|m| !["boost", "bc", "boost-no-task-tokens", "boost-decoder"].contains(&m.as_str()))
-    {
-        anyhow::bail!(
-            "--methods: unknown method `{m}` (boost, bc, boost-no-task-tokens, boost-decoder)"
-        );
+    if let Some(m) = o.methods.iter().find(|m| !METHODS.contains(&m.as_str())) {
+        anyhow::bail!("--methods: unknown method `{m}` ({})", METHODS.join(", "));
     }
     let dir = target_dir();
     std::fs::create_dir_all(&dir)?;
@@ -307,7 +304,7 @@ fn run_one(
             cache: Some(dir.join("cache")),
             views: fiveshot_adapt::features::Augment::ADAPT.views,
             no_task_tokens: method == "boost-no-task-tokens",
-            skill_decoder: method == "boost-decoder",
+            no_skill_decoder: method == "boost-no-decoder",
         })?;
         println!(
             "{task} {method} seed {seed}: adapted in {:.0} s",

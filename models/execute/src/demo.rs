@@ -233,7 +233,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         // demo has a 15-minute budget.
         views: 2,
         no_task_tokens: false,
-        skill_decoder: false,
+        no_skill_decoder: false,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt)?;
     println!(

@@ -69,7 +69,7 @@ fn policy(dir: &Path) -> PathBuf {
         cache: Some(dir.join("cache")),
         views: 0,
         no_task_tokens: false,
-        skill_decoder: false,
+        no_skill_decoder: false,
     })
     .unwrap();
     policy
