@@ -54,8 +54,6 @@ fn batch(c: &Stage2Config, b: usize, dev: &Device) -> PolicyBatch {
 
 struct Figures {
     train: f64,
-    /// Training with one batch shard per pool thread (what `fiveshot adapt` does); NaN for torch.
-    train_sharded: f64,
     p50: f64,
     p99: f64,
     params: usize,
@@ -75,13 +73,6 @@ fn measure(c: &Stage2Config, batch_size: usize, train_steps: usize, infer_steps:
         trainer.step(&data).unwrap();
     }
     let train = (train_steps * batch_size) as f64 / t0.elapsed().as_secs_f64();
-    trainer.set_shards(rayon::current_num_threads().min(4));
-    trainer.step(&data).unwrap();
-    let t0 = Instant::now();
-    for _ in 0..train_steps {
-        trainer.step(&data).unwrap();
-    }
-    let train_sharded = (train_steps * batch_size) as f64 / t0.elapsed().as_secs_f64();
     let dir = tempfile::tempdir().unwrap();
     trainer.save(dir.path()).unwrap();
     let model = Stage2::load(dir.path(), &dev).unwrap();
@@ -104,7 +95,6 @@ fn measure(c: &Stage2Config, batch_size: usize, train_steps: usize, infer_steps:
     lat.sort_by(f64::total_cmp);
     Figures {
         train,
-        train_sharded,
         p50: report::percentile(&lat, 50.0),
         p99: report::percentile(&lat, 99.0),
         params: trainer.parameter_count(),
@@ -157,7 +147,6 @@ fn torch(
     Some((
         Figures {
             train: f("train_samples_per_s"),
-            train_sharded: f64::NAN,
             p50: f("infer_ms_p50"),
             p99: f("infer_ms_p99"),
             params: f("params") as usize,
@@ -233,17 +222,6 @@ fn main() -> anyhow::Result<()> {
             );
         }
     }
-    body += &format!(
-        "\nData-parallel training ({} batch shards on {} threads, what `fiveshot adapt` does): {:.0} samples/s, {:.2}x one shard{}.\n",
-        rayon::current_num_threads().min(4),
-        rayon::current_num_threads(),
-        ours.train_sharded,
-        ours.train_sharded / ours.train,
-        match &theirs {
-            Some((t, _)) => format!(", {:.2}x PyTorch's time", t.train / ours.train_sharded),
-            None => String::new(),
-        }
-    );
     body += &format!(
         "\nBehaviour-cloning baseline (same policy, no prior, no skill token): {:.0} samples/s, inference p50 {:.2} ms, {} parameters.\n\
          Stage I default (2 cameras x {tokens} tokens per frame): {} trainable parameters.\n",

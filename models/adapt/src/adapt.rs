@@ -214,10 +214,6 @@ fn read_skill_actions(skills: &Path) -> anyhow::Result<Normalizer> {
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
 }
 
-/// At most this many data-parallel shards of a training batch (one per thread of rayon's pool,
-/// `RAYON_NUM_THREADS`); batches of 32 split further only add merging.
-pub const MAX_SHARDS: usize = 4;
-
 /// The Stage I checkpoint `adapt` uses without `--skills`: `$FIVESHOT_SKILLS`, else the one
 /// shipped in the repository (`models/skills/boost-stage1`, docs/RESULTS.md says how it was
 /// made).
@@ -375,15 +371,6 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         args.seed,
         &device,
     )?;
-    if device.is_cpu() {
-        // A step does not get faster on a second thread by itself; two shards of the batch
-        // on two threads do (docs/MODELS.md). Capped: tiny shards only add merging.
-        trainer.set_shards(
-            rayon::current_num_threads()
-                .clamp(1, MAX_SHARDS)
-                .min(args.batch),
-        );
-    }
     if config.decoder_hidden > 0 {
         let (decoder, scale, shift) = stage1_decoder(&skills, &action_norm, &device)?;
         trainer.set_decoder(&decoder, &scale, &shift)?;

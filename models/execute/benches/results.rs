@@ -94,7 +94,13 @@ fn demos(dir: &Path, task: &str) -> Vec<PathBuf> {
         ..CorpusArgs::new(&out)
     };
     generate(&args.config().unwrap(), &AtomicBool::new(false)).unwrap();
-    let mut files: Vec<PathBuf> = fiveshot_recordings::episode_paths(&out)
+    demo_files(&out, task)
+}
+
+/// The five demonstrations of `task` already in `out` (children read, never write, them: two
+/// at once would race on the corpus manifest).
+fn demo_files(out: &Path, task: &str) -> Vec<PathBuf> {
+    let mut files: Vec<PathBuf> = fiveshot_recordings::episode_paths(out)
         .unwrap()
         .into_iter()
         .filter(|p| {
@@ -119,7 +125,7 @@ fn main() -> anyhow::Result<()> {
             anyhow::bail!("--child-run TASK METHOD SEED");
         };
         let dir = target_dir();
-        let files = demos(&dir, task);
+        let files = demo_files(&dir.join("demos"), task);
         run_one(&o, &dir, &files, task, method, seed.parse()?)?;
         return Ok(());
     }
