@@ -9,7 +9,7 @@ use fiveshot_bus::BusArgs;
 use fiveshot_robot::{RobotDescription, RobotModel};
 
 /// candle allocates a fresh buffer per tensor op; mimalloc keeps freed ones for reuse where
-/// glibc returned them to the kernel (Stage II training: 1.3x steps/s, docs/BENCHMARKS.md).
+/// glibc returned them to the kernel (docs/MODELS.md, training details).
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
