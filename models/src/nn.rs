@@ -78,13 +78,17 @@ fn tanh_fast(u: f32) -> f32 {
     (1.0 - 2.0 / (e + 1.0)).copysign(u)
 }
 
+/// The `tanh` term of the approximation, shared by the value and the derivative.
+fn gelu_tanh(x: f32) -> f32 {
+    tanh_fast(SQRT_TWO_OVER_PI * x * (1.0 + GELU_CUBIC * x * x))
+}
+
 fn gelu_f32(x: f32) -> f32 {
-    let t = tanh_fast(SQRT_TWO_OVER_PI * x * (1.0 + GELU_CUBIC * x * x));
-    0.5 * x * (1.0 + t)
+    0.5 * x * (1.0 + gelu_tanh(x))
 }
 
 fn gelu_grad_f32(x: f32) -> f32 {
-    let t = tanh_fast(SQRT_TWO_OVER_PI * x * (1.0 + GELU_CUBIC * x * x));
+    let t = gelu_tanh(x);
     0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * SQRT_TWO_OVER_PI * (1.0 + 3.0 * GELU_CUBIC * x * x)
 }
 
@@ -318,13 +322,18 @@ pub fn scalar(t: &Tensor) -> Result<f32> {
     t.to_dtype(DType::F32)?.to_scalar::<f32>()
 }
 
+/// Largest absolute element-wise difference of two same-shape tensors (for checks and tests).
+pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
+    scalar(&(a - b)?.abs()?.max_all()?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use candle_core::Var;
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        scalar(&(a - b).unwrap().abs().unwrap().max_all().unwrap()).unwrap()
+        max_abs_diff(a, b).unwrap()
     }
 
     /// Inputs over GELU's whole interesting range, plus the tails where `exp` overflows.

@@ -146,11 +146,12 @@ fn copy_skills(from: &Path, to: &Path) -> anyhow::Result<()> {
 }
 
 /// Stage I's action decoder tensors (`decoder.*`, the prefix stripped) and the per-dimension
-/// affine map from its normalised actions (the corpus's statistics, `actions.json`) into
-/// `policy`'s: `a_policy = a_stage1 * scale + shift`.
+/// affine map from its normalised actions (`stage1`: the corpus's statistics, the checkpoint's
+/// `actions.json`) into `policy`'s: `a_policy = a_stage1 * scale + shift`.
 #[allow(clippy::type_complexity)]
 pub fn stage1_decoder(
     skills: &Path,
+    stage1: &Normalizer,
     policy: &Normalizer,
     device: &Device,
 ) -> anyhow::Result<(
@@ -159,7 +160,6 @@ pub fn stage1_decoder(
     candle_core::Tensor,
 )> {
     let stats_path = skills.join(SKILL_ACTIONS_FILE);
-    let stage1 = read_skill_actions(skills)?;
     if stage1.mean.len() != policy.mean.len() || stage1.std.len() != policy.std.len() {
         bail!(
             "{}: {} action dimensions, the policy has {}",
@@ -278,11 +278,12 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
             )
         })?)
     };
-    let uses_decoder = !args.bc && !args.no_task_tokens && !args.no_skill_decoder;
-    if uses_decoder {
-        // Before encoding the demonstrations (minutes), so a missing file costs nothing.
-        read_skill_actions(&skills)?;
-    }
+    // Read before encoding the demonstrations (minutes), so a missing file costs nothing.
+    let skill_actions = if !args.bc && !args.no_task_tokens && !args.no_skill_decoder {
+        Some(read_skill_actions(&skills)?)
+    } else {
+        None
+    };
     let cache = args
         .cache
         .clone()
@@ -340,7 +341,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
             config.task_dim = c.width;
         }
         // The decoder reads the task tokens, so the no-task-tokens ablation has none.
-        if uses_decoder {
+        if skill_actions.is_some() {
             config.decoder_hidden = c.hidden;
         }
     }
@@ -371,8 +372,8 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         args.seed,
         &device,
     )?;
-    if config.decoder_hidden > 0 {
-        let (decoder, scale, shift) = stage1_decoder(&skills, &action_norm, &device)?;
+    if let Some(stage1) = &skill_actions {
+        let (decoder, scale, shift) = stage1_decoder(&skills, stage1, &action_norm, &device)?;
         trainer.set_decoder(&decoder, &scale, &shift)?;
     }
     std::fs::create_dir_all(&args.out)

@@ -24,7 +24,7 @@ fn shipped_skills_load_and_label_real_episodes() {
     assert!(size <= 20 << 20, "{} is {size} bytes", dir.display());
     let dev = Device::Cpu;
     let encoder = SkillEncoder::load(&dir, &dev).unwrap();
-    // The corpus's action statistics, which `adapt --skill-decoder` maps the decoder through.
+    // The corpus's action statistics, which `adapt` maps Stage I's decoder through.
     let stats: fiveshot_models::norm::Normalizer = serde_json::from_str(
         &std::fs::read_to_string(dir.join(fiveshot_adapt::adapt::SKILL_ACTIONS_FILE)).unwrap(),
     )

@@ -174,15 +174,9 @@ fn main() -> anyhow::Result<()> {
                                 }
                             };
                             let mut done = done.lock().unwrap();
-                            done.runs.insert((seed, m), (report, times));
-                            // The longest prefix of seeds with every method finished.
-                            let complete = (0..o.seeds)
-                                .take_while(|&s| {
-                                    (0..o.methods.len()).all(|m| done.runs.contains_key(&(s, m)))
-                                })
-                                .count() as u64;
-                            if complete > done.written {
-                                done.written = complete;
+                            let newly_complete =
+                                done.record((seed, m), (report, times), o.seeds, o.methods.len());
+                            if let Some(complete) = newly_complete {
                                 let (current, times, inference) = done.summary(
                                     task,
                                     &o.methods,
@@ -250,6 +244,25 @@ struct TaskRuns {
 }
 
 impl TaskRuns {
+    /// Adds a finished run; returns how many leading training seeds have every method
+    /// finished, when that number grew (the results section is then rewritten).
+    fn record(
+        &mut self,
+        key: (u64, usize),
+        run: (EvalReport, AdaptTimes),
+        seeds: u64,
+        methods: usize,
+    ) -> Option<u64> {
+        self.runs.insert(key, run);
+        let complete = (0..seeds)
+            .take_while(|&s| (0..methods).all(|m| self.runs.contains_key(&(s, m))))
+            .count() as u64;
+        (complete > self.written).then(|| {
+            self.written = complete;
+            complete
+        })
+    }
+
     /// The table rows, adaptation times and inference medians of the earlier tasks plus this
     /// task's first `seeds` training seeds.
     fn summary(

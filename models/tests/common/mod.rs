@@ -201,12 +201,5 @@ pub fn codebook(cfg: &Stage2Config) -> Tensor {
 
 /// Largest absolute element-wise difference of two same-shape tensors.
 pub fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap()
+    fiveshot_models::nn::max_abs_diff(a, b).unwrap()
 }
