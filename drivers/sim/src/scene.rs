@@ -45,6 +45,15 @@ pub fn scene_mjcf(robot: &RobotDescription, scene: &SceneSpec) -> String {
     let shadowsize = if shadows { 2048 } else { 0 };
     // Multisampling is the other big cost on llvmpipe; the fast quality renders without it.
     let offsamples = if shadows { 4 } else { 0 };
+    // Stacks along a cylinder's axis only interpolate lighting, and at MuJoCo's default (16)
+    // they were over half of a 128 px frame on llvmpipe; at 2 the frames differ by at most 2
+    // levels in under 1% of pixels (docs/SIM.md). A sphere's silhouette is made of stacks, so a
+    // scene with a ball keeps the default.
+    let has_ball = scene
+        .objects
+        .iter()
+        .any(|o| matches!(o.kind, ObjectKind::Ball { .. }));
+    let numstacks = if has_ball { 16 } else { 2 };
     // The offscreen buffer must hold the largest render, or MuJoCo silently crops; a larger one
     // only costs (it is cleared every frame).
     let offwidth = scene.max_render_width;
@@ -58,7 +67,7 @@ pub fn scene_mjcf(robot: &RobotDescription, scene: &SceneSpec) -> String {
 <option timestep="{TIMESTEP_S}" integrator="implicitfast" cone="elliptic" impratio="10"/>
 <visual>
   <global offwidth="{offwidth}" offheight="{offheight}"/>
-  <quality shadowsize="{shadowsize}" offsamples="{offsamples}"/>
+  <quality shadowsize="{shadowsize}" offsamples="{offsamples}" numstacks="{numstacks}"/>
   <headlight ambient="0.35 0.35 0.35" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
 </visual>
 <default>
@@ -80,7 +89,9 @@ pub fn scene_mjcf(robot: &RobotDescription, scene: &SceneSpec) -> String {
 <worldbody>
 <light name="key" pos="0.6 -0.6 1.8" dir="-0.3 0.3 -1" directional="false" castshadow="{cast}" diffuse="0.6 0.6 0.6"/>
 <light name="fill" pos="-0.5 0.6 1.5" dir="0.3 -0.3 -1" castshadow="false" diffuse="0.3 0.3 0.3"/>
-<geom name="floor" type="plane" pos="0 0 -0.75" size="3 3 0.05" material="floor_mat"/>
+<!-- The floor's third size is its render grid spacing: at 0.05 m its 120 x 120 quads cost a
+     quarter of a 128 px frame, for a band the front camera sees past the table. -->
+<geom name="floor" type="plane" pos="0 0 -0.75" size="3 3 1" material="floor_mat"/>
 <geom name="table" class="table" type="box" pos="0.3 0 -0.02" size="0.6 0.6 0.02" material="table_mat"/>
 <camera name="{FRONT_CAMERA}" pos="1.05 0.0 0.55" xyaxes="0 1 0 -0.45 0 0.89" fovy="{front_fovy}"/>
 {objects}{robot_body}</worldbody>

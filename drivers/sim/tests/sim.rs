@@ -194,3 +194,58 @@ fn bad_targets_are_rejected_and_the_sim_keeps_running() {
         "{q:?}"
     );
 }
+
+/// The lean render settings (2 stacks, a coarse floor grid) must not change what the cameras
+/// see: the same scene at MuJoCo's defaults gives the same frames within a few levels.
+#[test]
+fn lean_render_settings_leave_frames_unchanged() {
+    let robot = fiveshot_robot::RobotDescription::new(RobotModel::Ur3);
+    let registry = fiveshot_tasks::Registry::embedded().unwrap();
+    let objects = registry
+        .get("bowl_red_block")
+        .unwrap()
+        .layout(0)
+        .unwrap()
+        .objects;
+    let lean = fiveshot_sim::scene::scene_mjcf(
+        &robot,
+        &fiveshot_sim::scene::SceneSpec {
+            objects: objects.clone(),
+            max_render_width: 128,
+            max_render_height: 128,
+            quality: fiveshot_sim::scene::Quality::Fast,
+        },
+    );
+    assert!(lean.contains(r#"numstacks="2""#), "{lean}");
+    let defaults = lean
+        .replace(r#" numstacks="2""#, "")
+        .replace(r#"size="3 3 1""#, r#"size="3 3 0.05""#);
+    assert_ne!(lean, defaults);
+    let frames = |xml: String| {
+        let mut sim = Sim::new(SimConfig {
+            mjcf_override: Some(xml),
+            objects: objects.clone(),
+            ..config(128, 128, true)
+        })
+        .unwrap();
+        Camera::ALL.map(|camera| sim.render(camera, 0.0).unwrap().rgb)
+    };
+    for (a, b) in frames(lean).iter().zip(&frames(defaults)) {
+        let max = a.iter().zip(b).map(|(x, y)| x.abs_diff(*y)).max().unwrap();
+        assert!(mean_abs_diff(a, b) < 0.2 && max <= 4, "max {max}");
+    }
+
+    // A sphere's silhouette is made of stacks: a scene with a ball keeps MuJoCo's default.
+    let mut ball = objects[0].clone();
+    ball.kind = fiveshot_tasks::ObjectKind::Ball { diameter_m: 0.04 };
+    let with_ball = fiveshot_sim::scene::scene_mjcf(
+        &robot,
+        &fiveshot_sim::scene::SceneSpec {
+            objects: vec![ball],
+            max_render_width: 128,
+            max_render_height: 128,
+            quality: fiveshot_sim::scene::Quality::Fast,
+        },
+    );
+    assert!(with_ball.contains(r#"numstacks="16""#));
+}
