@@ -137,7 +137,7 @@ fn main() -> Result<()> {
     let physics_rtf = sim_s / physics_wall;
 
     // llvmpipe's worker threads (Mesa's default: one per core) against rasterising in the
-    // calling thread (`LP_NUM_THREADS=0`, what `fiveshot` sets for frames up to 224x224),
+    // calling thread (`LP_NUM_THREADS=0`, what `fiveshot` sets for frames up to 128x128),
     // side by side.
     let threaded = rates_in_child(None, full)?;
     let inline = rates_in_child(Some("0"), full)?;
@@ -186,7 +186,7 @@ fn main() -> Result<()> {
          | render size | frames/s, one camera, llvmpipe threads | `LP_NUM_THREADS=0` | ratio | with shadows (threads) |\n|---|---|---|---|---|\n{render_rows}\n\
          Shadows cost {:.1}x at 640x480, so they are a quality setting (`--quality shadows`), off by default.\n\n\
          | driver loop (physics + motion + rendering) | real-time factor, llvmpipe threads | `LP_NUM_THREADS=0` | ratio |\n|---|---|---|---|\n{rtf_rows}\n\
-         `fiveshot` rasterises in the calling thread for frames up to 224x224 and leaves llvmpipe\n\
+         `fiveshot` rasterises in the calling thread for frames up to 128x128 and leaves llvmpipe\n\
          its threads above (unless `LP_NUM_THREADS` is set). Goals, in those settings: both\n\
          cameras at 640x480 @ 30 Hz in real time (factor >= 1): {}; >= 5x real time headless at\n\
          128x128: {}.\n",

@@ -143,12 +143,13 @@ enum RobotCommand {
 }
 
 /// Largest camera frame (pixels) for which `fiveshot` rasterises in the calling thread.
-const INLINE_RASTER_MAX_PIXELS: u32 = 224 * 224;
+const INLINE_RASTER_MAX_PIXELS: u32 = 128 * 128;
 
 /// Mesa's llvmpipe hands every frame to worker threads in tiles. For small frames (the 128 px
 /// of the corpus, evaluation and policies) the hand-offs cost more than they save, and
 /// rasterising in the calling thread (`LP_NUM_THREADS=0`) is faster; at 640x480 the threads
-/// win (docs/BENCHMARKS.md, simulator speed). So every command but a `sim` with large frames
+/// win, and since the scene got lighter (docs/SIM.md) they win at 224x224 too (docs/BENCHMARKS.md,
+/// simulator speed). So every command but a `sim` with frames above 128x128
 /// rasterises inline. A value the user set wins; child processes (`fiveshot demo` starts the
 /// simulator as one) inherit it.
 fn prefer_inline_rasterizer(command: &Command) {
