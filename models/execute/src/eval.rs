@@ -161,6 +161,15 @@ pub fn keep_in_workspace(
     nalgebra::Isometry3::from_parts(nalgebra::Translation3::from(p), pose.rotation)
 }
 
+/// Keeps a blended gripper opening within the gripper's stroke. The policy regresses the
+/// opening, and a demonstration that closes the gripper fully (0 m, as every press does) gives
+/// predictions a fraction of a millimetre below zero: the motion layer refuses such a target
+/// whole (`gripper_range`), pose included, so the arm never moved and the watchdog stopped
+/// it. A NaN stays NaN, and the motion layer refuses it.
+pub fn keep_in_gripper_range(opening_m: f64, stroke_m: f64) -> f64 {
+    opening_m.clamp(0.0, stroke_m)
+}
+
 /// What drives a rollout: a policy, or (for checking the execution path) recorded chunks.
 pub trait ChunkSource {
     /// A new episode starts.
@@ -326,6 +335,7 @@ pub fn rollout(
             next_send_s += send_period;
             if let Some((pose, g)) = agg.target_at(now) {
                 let pose = keep_in_workspace(&pose, &base.motion);
+                let g = keep_in_gripper_range(g, sim.robot().gripper.stroke_m);
                 let outcome = sim.apply_target(&Target::tcp_pose(&pose, g, now, "policy"));
                 if outcome != TargetOutcome::Accepted {
                     refused += 1;
@@ -529,6 +539,15 @@ mod tests {
         assert_eq!(lo, 0.0);
         assert!((hi - 0.161).abs() < 1e-3, "{hi}");
         assert_eq!(wilson95(0, 0), [0.0, 1.0]);
+    }
+
+    #[test]
+    fn gripper_openings_are_kept_in_the_stroke() {
+        assert_eq!(keep_in_gripper_range(-3e-4, 0.085), 0.0);
+        assert_eq!(keep_in_gripper_range(0.09, 0.085), 0.085);
+        assert_eq!(keep_in_gripper_range(0.04, 0.085), 0.04);
+        // NaN is left for the motion layer to refuse.
+        assert!(keep_in_gripper_range(f64::NAN, 0.085).is_nan());
     }
 
     #[test]

@@ -33,7 +33,7 @@ use fiveshot_recordings::images::to_rgb;
 use fiveshot_tasks::{Gripper, SuccessTracker, Task, WorldState};
 use serde::Serialize;
 
-use crate::eval::{TARGET_RATE_HZ, keep_in_workspace, quantile};
+use crate::eval::{TARGET_RATE_HZ, keep_in_gripper_range, keep_in_workspace, quantile};
 
 /// A robot state older than this (wall clock) stops the policy.
 pub const STALE: Duration = Duration::from_millis(250);
@@ -220,6 +220,7 @@ impl Session<'_> {
             running: true,
             sent: 0,
             motion: fiveshot_motion::MotionConfig::default(),
+            stroke_m: fiveshot_robot::GripperSpec::robotiq_2f85().stroke_m,
         }));
         let sender = tokio::spawn(stream_targets(stream.clone(), targets));
         let mut tracker = SuccessTracker::new();
@@ -460,6 +461,8 @@ struct Stream {
     sent: u64,
     /// The driver's limits (its defaults: a driver with other limits still enforces its own).
     motion: fiveshot_motion::MotionConfig,
+    /// The gripper's stroke (both robots carry the 2F-85).
+    stroke_m: f64,
 }
 
 fn lock(stream: &Mutex<Stream>) -> anyhow::Result<std::sync::MutexGuard<'_, Stream>> {
@@ -494,6 +497,7 @@ async fn stream_targets(
             }
             let now_s = s.now_s;
             s.agg.target_at(now_s).map(|(pose, g)| {
+                let g = keep_in_gripper_range(g, s.stroke_m);
                 Target::tcp_pose(&keep_in_workspace(&pose, &s.motion), g, now_s, "policy")
             })
         };
