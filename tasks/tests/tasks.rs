@@ -97,7 +97,14 @@ fn evaluation_scenes_are_not_in_the_pretraining_family() {
 
 #[test]
 fn layouts_are_deterministic_separated_and_reachable() {
-    let registry = Registry::embedded().unwrap();
+    // The shipped family and the diagnostic variants in `tasks/diagnostics`.
+    let mut registry = Registry::embedded().unwrap();
+    registry
+        .load_dir(std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/diagnostics"
+        )))
+        .unwrap();
     for task in registry.tasks() {
         let mut distinct = HashSet::new();
         for seed in 0..100 {

@@ -207,15 +207,18 @@ fn lean_render_settings_leave_frames_unchanged() {
         .layout(0)
         .unwrap()
         .objects;
-    let lean = fiveshot_sim::scene::scene_mjcf(
-        &robot,
-        &fiveshot_sim::scene::SceneSpec {
-            objects: objects.clone(),
-            max_render_width: 128,
-            max_render_height: 128,
-            quality: fiveshot_sim::scene::Quality::Fast,
-        },
-    );
+    let mjcf = |objects: Vec<fiveshot_tasks::ObjectSpec>| {
+        fiveshot_sim::scene::scene_mjcf(
+            &robot,
+            &fiveshot_sim::scene::SceneSpec {
+                objects,
+                max_render_width: 128,
+                max_render_height: 128,
+                quality: fiveshot_sim::scene::Quality::Fast,
+            },
+        )
+    };
+    let lean = mjcf(objects.clone());
     assert!(lean.contains(r#"numstacks="2""#), "{lean}");
     let defaults = lean
         .replace(r#" numstacks="2""#, "")
@@ -238,14 +241,6 @@ fn lean_render_settings_leave_frames_unchanged() {
     // A sphere's silhouette is made of stacks: a scene with a ball keeps MuJoCo's default.
     let mut ball = objects[0].clone();
     ball.kind = fiveshot_tasks::ObjectKind::Ball { diameter_m: 0.04 };
-    let with_ball = fiveshot_sim::scene::scene_mjcf(
-        &robot,
-        &fiveshot_sim::scene::SceneSpec {
-            objects: vec![ball],
-            max_render_width: 128,
-            max_render_height: 128,
-            quality: fiveshot_sim::scene::Quality::Fast,
-        },
-    );
+    let with_ball = mjcf(vec![ball]);
     assert!(with_ball.contains(r#"numstacks="16""#));
 }

@@ -136,6 +136,7 @@ fn main() -> anyhow::Result<()> {
     std::fs::create_dir_all(&dir)?;
     let start = Instant::now();
     let mut rows = Vec::new();
+    let mut coverage: Vec<String> = Vec::new();
     let mut adapt_s = Vec::new();
     let mut inference_ms = Vec::new();
     for task in &o.tasks {
@@ -185,10 +186,13 @@ fn main() -> anyhow::Result<()> {
                                     &adapt_s,
                                     &inference_ms,
                                 );
+                                let mut cov = coverage.clone();
+                                cov.extend(done.coverage(task, &o.methods, complete)?);
                                 write_results(
                                     &o,
                                     &Progress {
                                         rows: &current,
+                                        coverage: &cov,
                                         task,
                                         seeds_done: complete,
                                         adapt_s: &times,
@@ -211,6 +215,7 @@ fn main() -> anyhow::Result<()> {
         let (current, times, inference) =
             done.summary(task, &o.methods, o.seeds, &rows, &adapt_s, &inference_ms);
         rows = current;
+        coverage.extend(done.coverage(task, &o.methods, o.seeds)?);
         adapt_s = times;
         inference_ms = inference;
     }
@@ -288,6 +293,101 @@ impl TaskRuns {
         current.extend(task_rows(task, methods, &reports));
         (current, times, inference)
     }
+
+    /// The success of every method by how far each evaluation layout is from the nearest
+    /// demonstration layout (rows of the coverage table).
+    fn coverage(&self, task: &str, methods: &[String], seeds: u64) -> anyhow::Result<Vec<String>> {
+        let eval_seeds: Vec<u64> = self
+            .runs
+            .values()
+            .flat_map(|(r, _)| r.rollouts.iter().map(|ro| ro.seed))
+            .collect();
+        let distance = nearest_demo_mm(task, &eval_seeds)?;
+        // (successes, rollouts) per (bucket, method), and the layouts in each bucket.
+        let mut cells = vec![vec![(0usize, 0usize); methods.len()]; COVERAGE_MM.len() + 1];
+        let mut layouts = vec![std::collections::BTreeSet::new(); COVERAGE_MM.len() + 1];
+        for ((seed, m), (report, _)) in &self.runs {
+            if *seed >= seeds {
+                continue;
+            }
+            for ro in &report.rollouts {
+                let b = COVERAGE_MM
+                    .iter()
+                    .position(|&edge| distance[&ro.seed] < edge)
+                    .unwrap_or(COVERAGE_MM.len());
+                cells[b][*m].0 += usize::from(ro.success);
+                cells[b][*m].1 += 1;
+                layouts[b].insert(ro.seed);
+            }
+        }
+        Ok(cells
+            .iter()
+            .enumerate()
+            .filter(|(b, _)| !layouts[*b].is_empty())
+            .map(|(b, row)| {
+                let range = match (b.checked_sub(1).map(|i| COVERAGE_MM[i]), COVERAGE_MM.get(b)) {
+                    (None, Some(hi)) => format!("< {hi:.0} mm"),
+                    (Some(lo), Some(hi)) => format!("{lo:.0}-{hi:.0} mm"),
+                    (Some(lo), None) => format!(">= {lo:.0} mm"),
+                    (None, None) => unreachable!("COVERAGE_MM is not empty"),
+                };
+                let per_method: Vec<String> = row.iter().map(|(k, n)| format!("{k}/{n}")).collect();
+                format!(
+                    "| {task} | {range} | {} | {} |",
+                    layouts[b].len(),
+                    per_method.join(" | ")
+                )
+            })
+            .collect())
+    }
+}
+
+/// Edges of the coverage table's distance buckets, mm.
+const COVERAGE_MM: [f64; 4] = [40.0, 60.0, 80.0, 100.0];
+
+/// For every evaluation seed, the distance (mm) from its layout to the nearest of the five
+/// demonstration layouts: against one demonstration, the largest planar displacement of the
+/// task's objects (distractors left out); then the smallest over the demonstrations.
+fn nearest_demo_mm(task: &str, eval_seeds: &[u64]) -> anyhow::Result<BTreeMap<u64, f64>> {
+    let registry = fiveshot_tasks::Registry::embedded()?;
+    let task = registry.task(task)?;
+    let named: Vec<&str> = task
+        .file
+        .objects
+        .iter()
+        .filter(|o| !o.distractor)
+        .map(|o| o.name.as_str())
+        .collect();
+    let planar = |seed: u64| -> anyhow::Result<BTreeMap<String, [f64; 2]>> {
+        Ok(task
+            .layout(seed)?
+            .objects
+            .into_iter()
+            .filter(|o| named.contains(&o.name.as_str()))
+            .map(|o| (o.name, [o.position_m[0], o.position_m[1]]))
+            .collect())
+    };
+    let demos: Vec<_> = (0..5)
+        .map(|i| planar(fiveshot_corpus::CORPUS_SEED_BASE + i))
+        .collect::<anyhow::Result<_>>()?;
+    let mut out = BTreeMap::new();
+    for &seed in eval_seeds {
+        let layout = planar(seed)?;
+        let nearest = demos
+            .iter()
+            .map(|demo| {
+                layout
+                    .iter()
+                    .map(|(name, p)| {
+                        let q = demo[name];
+                        (p[0] - q[0]).hypot(p[1] - q[1])
+                    })
+                    .fold(0.0, f64::max)
+            })
+            .fold(f64::INFINITY, f64::min);
+        out.insert(seed, 1000.0 * nearest);
+    }
+    Ok(out)
 }
 
 /// Adapts (unless a finished run with the same budget exists) and evaluates one run.
@@ -389,6 +489,8 @@ fn task_rows(task: &str, methods: &[String], reports: &[Vec<EvalReport>]) -> Vec
 
 struct Progress<'a> {
     rows: &'a [String],
+    /// Success by distance to the nearest demonstration layout.
+    coverage: &'a [String],
     /// The task in progress and how many of its training seeds are done.
     task: &'a str,
     seeds_done: u64,
@@ -438,7 +540,7 @@ fn write_results(o: &Options, p: &Progress<'_>) -> anyhow::Result<()> {
     let body = format!(
         "Command: `cargo bench --profile dev -p fiveshot-execute --bench results -- {}`\n\n\
          Machine: {}. Five demonstrations per task (corpus seeds 1,000,000-1,000,004), \
-         {} training seeds x {} evaluation rollouts (seeds {EVAL_SEED_BASE}-{}), {} Stage II \
+         {} training seed{} x {} evaluation rollouts (seeds {EVAL_SEED_BASE}-{}), {} Stage II \
          steps (batch 32) for every method; {:.0} min this invocation (runs already finished are reused).{progress}\n\n\
          | task | method | success | 95% CI (Wilson, pooled) | per training seed |\n|---|---|---|---|---|\n{}\n\n\
          Adaptation wall time per method (median over training seeds; \"in all\" includes \
@@ -449,6 +551,7 @@ fn write_results(o: &Options, p: &Progress<'_>) -> anyhow::Result<()> {
         args.join(" "),
         report::machine(),
         o.seeds,
+        if o.seeds == 1 { "" } else { "s" },
         o.rollouts,
         EVAL_SEED_BASE + o.rollouts - 1,
         o.steps,
@@ -462,6 +565,15 @@ fn write_results(o: &Options, p: &Progress<'_>) -> anyhow::Result<()> {
         times.join("; "),
         report::percentile(&inf_sorted, 50.0),
         1e3 / report::percentile(&inf_sorted, 50.0),
+    );
+    let body = format!(
+        "{body}\n\nSuccess by how far each evaluation layout is from the nearest of the five \
+         demonstration layouts (against one demonstration, the largest planar displacement of \
+         the task's objects, distractors left out; rollouts pooled over training seeds):\n\n\
+         | task | nearest demonstration | layouts | {} |\n|---|---|---|{}\n{}",
+        o.methods.join(" | "),
+        "---|".repeat(o.methods.len()),
+        p.coverage.join("\n")
     );
     let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/RESULTS.md");
     // One section per task list, so runs over different tasks sit side by side.
