@@ -74,6 +74,11 @@ pub struct AdaptArgs {
     /// tokens there is no decoder either.
     #[arg(long)]
     pub no_skill_decoder: bool,
+    /// Standard deviation of Gaussian noise added to the normalised proprioception of every
+    /// training sample (0: none). With five demonstrations the proprioception alone tells the
+    /// demonstrations apart, and a policy can follow it instead of looking; noise makes it look.
+    #[arg(long, default_value_t = 0.0)]
+    pub proprio_noise: f64,
 }
 
 fn parse_source(s: &str) -> Result<SkillSource, String> {
@@ -112,6 +117,9 @@ pub struct PolicyInfo {
     /// Augmented views per frame it trained on (`--views`).
     #[serde(default)]
     pub augment_views: usize,
+    /// Proprioception noise it trained with (`--proprio-noise`).
+    #[serde(default)]
+    pub proprio_noise: f64,
     pub train_steps: usize,
     pub train_wall_s: f64,
     /// The whole `adapt`, loading and encoding included, s.
@@ -388,7 +396,11 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     let mut last = None;
     let mut steps = 0;
     while steps < args.max_steps && train_start.elapsed().as_secs_f64() < budget_s {
-        let step = trainer.step(&sampler.batch(args.batch, &mut rng, &device)?)?;
+        let mut batch = sampler.batch(args.batch, &mut rng, &device)?;
+        if args.proprio_noise > 0.0 {
+            batch.obs.proprio = add_noise(&batch.obs.proprio, args.proprio_noise, &mut rng)?;
+        }
+        let step = trainer.step(&batch)?;
         if step.step % 10 == 0 {
             writeln!(log, "{}", serde_json::to_string(&step)?)?;
             bar.set_message(format!(
@@ -427,6 +439,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
             .collect(),
         demo_seeds: corpus.episodes.iter().map(|e| e.seed).collect(),
         augment_views: args.views,
+        proprio_noise: args.proprio_noise,
         train_steps: steps,
         train_wall_s: train_start.elapsed().as_secs_f64(),
         adapt_wall_s: start.elapsed().as_secs_f64(),
@@ -444,4 +457,59 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         label_histogram: sampler.label_histogram(config.codes),
         last,
     })
+}
+
+/// `x` plus Gaussian noise of standard deviation `sigma`, drawn from `rng` (Box-Muller), so a
+/// training run stays reproducible from its seed.
+fn add_noise(
+    x: &candle_core::Tensor,
+    sigma: f64,
+    rng: &mut ChaCha8Rng,
+) -> anyhow::Result<candle_core::Tensor> {
+    use rand::Rng as _;
+    let n = x.elem_count();
+    let mut noise = Vec::with_capacity(n + 1);
+    while noise.len() < n {
+        let u: f64 = 1.0 - rng.random::<f64>();
+        let v: f64 = rng.random();
+        let r = sigma * (-2.0 * u.ln()).sqrt();
+        let t = std::f64::consts::TAU * v;
+        noise.push((r * t.cos()) as f32);
+        noise.push((r * t.sin()) as f32);
+    }
+    noise.truncate(n);
+    let noise = candle_core::Tensor::from_vec(noise, x.shape(), x.device())?.to_dtype(x.dtype())?;
+    Ok((x + noise)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn proprio_noise_has_the_asked_spread_and_follows_the_seed() {
+        let x =
+            candle_core::Tensor::ones((64, 2, 16), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let noisy = |seed| {
+            add_noise(&x, 0.5, &mut ChaCha8Rng::seed_from_u64(seed))
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        let a = noisy(3);
+        assert_eq!(a, noisy(3));
+        assert_ne!(a, noisy(4));
+        let n = a.len() as f64;
+        let mean = a.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
+        let var = a
+            .iter()
+            .map(|&v| (f64::from(v) - mean).powi(2))
+            .sum::<f64>()
+            / n;
+        // 2,048 draws: the mean within 4 standard errors of 1, the spread within 10% of 0.5.
+        assert!((mean - 1.0).abs() < 4.0 * 0.5 / n.sqrt(), "mean {mean}");
+        assert!((var.sqrt() - 0.5).abs() < 0.05, "std {}", var.sqrt());
+    }
 }

@@ -217,6 +217,7 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         views: 1,
         no_task_tokens: false,
         no_skill_decoder: false,
+        proprio_noise: 0.0,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt).unwrap();
     assert_eq!(summary.steps, 4);

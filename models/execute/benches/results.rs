@@ -424,6 +424,7 @@ fn run_one(
             views: fiveshot_adapt::features::Augment::ADAPT.views,
             no_task_tokens: method == "boost-no-task-tokens",
             no_skill_decoder: method == "boost-no-decoder",
+            proprio_noise: 0.0,
         })?;
         println!(
             "{task} {method} seed {seed}: adapted in {:.0} s",

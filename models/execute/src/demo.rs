@@ -234,6 +234,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         views: 2,
         no_task_tokens: false,
         no_skill_decoder: false,
+        proprio_noise: 0.0,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt)?;
     println!(

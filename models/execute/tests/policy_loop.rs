@@ -70,6 +70,7 @@ fn policy(dir: &Path) -> PathBuf {
         views: 0,
         no_task_tokens: false,
         no_skill_decoder: false,
+        proprio_noise: 0.0,
     })
     .unwrap();
     policy
