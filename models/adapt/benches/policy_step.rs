@@ -145,11 +145,16 @@ fn main() -> anyhow::Result<()> {
     let runs = if full { 300 } else { 3 };
     let mut rows = Vec::new();
     let mut best_hz: f64 = 0.0;
-    for (name, threads, prior_every) in [
-        ("B=2 encode, prior every step", false, 1),
-        ("two threads (B=1 per camera), prior every step", true, 1),
-        ("B=2 encode, prior once per 10-step chunk", false, 10),
-        ("two threads, prior once per 10-step chunk", true, 10),
+    // `one_thread`: candle in a one-thread rayon pool, as `fiveshot eval` and the results bench
+    // run it (`RAYON_NUM_THREADS=1`, one rollout per core).
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    for (name, threads, prior_every, one_thread) in [
+        ("B=2 encode, prior every step", false, 1, false),
+        ("per-camera threads, prior every step", true, 1, false),
+        ("B=2 encode, prior once per chunk", false, 10, false),
+        ("per-camera threads, prior once per chunk", true, 10, false),
+        ("1 thread, B=2, prior every step", false, 1, true),
+        ("1 thread, B=2, prior once per chunk", false, 10, true),
     ] {
         let mut step = Step {
             vision: &vision,
@@ -160,15 +165,23 @@ fn main() -> anyhow::Result<()> {
             skill: None,
             rng: ChaCha8Rng::seed_from_u64(1),
         };
-        for i in 0..5 {
-            step.run(&frames, threads, i, prior_every);
-        }
-        let mut ms = Vec::with_capacity(runs);
-        for i in 0..runs {
-            let t = Instant::now();
-            step.run(&frames, threads, i, prior_every);
-            ms.push(t.elapsed().as_secs_f64() * 1e3);
-        }
+        let mut measure = || {
+            for i in 0..5 {
+                step.run(&frames, threads, i, prior_every);
+            }
+            let mut ms = Vec::with_capacity(runs);
+            for i in 0..runs {
+                let t = Instant::now();
+                step.run(&frames, threads, i, prior_every);
+                ms.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            ms
+        };
+        let mut ms = if one_thread {
+            one.install(measure)
+        } else {
+            measure()
+        };
         ms.sort_by(f64::total_cmp);
         let p50 = report::percentile(&ms, 50.0);
         let p90 = report::percentile(&ms, 90.0);
@@ -182,8 +195,10 @@ fn main() -> anyhow::Result<()> {
             "## Policy step, end to end (CPU)\n\n`cargo bench --profile dev -p fiveshot-adapt --bench policy_step` on {}.\n\
              Two 128x128 frames -> {size} px -> EfficientNet-Lite0 ({tokens} tokens x {dim}) -> shipped Stage I task tokens (4 x 128) -> history 2 -> skill prior -> policy chunk (default BooST Stage II shape: 4 pooling queries per camera, random weights), batch 1, {runs} steps per row.\n\n\
              | variant | p50 ms | p90 ms | Hz at p50 |\n|---|---|---|---|\n{}\n\nGoal >= 60 Hz with both cameras: {} (best {best_hz:.0} Hz). The backbone is about half of the step \
-             (docs/BACKBONES.md: ~14 ms for both frames at 96 px), the two transformers the rest; a second thread per camera \
-             does not help, candle's matmuls already use both cores.\n",
+             (docs/BACKBONES.md: ~14 ms for both frames at 96 px), the two transformers the rest. B=2: both cameras in one backbone \
+             call; per-camera threads: one call per camera on its own thread (B=1); prior once per chunk: the prior every \
+             10 steps (the chunk length) and its skill reused between; 1 thread: candle in a one-thread rayon pool (as \
+             `fiveshot eval` runs with `RAYON_NUM_THREADS=1`), the other rows let candle use both cores.\n",
             report::machine(),
             rows.join("\n"),
             if best_hz >= 60.0 { "met" } else { "missed" },
