@@ -37,6 +37,10 @@ struct Step<'a> {
     previous: Option<(Tensor, Tensor)>,
     skill: Option<Tensor>,
     rng: ChaCha8Rng,
+    /// The rayon pool of the second camera's thread (None: candle's global pool).
+    side_pool: Option<&'a rayon::ThreadPool>,
+    /// Backbone time of every step (both cameras), ms.
+    backbone_ms: Vec<f64>,
 }
 
 impl Step<'_> {
@@ -52,15 +56,22 @@ impl Step<'_> {
                 height: 128,
             }
         }
+        let t = Instant::now();
         let tokens = if threads {
             let (a, b) = std::thread::scope(|s| {
                 let a = s.spawn(|| {
-                    self.vision
-                        .encode(
-                            &frames_to_tensor(&[frame(&frames[0])], size, Fit::Stretch, &dev)
-                                .unwrap(),
-                        )
-                        .unwrap()
+                    let encode = || {
+                        self.vision
+                            .encode(
+                                &frames_to_tensor(&[frame(&frames[0])], size, Fit::Stretch, &dev)
+                                    .unwrap(),
+                            )
+                            .unwrap()
+                    };
+                    match self.side_pool {
+                        Some(pool) => pool.install(encode),
+                        None => encode(),
+                    }
                 });
                 let b = self
                     .vision
@@ -81,6 +92,13 @@ impl Step<'_> {
             .unwrap();
             self.vision.encode(&x).unwrap()
         };
+        self.backbone_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        self.finish(tokens, step, prior_every);
+    }
+
+    /// The rest of a step after the backbone: task tokens, history, prior, policy chunk.
+    fn finish(&mut self, tokens: Tensor, step: usize, prior_every: usize) {
+        let dev = Device::Cpu;
         let task = task_tokens(
             self.skills,
             &tokens.unsqueeze(0).unwrap(),
@@ -148,6 +166,7 @@ fn main() -> anyhow::Result<()> {
     // `one_thread`: candle in a one-thread rayon pool, as `fiveshot eval` and the results bench
     // run it (`RAYON_NUM_THREADS=1`, one rollout per core).
     let one = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    let side = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     for (name, threads, prior_every, one_thread) in [
         ("B=2 encode, prior every step", false, 1, false),
         ("per-camera threads, prior every step", true, 1, false),
@@ -155,6 +174,8 @@ fn main() -> anyhow::Result<()> {
         ("per-camera threads, prior once per chunk", true, 10, false),
         ("1 thread, B=2, prior every step", false, 1, true),
         ("1 thread, B=2, prior once per chunk", false, 10, true),
+        ("1 thread per camera, prior every step", true, 1, true),
+        ("1 thread per camera, prior once per chunk", true, 10, true),
     ] {
         let mut step = Step {
             vision: &vision,
@@ -164,6 +185,8 @@ fn main() -> anyhow::Result<()> {
             previous: None,
             skill: None,
             rng: ChaCha8Rng::seed_from_u64(1),
+            side_pool: one_thread.then_some(&side),
+            backbone_ms: Vec::new(),
         };
         let mut measure = || {
             for i in 0..5 {
@@ -185,23 +208,113 @@ fn main() -> anyhow::Result<()> {
         ms.sort_by(f64::total_cmp);
         let p50 = report::percentile(&ms, 50.0);
         let p90 = report::percentile(&ms, 90.0);
+        let mut backbone = step.backbone_ms.split_off(5);
+        backbone.sort_by(f64::total_cmp);
+        let backbone = report::percentile(&backbone, 50.0);
         best_hz = best_hz.max(1e3 / p50);
-        let row = format!("| {name} | {p50:.2} | {p90:.2} | {:.0} |", 1e3 / p50);
+        let row = format!(
+            "| {name} | {p50:.2} | {p90:.2} | {:.0} | {backbone:.2} |",
+            1e3 / p50
+        );
         println!("{row}");
         rows.push(row);
+    }
+    // Pipelined: the backbone of the next frames on a second thread while this step's task
+    // tokens, prior and policy run (each thread on its own one-thread pool). The rate is set by
+    // the slower stage; the latency from frames to chunk is both stages.
+    let mut pipelined = Vec::new();
+    let mut pipe_hz: f64 = 0.0;
+    for (name, prior_every) in [
+        ("pipelined, prior every step", 1),
+        ("pipelined, prior once per chunk", 10),
+    ] {
+        let mut step = Step {
+            vision: &vision,
+            skills: &skills,
+            model: &model,
+            text: embedding.clone(),
+            previous: None,
+            skill: None,
+            rng: ChaCha8Rng::seed_from_u64(1),
+            side_pool: None,
+            backbone_ms: Vec::new(),
+        };
+        let vision: &dyn VisionBackbone = &vision;
+        let n = runs + 5;
+        let (interval, latency) = std::thread::scope(|s| {
+            let (tx, rx) = std::sync::mpsc::sync_channel::<(Instant, Tensor)>(1);
+            let frames = &frames;
+            let side = &side;
+            s.spawn(move || {
+                side.install(|| {
+                    let size = vision.input_size();
+                    for _ in 0..n {
+                        let t = Instant::now();
+                        let views: Vec<RgbFrame<'_>> = frames
+                            .iter()
+                            .map(|f| RgbFrame {
+                                data: f,
+                                width: 128,
+                                height: 128,
+                            })
+                            .collect();
+                        let x = frames_to_tensor(&views, size, Fit::Stretch, &Device::Cpu).unwrap();
+                        if tx.send((t, vision.encode(&x).unwrap())).is_err() {
+                            return;
+                        }
+                    }
+                });
+            });
+            one.install(move || {
+                let (mut interval, mut latency): (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
+                let mut last: Option<Instant> = None;
+                for (i, (t0, tokens)) in rx.iter().enumerate() {
+                    step.finish(tokens, i, prior_every);
+                    let done = Instant::now();
+                    if i >= 5 {
+                        latency.push((done - t0).as_secs_f64() * 1e3);
+                        if let Some(prev) = last {
+                            interval.push((done - prev).as_secs_f64() * 1e3);
+                        }
+                    }
+                    last = Some(done);
+                }
+                (interval, latency)
+            })
+        });
+        let (mut interval, mut latency) = (interval, latency);
+        interval.sort_by(f64::total_cmp);
+        latency.sort_by(f64::total_cmp);
+        let p50 = report::percentile(&interval, 50.0);
+        pipe_hz = pipe_hz.max(1e3 / p50);
+        let row = format!(
+            "| {name} | {p50:.2} | {:.2} | {:.0} | {:.2} |",
+            report::percentile(&interval, 90.0),
+            1e3 / p50,
+            report::percentile(&latency, 50.0)
+        );
+        println!("{row}");
+        pipelined.push(row);
     }
     if full {
         let body = format!(
             "## Policy step, end to end (CPU)\n\n`cargo bench --profile dev -p fiveshot-adapt --bench policy_step` on {}.\n\
              Two 128x128 frames -> {size} px -> EfficientNet-Lite0 ({tokens} tokens x {dim}) -> shipped Stage I task tokens (4 x 128) -> history 2 -> skill prior -> policy chunk (default BooST Stage II shape: 4 pooling queries per camera, random weights), batch 1, {runs} steps per row.\n\n\
-             | variant | p50 ms | p90 ms | Hz at p50 |\n|---|---|---|---|\n{}\n\nGoal >= 60 Hz with both cameras: {} (best {best_hz:.0} Hz). The backbone is about half of the step \
-             (docs/BACKBONES.md: ~14 ms for both frames at 96 px), the two transformers the rest. B=2: both cameras in one backbone \
-             call; per-camera threads: one call per camera on its own thread (B=1); prior once per chunk: the prior every \
-             10 steps (the chunk length) and its skill reused between; 1 thread: candle in a one-thread rayon pool (as \
-             `fiveshot eval` runs with `RAYON_NUM_THREADS=1`), the other rows let candle use both cores.\n",
+             | variant | p50 ms | p90 ms | Hz at p50 | of which backbone, p50 ms |\n|---|---|---|---|---|\n{}\n\nGoal >= 60 Hz with both cameras: {} by the per-step cost (best {best_hz:.0} Hz); pipelined (below), {pipe_hz:.0} Hz. \
+             The backbone column is both cameras' resize and EfficientNet-Lite0 alone; the rest of a step is the Stage I task tokens, the prior and the policy. \
+             B=2: both cameras in one backbone call; per-camera threads: one call per camera on its own thread (B=1); prior once per chunk: the \
+             prior every 10 steps (the chunk length) and its skill reused between; 1 thread: candle in a one-thread rayon pool (as \
+             `fiveshot eval` runs with `RAYON_NUM_THREADS=1`), the other rows let candle use both cores; 1 thread per camera: each camera's \
+             call on its own thread with its own one-thread pool.\n\n\
+             Pipelined: the backbone of the next frames runs on a second thread (its own one-thread pool) while this step's \
+             task tokens, prior and policy run on the first, so the rate is set by the slower stage. Columns: time between \
+             chunks (p50, p90), the rate, and the latency from the frames to the chunk (p50, ms; the frames wait for the \
+             previous step in the channel).\n\n\
+             | variant | p50 ms between chunks | p90 ms | Hz at p50 | latency p50 ms |\n|---|---|---|---|---|\n{}\n",
             report::machine(),
             rows.join("\n"),
             if best_hz >= 60.0 { "met" } else { "missed" },
+            pipelined.join("\n"),
             size = vision.input_size(),
             tokens = vision.num_tokens(),
             dim = vision.token_dim(),
