@@ -242,15 +242,30 @@ fn topic_line(topic: &str, times: &[i64], cfg: &SyncConfig) -> TopicSync {
 }
 
 /// For each stamp of `a`, the distance to the nearest stamp of `b`: (max, mean) in ms.
+/// Max and mean distance from each stamp of `a` to the nearest stamp of `b`, over the span
+/// both streams cover. Frames of one camera before the other's first or after its last (one
+/// stream starting or ending a few frames apart at the episode's edges, as when a loaded
+/// machine delivers one camera late) are not skew; a camera that stops early is the stall
+/// check's business. Streams that do not overlap at all are compared whole.
 fn skew_ms(a: &[i64], b: &[i64]) -> Option<(f64, f64)> {
     if a.is_empty() || b.is_empty() {
         return None;
     }
     let mut sorted_b = b.to_vec();
     sorted_b.sort_unstable();
+    let (lo, hi) = (sorted_b[0], sorted_b[sorted_b.len() - 1]);
+    let (a_lo, a_hi) = a
+        .iter()
+        .fold((i64::MAX, i64::MIN), |(l, h), &t| (l.min(t), h.max(t)));
+    let (from, to) = (lo.max(a_lo), hi.min(a_hi));
+    let inside: Vec<i64> = a
+        .iter()
+        .copied()
+        .filter(|t| from > to || (from..=to).contains(t))
+        .collect();
     let mut max = 0i64;
     let mut sum = 0f64;
-    for &t in a {
+    for &t in &inside {
         let i = sorted_b.partition_point(|&s| s < t);
         let after = sorted_b.get(i).map(|s| s - t);
         let before = i.checked_sub(1).map(|j| t - sorted_b[j]);
@@ -258,7 +273,7 @@ fn skew_ms(a: &[i64], b: &[i64]) -> Option<(f64, f64)> {
         max = max.max(d);
         sum += d as f64;
     }
-    Some((max as f64 * 1e-6, sum / a.len() as f64 * 1e-6))
+    Some((max as f64 * 1e-6, sum / inside.len() as f64 * 1e-6))
 }
 
 impl SyncReport {
@@ -375,6 +390,48 @@ mod tests {
             .unwrap();
         assert!(fj.max_ms <= 1.0, "{fj:?}");
         assert_eq!(SyncReport::from_map(&r.to_map()).unwrap(), r);
+    }
+
+    #[test]
+    fn a_camera_ending_a_few_frames_early_is_not_skew() {
+        // The wrist's last 3 frames never arrive (100 ms, under the 500 ms stall limit), and
+        // its first frame comes one period late: the overlap still pairs frames 4 ms apart.
+        let mut t = SyncTracker::default();
+        for i in 0..1000 {
+            t.note(JOINT_STATES_TOPIC, i * 2 * MS, Some(i * 2 * MS));
+        }
+        for i in 0..60 {
+            let ns = i * 33 * MS;
+            t.note("/camera/front/image", ns + MS, Some(ns));
+            if (1..57).contains(&i) {
+                t.note("/camera/wrist/image/compressed", ns + MS, Some(ns + 4 * MS));
+            }
+        }
+        let r = t.report(2000 * MS, &SyncConfig::default());
+        assert!(r.warnings.is_empty(), "{:?}", r.warnings);
+        let fw = r
+            .skews
+            .iter()
+            .find(|s| s.a == "front" && s.b == "wrist")
+            .unwrap();
+        assert!((fw.max_ms - 4.0).abs() < 1e-9, "{fw:?}");
+        // Inside the overlap a real offset is still caught.
+        let mut t = SyncTracker::default();
+        for i in 0..60 {
+            let ns = i * 33 * MS;
+            t.note("/camera/front/image", ns + MS, Some(ns));
+            let late = if i == 30 { 60 * MS } else { 4 * MS };
+            if i != 31 {
+                t.note("/camera/wrist/image/compressed", ns + MS, Some(ns + late));
+            }
+        }
+        let r = t.report(2000 * MS, &SyncConfig::default());
+        let fw = r
+            .skews
+            .iter()
+            .find(|s| s.a == "front" && s.b == "wrist")
+            .unwrap();
+        assert!(fw.max_ms > 25.0, "{fw:?}");
     }
 
     #[test]
