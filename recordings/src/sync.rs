@@ -241,7 +241,6 @@ fn topic_line(topic: &str, times: &[i64], cfg: &SyncConfig) -> TopicSync {
     }
 }
 
-/// For each stamp of `a`, the distance to the nearest stamp of `b`: (max, mean) in ms.
 /// Max and mean distance from each stamp of `a` to the nearest stamp of `b`, over the span
 /// both streams cover. Frames of one camera before the other's first or after its last (one
 /// stream starting or ending a few frames apart at the episode's edges, as when a loaded
@@ -369,6 +368,10 @@ mod tests {
         t
     }
 
+    fn skew<'r>(r: &'r SyncReport, a: &str, b: &str) -> &'r Skew {
+        r.skews.iter().find(|s| s.a == a && s.b == b).unwrap()
+    }
+
     #[test]
     fn steady_streams_give_rates_skews_and_no_warnings() {
         let r = tracker(None).report(2000 * MS, &SyncConfig::default());
@@ -377,17 +380,9 @@ mod tests {
         assert!((js.rate_hz - 500.0).abs() < 0.1, "{}", js.rate_hz);
         let front = r.topic("/camera/front/image").unwrap();
         assert!((front.rate_hz - 30.3).abs() < 0.1);
-        let fw = r
-            .skews
-            .iter()
-            .find(|s| s.a == "front" && s.b == "wrist")
-            .unwrap();
+        let fw = skew(&r, "front", "wrist");
         assert!((fw.max_ms - 4.0).abs() < 1e-9, "{fw:?}");
-        let fj = r
-            .skews
-            .iter()
-            .find(|s| s.a == "front" && s.b == "joint_states")
-            .unwrap();
+        let fj = skew(&r, "front", "joint_states");
         assert!(fj.max_ms <= 1.0, "{fj:?}");
         assert_eq!(SyncReport::from_map(&r.to_map()).unwrap(), r);
     }
@@ -409,11 +404,7 @@ mod tests {
         }
         let r = t.report(2000 * MS, &SyncConfig::default());
         assert!(r.warnings.is_empty(), "{:?}", r.warnings);
-        let fw = r
-            .skews
-            .iter()
-            .find(|s| s.a == "front" && s.b == "wrist")
-            .unwrap();
+        let fw = skew(&r, "front", "wrist");
         assert!((fw.max_ms - 4.0).abs() < 1e-9, "{fw:?}");
         // Inside the overlap a real offset is still caught.
         let mut t = SyncTracker::default();
@@ -426,11 +417,7 @@ mod tests {
             }
         }
         let r = t.report(2000 * MS, &SyncConfig::default());
-        let fw = r
-            .skews
-            .iter()
-            .find(|s| s.a == "front" && s.b == "wrist")
-            .unwrap();
+        let fw = skew(&r, "front", "wrist");
         assert!(fw.max_ms > 25.0, "{fw:?}");
     }
 

@@ -43,19 +43,52 @@ struct Step<'a> {
     backbone_ms: Vec<f64>,
 }
 
-impl Step<'_> {
+fn frame(f: &[u8]) -> RgbFrame<'_> {
+    RgbFrame {
+        data: f,
+        width: 128,
+        height: 128,
+    }
+}
+
+/// Both cameras through the backbone in one B=2 call.
+fn encode_pair(vision: &dyn VisionBackbone, frames: &[Vec<u8>; 2]) -> Tensor {
+    let x = frames_to_tensor(
+        &[frame(&frames[0]), frame(&frames[1])],
+        vision.input_size(),
+        Fit::Stretch,
+        &Device::Cpu,
+    )
+    .unwrap();
+    vision.encode(&x).unwrap()
+}
+
+impl<'a> Step<'a> {
+    fn new(
+        vision: &'a dyn VisionBackbone,
+        skills: &'a SkillEncoder,
+        model: &'a Stage2,
+        text: Tensor,
+        side_pool: Option<&'a rayon::ThreadPool>,
+    ) -> Self {
+        Step {
+            vision,
+            skills,
+            model,
+            text,
+            previous: None,
+            skill: None,
+            rng: ChaCha8Rng::seed_from_u64(1),
+            side_pool,
+            backbone_ms: Vec::new(),
+        }
+    }
+
     /// `threads`: encode the two cameras on two threads (B=1 each) instead of one B=2 call.
     /// `prior_every`: run the prior every n-th step and reuse its skill in between.
     fn run(&mut self, frames: &[Vec<u8>; 2], threads: bool, step: usize, prior_every: usize) {
         let dev = Device::Cpu;
         let size = self.vision.input_size();
-        fn frame(f: &[u8]) -> RgbFrame<'_> {
-            RgbFrame {
-                data: f,
-                width: 128,
-                height: 128,
-            }
-        }
         let t = Instant::now();
         let tokens = if threads {
             let (a, b) = std::thread::scope(|s| {
@@ -83,14 +116,7 @@ impl Step<'_> {
             });
             Tensor::cat(&[a, b], 0).unwrap()
         } else {
-            let x = frames_to_tensor(
-                &[frame(&frames[0]), frame(&frames[1])],
-                size,
-                Fit::Stretch,
-                &dev,
-            )
-            .unwrap();
-            self.vision.encode(&x).unwrap()
+            encode_pair(self.vision, frames)
         };
         self.backbone_ms.push(t.elapsed().as_secs_f64() * 1e3);
         self.finish(tokens, step, prior_every);
@@ -177,17 +203,13 @@ fn main() -> anyhow::Result<()> {
         ("1 thread per camera, prior every step", true, 1, true),
         ("1 thread per camera, prior once per chunk", true, 10, true),
     ] {
-        let mut step = Step {
-            vision: &vision,
-            skills: &skills,
-            model: &model,
-            text: embedding.clone(),
-            previous: None,
-            skill: None,
-            rng: ChaCha8Rng::seed_from_u64(1),
-            side_pool: one_thread.then_some(&side),
-            backbone_ms: Vec::new(),
-        };
+        let mut step = Step::new(
+            &vision,
+            &skills,
+            &model,
+            embedding.clone(),
+            one_thread.then_some(&side),
+        );
         let mut measure = || {
             for i in 0..5 {
                 step.run(&frames, threads, i, prior_every);
@@ -228,17 +250,7 @@ fn main() -> anyhow::Result<()> {
         ("pipelined, prior every step", 1),
         ("pipelined, prior once per chunk", 10),
     ] {
-        let mut step = Step {
-            vision: &vision,
-            skills: &skills,
-            model: &model,
-            text: embedding.clone(),
-            previous: None,
-            skill: None,
-            rng: ChaCha8Rng::seed_from_u64(1),
-            side_pool: None,
-            backbone_ms: Vec::new(),
-        };
+        let mut step = Step::new(&vision, &skills, &model, embedding.clone(), None);
         let vision: &dyn VisionBackbone = &vision;
         let n = runs + 5;
         let (interval, latency) = std::thread::scope(|s| {
@@ -247,19 +259,9 @@ fn main() -> anyhow::Result<()> {
             let side = &side;
             s.spawn(move || {
                 side.install(|| {
-                    let size = vision.input_size();
                     for _ in 0..n {
                         let t = Instant::now();
-                        let views: Vec<RgbFrame<'_>> = frames
-                            .iter()
-                            .map(|f| RgbFrame {
-                                data: f,
-                                width: 128,
-                                height: 128,
-                            })
-                            .collect();
-                        let x = frames_to_tensor(&views, size, Fit::Stretch, &Device::Cpu).unwrap();
-                        if tx.send((t, vision.encode(&x).unwrap())).is_err() {
+                        if tx.send((t, encode_pair(vision, frames))).is_err() {
                             return;
                         }
                     }

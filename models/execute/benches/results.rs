@@ -24,7 +24,7 @@
 //! does nothing.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stdout)]
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -297,7 +297,7 @@ impl TaskRuns {
     /// The success of every method by how far each evaluation layout is from the nearest
     /// demonstration layout (rows of the coverage table).
     fn coverage(&self, task: &str, methods: &[String], seeds: u64) -> anyhow::Result<Vec<String>> {
-        let eval_seeds: Vec<u64> = self
+        let eval_seeds: BTreeSet<u64> = self
             .runs
             .values()
             .flat_map(|(r, _)| r.rollouts.iter().map(|ro| ro.seed))
@@ -305,7 +305,7 @@ impl TaskRuns {
         let distance = nearest_demo_mm(task, &eval_seeds)?;
         // (successes, rollouts) per (bucket, method), and the layouts in each bucket.
         let mut cells = vec![vec![(0usize, 0usize); methods.len()]; COVERAGE_MM.len() + 1];
-        let mut layouts = vec![std::collections::BTreeSet::new(); COVERAGE_MM.len() + 1];
+        let mut layouts = vec![BTreeSet::new(); COVERAGE_MM.len() + 1];
         for ((seed, m), (report, _)) in &self.runs {
             if *seed >= seeds {
                 continue;
@@ -348,7 +348,7 @@ const COVERAGE_MM: [f64; 4] = [40.0, 60.0, 80.0, 100.0];
 /// For every evaluation seed, the distance (mm) from its layout to the nearest of the five
 /// demonstration layouts: against one demonstration, the largest planar displacement of the
 /// task's objects (distractors left out); then the smallest over the demonstrations.
-fn nearest_demo_mm(task: &str, eval_seeds: &[u64]) -> anyhow::Result<BTreeMap<u64, f64>> {
+fn nearest_demo_mm(task: &str, eval_seeds: &BTreeSet<u64>) -> anyhow::Result<BTreeMap<u64, f64>> {
     let registry = fiveshot_tasks::Registry::embedded()?;
     let task = registry.task(task)?;
     let named: Vec<&str> = task
