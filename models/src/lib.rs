@@ -6,7 +6,7 @@
 //! - [`stage2`]: the downstream skill prior `p_psi(z | O, l)` and the BAKU-style low-level policy
 //!   `pi_theta(a | sg(z), O)`, trained from a handful of demonstrations with the frozen encoder's
 //!   labels.
-//! - [`rvq`], [`nn`], [`train`], [`checkpoint`]: the parts they share.
+//! - [`rvq`], [`nn`], [`train`], [`checkpoint`], [`init`]: the parts they share.
 //!
 //! The models take backbone features as tensors; the frozen backbones themselves (EfficientNet-
 //! Lite0, MiniLM, CLIP) live in `fiveshot-backbones`. Design choices the paper leaves open are in
@@ -16,6 +16,7 @@
 #![allow(clippy::needless_pass_by_value)]
 
 pub mod checkpoint;
+pub mod init;
 pub mod nn;
 pub mod norm;
 pub mod rvq;

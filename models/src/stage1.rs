@@ -480,7 +480,7 @@ impl Stage1Trainer {
         device: &candle_core::Device,
     ) -> Result<Self> {
         let varmap = candle_nn::VarMap::new();
-        let vb = VarBuilder::from_varmap(&varmap, candle_core::DType::F32, device);
+        let vb = crate::init::seeded_builder(&varmap, seed, candle_core::DType::F32, device);
         let model = SkillEncoder::new(config, vb)?;
         Self::from_parts(varmap, model, optim, total_steps, seed, 0)
     }

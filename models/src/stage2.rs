@@ -807,7 +807,10 @@ impl Stage2Trainer {
         device: &Device,
     ) -> Result<Self> {
         let varmap = candle_nn::VarMap::new();
-        let model = Stage2::new(config, VarBuilder::from_varmap(&varmap, DType::F32, device))?;
+        let model = Stage2::new(
+            config,
+            crate::init::seeded_builder(&varmap, seed, DType::F32, device),
+        )?;
         if let Some(cb) = codebook {
             set_var(&varmap, &format!("{}.codes", groups::CODEBOOK), cb)?;
         } else if config.use_skills {

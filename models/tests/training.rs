@@ -146,3 +146,21 @@ fn stage2_prior_learns_labels_and_policy_learns_actions() {
         }
     }
 }
+
+/// The seed fixes the initial weights too (candle's CPU generator cannot be seeded; `init`
+/// draws them from the seed), so two trainings with one seed take identical steps.
+#[test]
+fn one_seed_trains_identically() {
+    let cfg = common::stage1_config();
+    let run = |seed| {
+        let mut trainer =
+            Stage1Trainer::new(&cfg, &OptimConfig::default(), 10, seed, &Device::Cpu).unwrap();
+        let mut data = common::Synthetic::new(&cfg, 5);
+        (0..6)
+            .map(|_| trainer.step(&data.batch(32).0).unwrap().recon)
+            .collect::<Vec<f32>>()
+    };
+    let a = run(3);
+    assert_eq!(a, run(3));
+    assert_ne!(a, run(4));
+}
