@@ -5,7 +5,10 @@
 //!
 //!     cargo bench --profile dev -p fiveshot-execute --bench results -- \
 //!         [--tasks bowl_red_block,...] [--seeds 3] [--rollouts 20] [--steps 600] [--methods boost,bc] \
-//!         [--jobs 2]
+//!         [--jobs 2] [--first-seed 0]
+//!
+//! Training seeds `--first-seed` .. `--seeds` (exclusive) run; `--first-seed 1 --seeds 3` adds
+//! seeds 1 and 2 to a seed 0 measured before (the section then covers those seeds only).
 //!
 //! `--jobs N` runs N (seed, method) runs at once, each in a child process on one thread
 //! (`RAYON_NUM_THREADS=1`). A Stage II step on this 2-core machine is as fast on one thread as
@@ -45,6 +48,8 @@ const METHODS: [&str; 4] = ["boost", "boost-no-decoder", "bc", "boost-no-task-to
 struct Options {
     tasks: Vec<String>,
     seeds: u64,
+    /// The first training seed run (seeds `first_seed..seeds`).
+    first_seed: u64,
     rollouts: u64,
     steps: usize,
     methods: Vec<String>,
@@ -72,6 +77,7 @@ fn options() -> Options {
             "bowl_red_block,stack_blue_on_red,press_red_button,push_yellow_to_zone",
         ),
         seeds: value("--seeds").map_or(3, |s| s.parse().unwrap()),
+        first_seed: value("--first-seed").map_or(0, |s| s.parse().unwrap()),
         rollouts: value("--rollouts").map_or(20, |s| s.parse().unwrap()),
         steps: value("--steps").map_or(600, |s| s.parse().unwrap()),
         methods: list("--methods", "boost,bc"),
@@ -132,6 +138,12 @@ fn main() -> anyhow::Result<()> {
     if let Some(m) = o.methods.iter().find(|m| !METHODS.contains(&m.as_str())) {
         anyhow::bail!("--methods: unknown method `{m}` ({})", METHODS.join(", "));
     }
+    anyhow::ensure!(
+        o.first_seed < o.seeds,
+        "--first-seed {} must be below --seeds {} (training seeds first..seeds)",
+        o.first_seed,
+        o.seeds
+    );
     let dir = target_dir();
     std::fs::create_dir_all(&dir)?;
     let start = Instant::now();
@@ -145,7 +157,7 @@ fn main() -> anyhow::Result<()> {
         // finished runs (same step budget) are reused, so running the same command again
         // continues where it stopped. The section is rewritten whenever a seed completes.
         let queue: Mutex<VecDeque<(u64, usize)>> = Mutex::new(
-            (0..o.seeds)
+            (o.first_seed..o.seeds)
                 .flat_map(|seed| (0..o.methods.len()).map(move |m| (seed, m)))
                 .collect(),
         );
@@ -176,7 +188,7 @@ fn main() -> anyhow::Result<()> {
                             };
                             let mut done = done.lock().unwrap();
                             let newly_complete =
-                                done.record((seed, m), (report, times), o.seeds, o.methods.len());
+                                done.record((seed, m), (report, times), &o, o.methods.len());
                             if let Some(complete) = newly_complete {
                                 let (current, times, inference) = done.summary(
                                     task,
@@ -244,32 +256,34 @@ type AdaptTimes = (String, f64, f64);
 #[derive(Default)]
 struct TaskRuns {
     runs: BTreeMap<(u64, usize), (EvalReport, AdaptTimes)>,
-    /// Training seeds already written to the results section.
+    /// The end (exclusive) of the training seeds already written to the results section.
     written: u64,
 }
 
 impl TaskRuns {
-    /// Adds a finished run; returns how many leading training seeds have every method
-    /// finished, when that number grew (the results section is then rewritten).
+    /// Adds a finished run. When the leading training seeds (from `--first-seed`) with every
+    /// method finished grew, returns the end of that range (exclusive; the results section is
+    /// then rewritten).
     fn record(
         &mut self,
         key: (u64, usize),
         run: (EvalReport, AdaptTimes),
-        seeds: u64,
+        o: &Options,
         methods: usize,
     ) -> Option<u64> {
         self.runs.insert(key, run);
-        let complete = (0..seeds)
-            .take_while(|&s| (0..methods).all(|m| self.runs.contains_key(&(s, m))))
-            .count() as u64;
-        (complete > self.written).then(|| {
+        let complete = o.first_seed
+            + (o.first_seed..o.seeds)
+                .take_while(|&s| (0..methods).all(|m| self.runs.contains_key(&(s, m))))
+                .count() as u64;
+        (complete > self.written.max(o.first_seed)).then(|| {
             self.written = complete;
             complete
         })
     }
 
     /// The table rows, adaptation times and inference medians of the earlier tasks plus this
-    /// task's first `seeds` training seeds.
+    /// task's training seeds below `seeds`.
     fn summary(
         &self,
         task: &str,
@@ -492,7 +506,7 @@ struct Progress<'a> {
     rows: &'a [String],
     /// Success by distance to the nearest demonstration layout.
     coverage: &'a [String],
-    /// The task in progress and how many of its training seeds are done.
+    /// The task in progress and the end (exclusive) of its training seeds done.
     task: &'a str,
     seeds_done: u64,
     /// (method, training, whole adapt) wall time of every run, s.
@@ -535,13 +549,15 @@ fn write_results(o: &Options, p: &Progress<'_>) -> anyhow::Result<()> {
     } else {
         format!(
             " **In progress**: {} of {} training seeds of `{}` done; the command continues it.",
-            p.seeds_done, o.seeds, p.task
+            p.seeds_done - o.first_seed,
+            o.seeds - o.first_seed,
+            p.task
         )
     };
     let body = format!(
         "Command: `cargo bench --profile dev -p fiveshot-execute --bench results -- {}`\n\n\
          Machine: {}. Five demonstrations per task (corpus seeds 1,000,000-1,000,004), \
-         {} training seed{} x {} evaluation rollouts (seeds {EVAL_SEED_BASE}-{}), {} Stage II \
+         {} x {} evaluation rollouts (seeds {EVAL_SEED_BASE}-{}), {} Stage II \
          steps (batch 32) for every method; {:.0} min this invocation (runs already finished are reused).{progress}\n\n\
          | task | method | success | 95% CI (Wilson, pooled) | per training seed |\n|---|---|---|---|---|\n{}\n\n\
          Adaptation wall time per method (median over training seeds; \"in all\" includes \
@@ -551,8 +567,11 @@ fn write_results(o: &Options, p: &Progress<'_>) -> anyhow::Result<()> {
          {:.1} ms = {:.0} Hz.",
         args.join(" "),
         report::machine(),
-        o.seeds,
-        if o.seeds == 1 { "" } else { "s" },
+        match o.seeds - o.first_seed {
+            1 => format!("training seed {}", o.first_seed),
+            n if o.first_seed == 0 => format!("{n} training seeds"),
+            _ => format!("training seeds {}-{}", o.first_seed, o.seeds - 1),
+        },
         o.rollouts,
         EVAL_SEED_BASE + o.rollouts - 1,
         o.steps,
