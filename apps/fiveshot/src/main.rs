@@ -167,9 +167,36 @@ fn prefer_inline_rasterizer(command: &Command) {
     }
 }
 
+/// Commands that run a policy step by step: one frame pair at a time, the two cameras encoded
+/// on two threads (`fiveshot_adapt::runtime::encode_cameras`).
+fn runs_policy(command: &Command) -> bool {
+    matches!(
+        command,
+        Command::Execute { .. } | Command::Eval(_) | Command::Demo(_)
+    )
+}
+
+/// candle splits every CPU op (matrix products, element-wise maps, the stem conv) over
+/// `RAYON_NUM_THREADS` threads, all cores by default. At batch 1 the split costs more than it
+/// gains, and the two cameras on their own threads then contend for both cores inside every op;
+/// one thread per op lets each camera have a core (docs/BENCHMARKS.md, policy step). So the
+/// commands that run a policy default to `RAYON_NUM_THREADS=1`; a value the user set wins.
+/// `fiveshot demo` also adapts in this process: encoding five demonstrations (two views) and 20
+/// training steps took 39.3 s with one thread against 40.5 s with two.
+fn prefer_one_thread_per_op(command: &Command) {
+    if runs_policy(command) && std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // SAFETY: called before any thread exists, as for `prefer_inline_rasterizer`.
+        #[allow(unsafe_code)]
+        unsafe {
+            std::env::set_var("RAYON_NUM_THREADS", "1");
+        }
+    }
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
     prefer_inline_rasterizer(&cli.command);
+    prefer_one_thread_per_op(&cli.command);
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

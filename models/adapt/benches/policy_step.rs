@@ -14,8 +14,9 @@ use std::time::Instant;
 use candle_core::{DType, Device, Tensor};
 use fiveshot_adapt::actions::{ACTION_DIM, PROPRIO_DIM};
 use fiveshot_adapt::data::task_tokens;
+use fiveshot_adapt::runtime::encode_cameras;
 use fiveshot_backbones::{
-    DefaultWeights, Fit, RgbFrame, TextEncoder, VisionBackbone, frames_to_tensor,
+    DefaultWeights, EfficientNetLite0, RgbFrame, TextEncoder, VisionBackbone,
 };
 use fiveshot_integration::report;
 use fiveshot_models::stage1::SkillEncoder;
@@ -29,7 +30,7 @@ use rand_chacha::ChaCha8Rng;
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 struct Step<'a> {
-    vision: &'a dyn VisionBackbone,
+    vision: &'a EfficientNetLite0,
     /// The shipped Stage I encoder, for the task tokens.
     skills: &'a SkillEncoder,
     model: &'a Stage2,
@@ -37,8 +38,6 @@ struct Step<'a> {
     previous: Option<(Tensor, Tensor)>,
     skill: Option<Tensor>,
     rng: ChaCha8Rng,
-    /// The rayon pool of the second camera's thread (None: candle's global pool).
-    side_pool: Option<&'a rayon::ThreadPool>,
     /// Backbone time of every step (both cameras), ms.
     backbone_ms: Vec<f64>,
 }
@@ -51,25 +50,12 @@ fn frame(f: &[u8]) -> RgbFrame<'_> {
     }
 }
 
-/// Both cameras through the backbone in one B=2 call.
-fn encode_pair(vision: &dyn VisionBackbone, frames: &[Vec<u8>; 2]) -> Tensor {
-    let x = frames_to_tensor(
-        &[frame(&frames[0]), frame(&frames[1])],
-        vision.input_size(),
-        Fit::Stretch,
-        &Device::Cpu,
-    )
-    .unwrap();
-    vision.encode(&x).unwrap()
-}
-
 impl<'a> Step<'a> {
     fn new(
-        vision: &'a dyn VisionBackbone,
+        vision: &'a EfficientNetLite0,
         skills: &'a SkillEncoder,
         model: &'a Stage2,
         text: Tensor,
-        side_pool: Option<&'a rayon::ThreadPool>,
     ) -> Self {
         Step {
             vision,
@@ -79,45 +65,22 @@ impl<'a> Step<'a> {
             previous: None,
             skill: None,
             rng: ChaCha8Rng::seed_from_u64(1),
-            side_pool,
             backbone_ms: Vec::new(),
         }
     }
 
-    /// `threads`: encode the two cameras on two threads (B=1 each) instead of one B=2 call.
-    /// `prior_every`: run the prior every n-th step and reuse its skill in between.
+    /// `threads`: encode the two cameras on two threads (B=1 each) instead of one B=2 call,
+    /// as [`encode_cameras`] does in the runtime. `prior_every`: run the prior every n-th step
+    /// and reuse its skill in between.
     fn run(&mut self, frames: &[Vec<u8>; 2], threads: bool, step: usize, prior_every: usize) {
-        let dev = Device::Cpu;
-        let size = self.vision.input_size();
         let t = Instant::now();
-        let tokens = if threads {
-            let (a, b) = std::thread::scope(|s| {
-                let a = s.spawn(|| {
-                    let encode = || {
-                        self.vision
-                            .encode(
-                                &frames_to_tensor(&[frame(&frames[0])], size, Fit::Stretch, &dev)
-                                    .unwrap(),
-                            )
-                            .unwrap()
-                    };
-                    match self.side_pool {
-                        Some(pool) => pool.install(encode),
-                        None => encode(),
-                    }
-                });
-                let b = self
-                    .vision
-                    .encode(
-                        &frames_to_tensor(&[frame(&frames[1])], size, Fit::Stretch, &dev).unwrap(),
-                    )
-                    .unwrap();
-                (a.join().unwrap(), b)
-            });
-            Tensor::cat(&[a, b], 0).unwrap()
-        } else {
-            encode_pair(self.vision, frames)
-        };
+        let tokens = encode_cameras(
+            self.vision,
+            [frame(&frames[0]), frame(&frames[1])],
+            &Device::Cpu,
+            threads,
+        )
+        .unwrap();
         self.backbone_ms.push(t.elapsed().as_secs_f64() * 1e3);
         self.finish(tokens, step, prior_every);
     }
@@ -152,12 +115,167 @@ impl<'a> Step<'a> {
     }
 }
 
+/// One variant of a step: (name, per-camera threads, prior every n steps).
+type Variant = (&'static str, bool, usize);
+
+/// Variants run with candle splitting every op over all cores (`RAYON_NUM_THREADS` unset).
+const ALL_CORES: [Variant; 3] = [
+    ("before: B=2, ops on all cores", false, 1),
+    ("per-camera threads, ops on all cores", true, 1),
+    ("B=2, ops on all cores, prior once per chunk", false, 10),
+];
+/// Variants run with one thread per op (`RAYON_NUM_THREADS=1`, as `fiveshot execute`, `eval`
+/// and `demo` run).
+const ONE_THREAD: [Variant; 3] = [
+    ("B=2, one thread per op", false, 1),
+    ("**now: per-camera threads, one thread per op**", true, 1),
+    (
+        "per-camera threads, one thread per op, prior once per chunk",
+        true,
+        10,
+    ),
+];
+const PIPELINED: [(&str, usize); 2] = [
+    ("pipelined, prior every step", 1),
+    ("pipelined, prior once per chunk", 10),
+];
+/// Child processes per group, alternating groups, their samples pooled.
+const ROUNDS: usize = 2;
+
+/// Per-variant samples of one child: step ms and backbone ms (or, for the pipelined rows,
+/// ms between chunks and frames-to-chunk latency).
+type Samples = Vec<(String, Vec<f64>, Vec<f64>)>;
+
 fn main() -> anyhow::Result<()> {
     let full = std::env::args().any(|a| a == "--bench");
-    let Ok(weights) = DefaultWeights::find(None) else {
+    if DefaultWeights::find(None).is_err() {
         println!("policy_step: no embedded weights (run .ci/setup); skipped");
         return Ok(());
+    }
+    let args: Vec<String> = std::env::args().collect();
+    if let Some(i) = args.iter().position(|a| a == "--group") {
+        let runs: usize = args[i + 2].parse()?;
+        let samples = measure(&args[i + 1], runs)?;
+        println!("samples {}", serde_json::to_string(&samples)?);
+        return Ok(());
+    }
+    // The two settings of candle's threads cannot share a process: candle reads
+    // `RAYON_NUM_THREADS` at every op, and rayon's workers, woken by one variant, still spin
+    // while the next runs. So each group runs in its own child process, the groups alternate,
+    // and within a child the variants take one step each in turn, round after round, so a noisy
+    // neighbour slows them all alike.
+    let runs = if full { 150 } else { 3 };
+    let rounds = if full { ROUNDS } else { 1 };
+    let mut pooled: Vec<(String, Vec<f64>, Vec<f64>)> = Vec::new();
+    for _ in 0..rounds {
+        for group in ["all-cores", "one-thread"] {
+            let mut cmd = std::process::Command::new(std::env::current_exe()?);
+            cmd.args(["--group", group, &runs.to_string()]);
+            if group == "one-thread" {
+                cmd.env("RAYON_NUM_THREADS", "1");
+            } else {
+                cmd.env_remove("RAYON_NUM_THREADS");
+            }
+            let out = cmd.output()?;
+            anyhow::ensure!(
+                out.status.success(),
+                "policy_step group {group}: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+            let text = String::from_utf8(out.stdout)?;
+            let line = text
+                .lines()
+                .find_map(|l| l.strip_prefix("samples "))
+                .ok_or_else(|| anyhow::anyhow!("policy_step group {group}: no samples"))?;
+            let samples: Samples = serde_json::from_str(line)?;
+            for (name, a, b) in samples {
+                match pooled.iter_mut().find(|(n, _, _)| *n == name) {
+                    Some((_, pa, pb)) => {
+                        pa.extend(a);
+                        pb.extend(b);
+                    }
+                    None => pooled.push((name, a, b)),
+                }
+            }
+        }
+    }
+    let stat = |v: &[f64], p: f64| {
+        let mut v = v.to_vec();
+        v.sort_by(f64::total_cmp);
+        report::percentile(&v, p)
     };
+    let order: Vec<&str> = ALL_CORES.iter().chain(&ONE_THREAD).map(|v| v.0).collect();
+    let mut rows = Vec::new();
+    let mut p50s = Vec::new();
+    for name in &order {
+        let (_, ms, backbone) = pooled.iter().find(|(n, _, _)| n == name).unwrap();
+        let p50 = stat(ms, 50.0);
+        p50s.push(p50);
+        let row = format!(
+            "| {name} | {p50:.2} | {:.2} | {:.0} | {:.2} | {:.2}x |",
+            stat(ms, 90.0),
+            1e3 / p50,
+            stat(backbone, 50.0),
+            p50s[0] / p50
+        );
+        println!("{row}");
+        rows.push(row);
+    }
+    let runtime = order.iter().position(|n| n.starts_with("**now")).unwrap();
+    let runtime_hz = 1e3 / p50s[runtime];
+    let best_hz = p50s.iter().map(|p| 1e3 / p).fold(0.0, f64::max);
+    let mut pipelined = Vec::new();
+    let mut pipe_hz: f64 = 0.0;
+    for (name, _) in PIPELINED {
+        let (_, interval, latency) = pooled.iter().find(|(n, _, _)| n == name).unwrap();
+        let p50 = stat(interval, 50.0);
+        pipe_hz = pipe_hz.max(1e3 / p50);
+        let row = format!(
+            "| {name} | {p50:.2} | {:.2} | {:.0} | {:.2} |",
+            stat(interval, 90.0),
+            1e3 / p50,
+            stat(latency, 50.0)
+        );
+        println!("{row}");
+        pipelined.push(row);
+    }
+    if full {
+        let vision = DefaultWeights::find(None)?.load(&Device::Cpu)?.0;
+        let body = format!(
+            "## Policy step, end to end (CPU)\n\n`cargo bench --profile dev -p fiveshot-adapt --bench policy_step` on {}.\n\
+             Two 128x128 frames -> {size} px -> EfficientNet-Lite0 ({tokens} tokens x {dim}) -> shipped Stage I task tokens (4 x 128) -> history 2 -> skill prior -> policy chunk (default BooST Stage II shape: 4 pooling queries per camera, random weights), batch 1, {n} steps per row.\n\n\
+             Each setting of candle's threads runs in its own child process ({rounds} each, alternating, {runs} steps per variant each); within one, the variants take one step each in turn, so the machine's noise falls on all of them alike.\n\n\
+             | variant | p50 ms | p90 ms | Hz at p50 | of which backbone, p50 ms | speed vs the first row |\n|---|---|---|---|---|---|\n{}\n\n\
+             Goal >= 60 Hz with both cameras, per step, as `fiveshot execute`, `eval` and `demo` run it (`PolicyRunner`, the bold row: \
+             per-camera threads, one thread per op, the prior every step): {} ({runtime_hz:.0} Hz; best row {best_hz:.0} Hz; \
+             pipelined, below, {pipe_hz:.0} Hz). The first row is how the runtime ran before. \
+             The backbone column is both cameras' resize and EfficientNet-Lite0 alone; the rest of a step is the Stage I task tokens, the prior and the policy. \
+             Ops on all cores: candle splits each op (`gemm` with `Parallelism::Rayon`, \
+             element-wise maps) over both cores; one thread per op: `RAYON_NUM_THREADS=1`, which candle reads at every op. \
+             B=2: both cameras in one backbone call; per-camera threads: the wrist camera on a second thread, B=1 each (`runtime::encode_cameras`); \
+             prior once per chunk: the prior every 10 steps (the chunk length) and its skill reused between.\n\n\
+             Pipelined (one thread per op): the backbone of the next frames (B=2) runs on a second thread while this step's \
+             task tokens, prior and policy run on the first, so the rate is set by the slower stage. Columns: time between \
+             chunks (p50, p90), the rate, and the latency from the frames to the chunk (p50, ms; the frames wait for the \
+             previous step in the channel).\n\n\
+             | variant | p50 ms between chunks | p90 ms | Hz at p50 | latency p50 ms |\n|---|---|---|---|---|\n{}\n",
+            report::machine(),
+            rows.join("\n"),
+            if runtime_hz >= 60.0 { "met" } else { "missed" },
+            pipelined.join("\n"),
+            n = runs * rounds,
+            size = vision.input_size(),
+            tokens = vision.num_tokens(),
+            dim = vision.token_dim(),
+        );
+        report::write_section(&report::benchmarks_md(), "policy-step", &body)?;
+    }
+    Ok(())
+}
+
+/// Runs one group's variants (and, for `one-thread`, the pipelined rows) for `runs` steps each.
+fn measure(group: &str, runs: usize) -> anyhow::Result<Samples> {
+    let weights = DefaultWeights::find(None)?;
     let dev = Device::Cpu;
     let (vision, text) = weights.load(&dev)?;
     let skills = SkillEncoder::load(&fiveshot_adapt::adapt::shipped_skills(), &dev)?;
@@ -186,142 +304,70 @@ fn main() -> anyhow::Result<()> {
             .map(|_| rand::Rng::random_range(&mut rng, 0..=255u8))
             .collect()
     });
-    let runs = if full { 300 } else { 3 };
-    let mut rows = Vec::new();
-    let mut best_hz: f64 = 0.0;
-    // `one_thread`: candle in a one-thread rayon pool, as `fiveshot eval` and the results bench
-    // run it (`RAYON_NUM_THREADS=1`, one rollout per core).
-    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
-    let side = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
-    for (name, threads, prior_every, one_thread) in [
-        ("B=2 encode, prior every step", false, 1, false),
-        ("per-camera threads, prior every step", true, 1, false),
-        ("B=2 encode, prior once per chunk", false, 10, false),
-        ("per-camera threads, prior once per chunk", true, 10, false),
-        ("1 thread, B=2, prior every step", false, 1, true),
-        ("1 thread, B=2, prior once per chunk", false, 10, true),
-        ("1 thread per camera, prior every step", true, 1, true),
-        ("1 thread per camera, prior once per chunk", true, 10, true),
-    ] {
-        let mut step = Step::new(
-            &vision,
-            &skills,
-            &model,
-            embedding.clone(),
-            one_thread.then_some(&side),
-        );
-        let mut measure = || {
-            for i in 0..5 {
-                step.run(&frames, threads, i, prior_every);
+    let variants: &[Variant] = if group == "one-thread" {
+        &ONE_THREAD
+    } else {
+        &ALL_CORES
+    };
+    let mut steps: Vec<Step<'_>> = variants
+        .iter()
+        .map(|_| Step::new(&vision, &skills, &model, embedding.clone()))
+        .collect();
+    let mut ms = vec![Vec::with_capacity(runs); variants.len()];
+    for i in 0..runs + 5 {
+        for (k, &(_, threads, prior_every)) in variants.iter().enumerate() {
+            let t = Instant::now();
+            steps[k].run(&frames, threads, i, prior_every);
+            if i >= 5 {
+                ms[k].push(t.elapsed().as_secs_f64() * 1e3);
             }
-            let mut ms = Vec::with_capacity(runs);
-            for i in 0..runs {
-                let t = Instant::now();
-                step.run(&frames, threads, i, prior_every);
-                ms.push(t.elapsed().as_secs_f64() * 1e3);
-            }
-            ms
-        };
-        let mut ms = if one_thread {
-            one.install(measure)
-        } else {
-            measure()
-        };
-        ms.sort_by(f64::total_cmp);
-        let p50 = report::percentile(&ms, 50.0);
-        let p90 = report::percentile(&ms, 90.0);
-        let mut backbone = step.backbone_ms.split_off(5);
-        backbone.sort_by(f64::total_cmp);
-        let backbone = report::percentile(&backbone, 50.0);
-        best_hz = best_hz.max(1e3 / p50);
-        let row = format!(
-            "| {name} | {p50:.2} | {p90:.2} | {:.0} | {backbone:.2} |",
-            1e3 / p50
-        );
-        println!("{row}");
-        rows.push(row);
+        }
     }
-    // Pipelined: the backbone of the next frames on a second thread while this step's task
-    // tokens, prior and policy run (each thread on its own one-thread pool). The rate is set by
-    // the slower stage; the latency from frames to chunk is both stages.
-    let mut pipelined = Vec::new();
-    let mut pipe_hz: f64 = 0.0;
-    for (name, prior_every) in [
-        ("pipelined, prior every step", 1),
-        ("pipelined, prior once per chunk", 10),
-    ] {
-        let mut step = Step::new(&vision, &skills, &model, embedding.clone(), None);
-        let vision: &dyn VisionBackbone = &vision;
+    let mut out: Samples = variants
+        .iter()
+        .zip(ms)
+        .zip(&mut steps)
+        .map(|((v, ms), step)| (v.0.to_owned(), ms, step.backbone_ms.split_off(5)))
+        .collect();
+    if group != "one-thread" {
+        return Ok(out);
+    }
+    // Pipelined: the backbone of the next frames (B=2) on a second thread
+    // while this step's task tokens, prior and policy run. The rate is set by the slower stage;
+    // the latency from frames to chunk is both stages.
+    for (name, prior_every) in PIPELINED {
+        let mut step = Step::new(&vision, &skills, &model, embedding.clone());
+        let vision = &vision;
         let n = runs + 5;
         let (interval, latency) = std::thread::scope(|s| {
             let (tx, rx) = std::sync::mpsc::sync_channel::<(Instant, Tensor)>(1);
             let frames = &frames;
-            let side = &side;
             s.spawn(move || {
-                side.install(|| {
-                    for _ in 0..n {
-                        let t = Instant::now();
-                        if tx.send((t, encode_pair(vision, frames))).is_err() {
-                            return;
-                        }
+                for _ in 0..n {
+                    let t = Instant::now();
+                    let pair = [frame(&frames[0]), frame(&frames[1])];
+                    let tokens = encode_cameras(vision, pair, &Device::Cpu, false).unwrap();
+                    if tx.send((t, tokens)).is_err() {
+                        return;
                     }
-                });
-            });
-            one.install(move || {
-                let (mut interval, mut latency): (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
-                let mut last: Option<Instant> = None;
-                for (i, (t0, tokens)) in rx.iter().enumerate() {
-                    step.finish(tokens, i, prior_every);
-                    let done = Instant::now();
-                    if i >= 5 {
-                        latency.push((done - t0).as_secs_f64() * 1e3);
-                        if let Some(prev) = last {
-                            interval.push((done - prev).as_secs_f64() * 1e3);
-                        }
-                    }
-                    last = Some(done);
                 }
-                (interval, latency)
-            })
+            });
+            let (mut interval, mut latency): (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
+            let mut last: Option<Instant> = None;
+            for (i, (t0, tokens)) in rx.iter().enumerate() {
+                step.finish(tokens, i, prior_every);
+                let done = Instant::now();
+                if i >= 5 {
+                    latency.push((done - t0).as_secs_f64() * 1e3);
+                    if let Some(prev) = last {
+                        interval.push((done - prev).as_secs_f64() * 1e3);
+                    }
+                }
+                last = Some(done);
+            }
+            (interval, latency)
         });
-        let (mut interval, mut latency) = (interval, latency);
-        interval.sort_by(f64::total_cmp);
-        latency.sort_by(f64::total_cmp);
-        let p50 = report::percentile(&interval, 50.0);
-        pipe_hz = pipe_hz.max(1e3 / p50);
-        let row = format!(
-            "| {name} | {p50:.2} | {:.2} | {:.0} | {:.2} |",
-            report::percentile(&interval, 90.0),
-            1e3 / p50,
-            report::percentile(&latency, 50.0)
-        );
-        println!("{row}");
-        pipelined.push(row);
+        out.push((name.to_owned(), interval, latency));
     }
-    if full {
-        let body = format!(
-            "## Policy step, end to end (CPU)\n\n`cargo bench --profile dev -p fiveshot-adapt --bench policy_step` on {}.\n\
-             Two 128x128 frames -> {size} px -> EfficientNet-Lite0 ({tokens} tokens x {dim}) -> shipped Stage I task tokens (4 x 128) -> history 2 -> skill prior -> policy chunk (default BooST Stage II shape: 4 pooling queries per camera, random weights), batch 1, {runs} steps per row.\n\n\
-             | variant | p50 ms | p90 ms | Hz at p50 | of which backbone, p50 ms |\n|---|---|---|---|---|\n{}\n\nGoal >= 60 Hz with both cameras: {} by the per-step cost (best {best_hz:.0} Hz); pipelined (below), {pipe_hz:.0} Hz. \
-             The backbone column is both cameras' resize and EfficientNet-Lite0 alone; the rest of a step is the Stage I task tokens, the prior and the policy. \
-             B=2: both cameras in one backbone call; per-camera threads: one call per camera on its own thread (B=1); prior once per chunk: the \
-             prior every 10 steps (the chunk length) and its skill reused between; 1 thread: candle in a one-thread rayon pool (as \
-             `fiveshot eval` runs with `RAYON_NUM_THREADS=1`), the other rows let candle use both cores; 1 thread per camera: each camera's \
-             call on its own thread with its own one-thread pool.\n\n\
-             Pipelined: the backbone of the next frames runs on a second thread (its own one-thread pool) while this step's \
-             task tokens, prior and policy run on the first, so the rate is set by the slower stage. Columns: time between \
-             chunks (p50, p90), the rate, and the latency from the frames to the chunk (p50, ms; the frames wait for the \
-             previous step in the channel).\n\n\
-             | variant | p50 ms between chunks | p90 ms | Hz at p50 | latency p50 ms |\n|---|---|---|---|---|\n{}\n",
-            report::machine(),
-            rows.join("\n"),
-            if best_hz >= 60.0 { "met" } else { "missed" },
-            pipelined.join("\n"),
-            size = vision.input_size(),
-            tokens = vision.num_tokens(),
-            dim = vision.token_dim(),
-        );
-        report::write_section(&report::benchmarks_md(), "policy-step", &body)?;
-    }
-    Ok(())
+    Ok(out)
 }

@@ -3,7 +3,8 @@
 //!
 //! - [`PolicyRunner`] keeps the observation history exactly as training built it (`L` samples
 //!   `1 / rate` apart, the first repeated before there are `L`), encodes both cameras with the
-//!   frozen backbone, asks the prior for a skill and the policy for a chunk, and maps the chunk
+//!   frozen backbone (one camera per core, [`encode_cameras`]), asks the prior for a skill and
+//!   the policy for a chunk, and maps the chunk
 //!   back to absolute TCP targets with the policy's own normalisation statistics.
 //! - [`Aggregator`] is ACT's temporal ensemble: every chunk that covers a time votes for the
 //!   target there, weighted `exp(-m * i)` with `i = 0` the oldest chunk (ACT, BAKU), so the
@@ -69,6 +70,8 @@ pub struct PolicyRunner {
     history: VecDeque<(Tensor, Option<Tensor>, Vec<f32>)>,
     rng: ChaCha8Rng,
     device: Device,
+    /// Encode the two cameras on two threads (see [`encode_cameras`]).
+    camera_threads: bool,
 }
 
 impl std::fmt::Debug for PolicyRunner {
@@ -143,6 +146,8 @@ impl PolicyRunner {
             text,
             history: VecDeque::new(),
             rng: ChaCha8Rng::seed_from_u64(seed),
+            camera_threads: device.is_cpu()
+                && std::thread::available_parallelism().is_ok_and(|n| n.get() >= 2),
             device,
         })
     }
@@ -169,13 +174,12 @@ impl PolicyRunner {
     /// is counted in steps. A chunk with a non-finite value is an error (the caller holds).
     pub fn step(&mut self, obs: &LiveObservation<'_>, stamp_s: f64) -> anyhow::Result<Chunk> {
         let start = Instant::now();
-        let x = frames_to_tensor(
-            &[obs.front, obs.wrist],
-            self.vision.input_size(),
-            Fit::Stretch,
+        let tokens = encode_cameras(
+            &self.vision,
+            [obs.front, obs.wrist],
             &self.device,
+            self.camera_threads,
         )?;
-        let tokens = self.vision.encode(&x)?;
         let task = match &self.task_encoder {
             Some(enc) => Some(
                 crate::data::task_tokens(enc, &tokens.unsqueeze(0)?, &self.text.squeeze(0)?)?
@@ -245,6 +249,37 @@ impl PolicyRunner {
             inference_s: start.elapsed().as_secs_f64(),
         })
     }
+}
+
+/// Both cameras' backbone tokens, `[2, N, D]` (front, wrist), for one policy step.
+///
+/// With `threads`, the wrist frame is encoded on a second thread while the calling thread
+/// encodes the front one (B=1 each). With candle on one thread per op (`RAYON_NUM_THREADS=1`,
+/// the default of `fiveshot execute`, `eval` and `demo`) each camera then has a core to itself,
+/// and the backbone takes 0.6x the time of one B=2 call on a 2-core machine
+/// (docs/BENCHMARKS.md, policy step). With candle splitting every op over all cores the two
+/// threads contend inside each op and gain nothing. Without `threads`, one B=2 call.
+pub fn encode_cameras(
+    vision: &EfficientNetLite0,
+    frames: [RgbFrame<'_>; 2],
+    device: &Device,
+    threads: bool,
+) -> anyhow::Result<Tensor> {
+    let size = vision.input_size();
+    let encode = |f: &[RgbFrame<'_>]| -> anyhow::Result<Tensor> {
+        let x = frames_to_tensor(f, size, Fit::Stretch, device)?;
+        Ok(vision.encode(&x)?)
+    };
+    if !threads {
+        return encode(&frames);
+    }
+    let (front, wrist) = std::thread::scope(|s| {
+        let wrist = s.spawn(|| encode(&frames[1..]));
+        let front = encode(&frames[..1]);
+        (front, wrist.join())
+    });
+    let wrist = wrist.map_err(|_| anyhow::anyhow!("the wrist camera's encoder thread panicked"))?;
+    Ok(Tensor::cat(&[front?, wrist?], 0)?)
 }
 
 /// Temporal ensemble of overlapping chunks.
@@ -351,6 +386,52 @@ fn chunk_value(c: &Chunk, t: f64) -> (Isometry3<f64>, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn cameras_on_two_threads_give_the_tokens_of_one_batch() {
+        let weights = DefaultWeights::find(None).expect("embedded weights: run .ci/setup");
+        let dev = Device::Cpu;
+        let vision = EfficientNetLite0::load(&weights.efficientnet, &dev).unwrap();
+        // Two different frames (a gradient and its mirror), so a swapped camera would show.
+        let data: Vec<Vec<u8>> = (0..2)
+            .map(|cam| {
+                (0..128 * 128 * 3)
+                    .map(|i: usize| {
+                        let (p, ch) = (i / 3, i % 3);
+                        let (y, x) = (p / 128, p % 128);
+                        let x = if cam == 0 { x } else { 127 - x };
+                        ((x * 2 + y * ch) % 256) as u8
+                    })
+                    .collect()
+            })
+            .collect();
+        let frames = [0, 1].map(|k| RgbFrame {
+            data: &data[k],
+            width: 128,
+            height: 128,
+        });
+        let want = encode_cameras(&vision, frames, &dev, false).unwrap();
+        assert_eq!(want.dims(), &[2, vision.num_tokens(), vision.token_dim()]);
+        let front_wrist_differ = (want.get(0).unwrap() - want.get(1).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(front_wrist_differ > 1e-2, "{front_wrist_differ}");
+        let got = encode_cameras(&vision, frames, &dev, true).unwrap();
+        let diff = (got - &want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 1e-3, "{diff}");
+    }
 
     fn chunk(stamp_s: f64, xs: &[f64]) -> Chunk {
         Chunk {
