@@ -280,6 +280,9 @@ impl Drain {
 const POLL: Duration = Duration::from_millis(50);
 /// Longest wait for the forwarders' queues to empty at the end of an episode.
 const DRAIN_TIMEOUT: Duration = Duration::from_secs(3);
+/// Longest wait at the end of an episode for the cameras' frames stamped before the END that
+/// are still on their way (compression, transport under load: up to ~100 ms measured).
+const CAMERA_GRACE: Duration = Duration::from_millis(300);
 
 impl Forward {
     fn subscribe<M: Message>(
@@ -455,6 +458,12 @@ struct Closing {
     note: String,
     request: u64,
     deadline: Instant,
+    /// The END event's stamp (robot clock; None when it has none, as from a key).
+    end_stamp_ns: Option<i64>,
+    /// Until then, wait for every camera to deliver a frame stamped at or after the END.
+    camera_grace: Instant,
+    /// When the END arrived (unix ns): the episode's end time, however long the close waits.
+    end_log_ns: i64,
 }
 
 /// The writer loop's state.
@@ -472,6 +481,8 @@ struct Session<'a> {
     status: Option<RobotStatus>,
     last_saved: Option<PathBuf>,
     summary: RecordSummary,
+    /// The latest stamp written per camera topic in the current episode.
+    camera_stamps: HashMap<String, i64>,
 }
 
 impl<'a> Session<'a> {
@@ -493,6 +504,7 @@ impl<'a> Session<'a> {
             status: None,
             last_saved: None,
             summary: RecordSummary::default(),
+            camera_stamps: HashMap::new(),
         }
     }
 
@@ -520,9 +532,7 @@ impl<'a> Session<'a> {
                     return;
                 }
             }
-            if let Some(c) = &self.closing
-                && (self.drain.all_acked(c.request) || Instant::now() >= c.deadline)
-            {
+            if self.closing.as_ref().is_some_and(|c| self.ready_to_save(c)) {
                 let later = self.complete_close(rx);
                 pending.extend(later);
             }
@@ -534,19 +544,37 @@ impl<'a> Session<'a> {
         }
     }
 
-    /// Starts closing the episode: it is saved once every forwarder has emptied its queue.
-    fn begin_close(&mut self, label: Label, note: &str) {
+    /// Starts closing the episode: it is saved once every forwarder has emptied its queue and
+    /// every camera has delivered a frame stamped at or after `end_stamp_ns` (frames stamped
+    /// before the END can still be on the wire when it arrives: the event comes from another
+    /// process), or [`CAMERA_GRACE`] has passed.
+    fn begin_close(&mut self, label: Label, note: &str, end_stamp_ns: Option<i64>) {
         if self.current.is_none() {
             tracing::warn!("episode end ({label}) while not recording: ignored");
             return;
         }
         let request = self.drain.request.fetch_add(1, Ordering::AcqRel) + 1;
+        let now = Instant::now();
         self.closing = Some(Closing {
             label,
             note: note.to_owned(),
             request,
-            deadline: Instant::now() + DRAIN_TIMEOUT,
+            deadline: now + DRAIN_TIMEOUT,
+            end_stamp_ns,
+            camera_grace: now + CAMERA_GRACE,
+            end_log_ns: format::unix_now_ns(),
         });
+    }
+
+    fn ready_to_save(&self, c: &Closing) -> bool {
+        let now = Instant::now();
+        if now >= c.deadline {
+            return true;
+        }
+        let cameras_done = now >= c.camera_grace
+            || c.end_stamp_ns
+                .is_none_or(|end| self.camera_stamps.values().all(|&s| s >= end));
+        cameras_done && self.drain.all_acked(c.request)
     }
 
     /// Writes what the forwarders sent before they acknowledged, saves the episode, and returns
@@ -569,7 +597,7 @@ impl<'a> Session<'a> {
                     DRAIN_TIMEOUT.as_secs()
                 );
             }
-            self.end_current(c.label, &c.note);
+            self.end_current_at(c.label, &c.note, c.end_log_ns);
         }
         later
     }
@@ -624,6 +652,15 @@ impl<'a> Session<'a> {
         let Some(w) = self.current.as_mut() else {
             return;
         };
+        if let Some(stamp) = data.stamp_ns
+            && (data.def.name == Image::DEF.name || data.def.name == CompressedImage::DEF.name)
+        {
+            let last = self
+                .camera_stamps
+                .entry(data.topic.clone())
+                .or_insert(i64::MIN);
+            *last = (*last).max(stamp);
+        }
         if let Err(e) = w.write_cdr(&data.topic, data.def, data.log_ns, data.stamp_ns, &data.cdr) {
             self.fail(&e.to_string());
         }
@@ -676,8 +713,15 @@ impl<'a> Session<'a> {
                     self.write(&d);
                 }
             }
-            EpisodeEvent::END_SUCCESS => self.begin_close(Label::Success, &event.note),
-            EpisodeEvent::END_FAILURE => self.begin_close(Label::Failure, &event.note),
+            EpisodeEvent::END_SUCCESS | EpisodeEvent::END_FAILURE => {
+                let label = if event.kind == EpisodeEvent::END_SUCCESS {
+                    Label::Success
+                } else {
+                    Label::Failure
+                };
+                let stamp = event.header.stamp.to_nanos();
+                self.begin_close(label, &event.note, (stamp > 0).then_some(stamp));
+            }
             EpisodeEvent::DISCARD => self.discard(),
             EpisodeEvent::NEXT_TASK => {
                 println!("next task: {} {:?}", event.task_id, event.instruction);
@@ -692,6 +736,7 @@ impl<'a> Session<'a> {
     }
 
     fn start(&mut self, event: &EpisodeEvent) {
+        self.camera_stamps.clear();
         let pick = |a: &str, b: &str| {
             if a.is_empty() {
                 b.to_owned()
@@ -795,12 +840,17 @@ impl<'a> Session<'a> {
     }
 
     fn end_current(&mut self, label: Label, note: &str) {
+        self.end_current_at(label, note, format::unix_now_ns());
+    }
+
+    /// Saves the episode with `end_ns` (unix ns) as its end time.
+    fn end_current_at(&mut self, label: Label, note: &str, end_ns: i64) {
         let Some(w) = self.current.take() else {
             return;
         };
         self.recording.store(false, Ordering::Relaxed);
         let attachments = self.calibration();
-        match w.finish(label, note, format::unix_now_ns(), &attachments) {
+        match w.finish(label, note, end_ns, &attachments) {
             Ok(done) => {
                 print!("{}", done.report);
                 println!(

@@ -114,6 +114,21 @@ impl Driver {
     /// Sends an event and gives the recorder time to act on it before data follows (events and
     /// data travel on different subscriptions, so their relative order is not guaranteed).
     async fn event(&self, kind: u8, index: u32, note: &str) {
+        self.send_event(kind, index, note).await;
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
+
+    /// One frame on each camera, stamped `stamp_ns`.
+    async fn frame_pair(&self, stamp_ns: i64) {
+        let data = vec![7u8; 64 * 48 * 3];
+        let f = Image::rgb8(Header::new(stamp_ns, "front_camera"), 64, 48, data.clone());
+        self.front.put(&f).await.unwrap();
+        let w = Image::rgb8(Header::new(stamp_ns, "wrist_camera"), 64, 48, data);
+        self.wrist.put(&w).await.unwrap();
+    }
+
+    /// Sends an event stamped at the current tick, without waiting.
+    async fn send_event(&self, kind: u8, index: u32, note: &str) {
         let e = EpisodeEvent {
             header: Header::new(self.tick * 10 * MS, ""),
             kind,
@@ -125,7 +140,6 @@ impl Driver {
             note: note.into(),
         };
         self.events.put(&e).await.unwrap();
-        tokio::time::sleep(Duration::from_millis(300)).await;
     }
 }
 
@@ -290,6 +304,57 @@ async fn episode_events_make_discard_and_replace_files() {
         table.contains("stack_0001.mcap") && table.contains("failure"),
         "{table}"
     );
+    drop(bus);
+}
+
+/// Frames stamped before the END but still on their way when it arrives (the END comes from
+/// another process than the cameras) belong to the episode: the recorder waits for every
+/// camera to pass the END's stamp, up to a grace period.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn frames_in_flight_at_the_end_are_kept() {
+    let out = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let bus = BusArgs::loopback("rec_late", Some(port), &[])
+        .open()
+        .await
+        .unwrap();
+    let args = RecordArgs {
+        bus: BusArgs::loopback("rec_late", None, &[port]),
+        out: out.path().to_owned(),
+        front_format: ImageFormat::Raw,
+        wrist_format: ImageFormat::Raw,
+        ..RecordArgs::default()
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let recorder = {
+        let stop = stop.clone();
+        std::thread::spawn(move || record_with_stop(&args, &stop))
+    };
+    let mut d = Driver::new(&bus).await;
+    d.event(EpisodeEvent::START, 0, "").await;
+    let (_, frames) = d.stream(300).await;
+    let end_ns = d.tick * 10 * MS;
+    d.send_event(EpisodeEvent::END_SUCCESS, 0, "").await;
+    // The last frame before the END arrives 100 ms after it, then one past the END.
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    d.frame_pair(end_ns - 5 * MS).await;
+    d.frame_pair(end_ns + 20 * MS).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    d.event(EpisodeEvent::QUIT, 0, "").await;
+    let summary = tokio::task::spawn_blocking(move || recorder.join().unwrap())
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(summary.saved.len(), 1, "{:?}", summary.errors);
+    let ep = EpisodeFile::open(&out.path().join("stack_0000.mcap")).unwrap();
+    for topic in ["/camera/front/image", "/camera/wrist/image"] {
+        // The late frame is in; the one past the END may be too (it ends the wait).
+        let n = count(&ep, topic);
+        assert!(
+            n == frames + 1 || n == frames + 2,
+            "{topic}: {n} frames, {frames} streamed + 1 late"
+        );
+    }
     drop(bus);
 }
 
