@@ -21,6 +21,7 @@
 //! statistics into the demonstrations') plus the head's output: the policy learns a residual on
 //! what the pretrained decoder already makes of the skill and the scene (docs/MODELS.md).
 
+use candle_core::backprop::GradStore;
 use candle_core::{D, DType, Device, Module, Result, Tensor};
 use candle_nn::{Embedding, Linear, VarBuilder, embedding, linear};
 use rand::{Rng, SeedableRng};
@@ -229,6 +230,48 @@ pub struct PolicyBatch {
     pub actions: Tensor,
     /// `[b, levels]` u32 skill labels from the frozen encoder (ignored when `use_skills` is off).
     pub labels: Tensor,
+}
+
+impl PolicyBatch {
+    /// Samples in the batch.
+    pub fn samples(&self) -> Result<usize> {
+        self.actions.dim(0)
+    }
+
+    /// Samples `start..start + len` of the batch.
+    pub fn narrow(&self, start: usize, len: usize) -> Result<Self> {
+        let o = &self.obs;
+        Ok(Self {
+            obs: Observation {
+                vision: o.vision.narrow(0, start, len)?,
+                text: o.text.narrow(0, start, len)?,
+                proprio: o.proprio.narrow(0, start, len)?,
+                task: o
+                    .task
+                    .as_ref()
+                    .map(|t| t.narrow(0, start, len))
+                    .transpose()?,
+            },
+            actions: self.actions.narrow(0, start, len)?,
+            labels: self.labels.narrow(0, start, len)?,
+        })
+    }
+
+    /// `n` consecutive shards whose sizes differ by at most one (fewer when the batch is
+    /// smaller than `n`).
+    pub fn shards(&self, n: usize) -> Result<Vec<Self>> {
+        let b = self.samples()?;
+        let n = n.clamp(1, b.max(1));
+        let mut start = 0;
+        (0..n)
+            .map(|i| {
+                let len = b / n + usize::from(i < b % n);
+                let shard = self.narrow(start, len);
+                start += len;
+                shard
+            })
+            .collect()
+    }
 }
 
 /// Observation tokens for one transformer.
@@ -782,6 +825,16 @@ pub struct Stage2Trainer {
     total_steps: usize,
     step: usize,
     rng: ChaCha8Rng,
+    shards: usize,
+}
+
+/// A batch's losses, summed over its shards weighted by their share of the batch.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ShardLosses {
+    pub total: f32,
+    pub prior_ce: f32,
+    pub action_mse: f32,
+    pub prior_accuracy: f32,
 }
 
 /// What one Stage II training step did.
@@ -825,7 +878,20 @@ impl Stage2Trainer {
             total_steps,
             step: 0,
             rng: ChaCha8Rng::seed_from_u64(seed),
+            shards: 1,
         })
+    }
+
+    /// Data-parallel steps: every batch is split into `shards` parts whose losses and
+    /// gradients are computed at the same time, one thread each, then summed (each part's loss
+    /// weighted by its share of the batch, so the step is the full batch's). A step of the
+    /// default config does not get faster on a second thread by itself (small ops), but two
+    /// shards do when candle runs each op on one thread (`RAYON_NUM_THREADS=1`; otherwise the
+    /// shards contend inside every op). With 1 (the default) steps run as one batch. Each
+    /// shard draws its own sampled skills and dropout, so runs with different shard counts
+    /// differ like runs with different seeds.
+    pub fn set_shards(&mut self, shards: usize) {
+        self.shards = shards.max(1);
     }
 
     pub fn model(&self) -> &Stage2 {
@@ -879,16 +945,76 @@ impl Stage2Trainer {
         crate::train::parameter_count(&self.varmap, &[groups::PRIOR, groups::POLICY])
     }
 
+    /// The batch's training losses and the gradients of the trained variables, computed in
+    /// [`Self::set_shards`] parts; does not change the weights.
+    pub fn gradients(&mut self, batch: &PolicyBatch) -> Result<(GradStore, ShardLosses)> {
+        let b = batch.samples()?;
+        let shards = batch.shards(self.shards)?;
+        let seeds: Vec<u64> = shards.iter().map(|_| self.rng.random()).collect();
+        let model = &self.model;
+        let run = |(shard, seed): (&PolicyBatch, u64)| -> Result<(GradStore, ShardLosses)> {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let losses = model.losses(shard, true, &mut rng)?;
+            let w = shard.samples()? as f64 / b as f64;
+            let grads = (&losses.total * w)?.backward()?;
+            let scalars = ShardLosses {
+                total: crate::nn::scalar(&losses.total)? * w as f32,
+                prior_ce: crate::nn::scalar(&losses.prior_ce)? * w as f32,
+                action_mse: crate::nn::scalar(&losses.action_mse)? * w as f32,
+                prior_accuracy: losses.prior_accuracy * w as f32,
+            };
+            Ok((grads, scalars))
+        };
+        let mut parts: Vec<(GradStore, ShardLosses)> = if shards.len() == 1 {
+            vec![run((&shards[0], seeds[0]))?]
+        } else {
+            // One thread per shard (the first on this one), not rayon's pool: candle's own ops
+            // run on that pool, and with `RAYON_NUM_THREADS=1` it has a single thread.
+            std::thread::scope(|scope| {
+                let run = &run;
+                let handles: Vec<_> = shards[1..]
+                    .iter()
+                    .zip(&seeds[1..])
+                    .map(|(shard, &seed)| scope.spawn(move || run((shard, seed))))
+                    .collect();
+                let mut parts = vec![run((&shards[0], seeds[0]))];
+                for h in handles {
+                    parts.push(h.join().unwrap_or_else(|_| {
+                        Err(candle_core::Error::Msg("a shard's thread panicked".into()))
+                    }));
+                }
+                parts.into_iter().collect::<Result<Vec<_>>>()
+            })?
+        };
+        let (mut grads, mut sum) = parts.remove(0);
+        for (other, losses) in parts {
+            for var in &self.group.vars {
+                let Some(g) = other.get(var.as_tensor()) else {
+                    continue;
+                };
+                let merged = match grads.remove(var.as_tensor()) {
+                    Some(mine) => (mine + g)?,
+                    None => g.clone(),
+                };
+                grads.insert(var.as_tensor(), merged);
+            }
+            sum.total += losses.total;
+            sum.prior_ce += losses.prior_ce;
+            sum.action_mse += losses.action_mse;
+            sum.prior_accuracy += losses.prior_accuracy;
+        }
+        Ok((grads, sum))
+    }
+
     pub fn step(&mut self, batch: &PolicyBatch) -> Result<Stage2Step> {
-        let losses = self.model.losses(batch, true, &mut self.rng)?;
-        let mut grads = losses.total.backward()?;
+        let (mut grads, losses) = self.gradients(batch)?;
         let lr = self.optim.lr_at(self.step, self.total_steps);
         let grad_norm = self.group.step(&mut grads, lr, self.optim.clip_norm)?;
         let report = Stage2Step {
             step: self.step,
-            total: crate::nn::scalar(&losses.total)?,
-            prior_ce: crate::nn::scalar(&losses.prior_ce)?,
-            action_mse: crate::nn::scalar(&losses.action_mse)?,
+            total: losses.total,
+            prior_ce: losses.prior_ce,
+            action_mse: losses.action_mse,
             prior_accuracy: losses.prior_accuracy,
             grad_norm,
             lr,

@@ -6,7 +6,8 @@ mod common;
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
 use fiveshot_models::stage1::{Pathway, SkillEncoder, groups};
-use fiveshot_models::stage2::{self, SkillSource, Stage2};
+use fiveshot_models::stage2::{self, SkillSource, Stage2, Stage2Trainer};
+use fiveshot_models::train::{OptimConfig, vars_with_prefix};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -114,5 +115,67 @@ fn stage2_prior_and_policy_get_gradients_and_codebook_stays_frozen() {
                 stage2::groups::DECODER,
             ],
         );
+    }
+}
+
+/// Data-parallel steps: the gradients of a batch split into shards (equal and unequal sizes,
+/// more shards than samples) are the whole batch's, and so are the reported losses.
+#[test]
+fn sharded_gradients_equal_the_whole_batch() {
+    // Teacher forcing and no dropout: the losses are deterministic.
+    let cfg = common::stage2_config(true, SkillSource::Encoder);
+    let cb = common::codebook(&cfg);
+    let mut trainer = Stage2Trainer::new(
+        &cfg,
+        Some(&cb),
+        &OptimConfig::default(),
+        10,
+        0,
+        &Device::Cpu,
+    )
+    .unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let batch = common::policy_batch(&cfg, 7, &mut rng);
+    let (whole, whole_losses) = trainer.gradients(&batch).unwrap();
+    let vars = vars_with_prefix(
+        trainer.varmap(),
+        &[stage2::groups::PRIOR, stage2::groups::POLICY],
+    )
+    .unwrap();
+    assert!(vars.len() >= 8);
+    for shards in [2, 3, 7, 12] {
+        trainer.set_shards(shards);
+        let (sharded, losses) = trainer.gradients(&batch).unwrap();
+        for var in &vars {
+            let a = whole.get(var.as_tensor()).expect("whole-batch gradient");
+            let b = sharded.get(var.as_tensor()).expect("sharded gradient");
+            let scale = a
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(
+                common::max_diff(a, b) <= 1e-4 * (scale + 1e-3),
+                "{shards} shards: a gradient differs by {} (scale {scale})",
+                common::max_diff(a, b)
+            );
+        }
+        for (name, x, y) in [
+            ("total", losses.total, whole_losses.total),
+            ("prior_ce", losses.prior_ce, whole_losses.prior_ce),
+            ("action_mse", losses.action_mse, whole_losses.action_mse),
+            (
+                "accuracy",
+                losses.prior_accuracy,
+                whole_losses.prior_accuracy,
+            ),
+        ] {
+            assert!(
+                (x - y).abs() <= 1e-4 * (y.abs() + 1.0),
+                "{shards} shards: {name} {x} vs {y}"
+            );
+        }
     }
 }

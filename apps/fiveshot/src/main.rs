@@ -167,24 +167,25 @@ fn prefer_inline_rasterizer(command: &Command) {
     }
 }
 
-/// Commands that run a policy step by step: one frame pair at a time, the two cameras encoded
-/// on two threads (`fiveshot_adapt::runtime::encode_cameras`).
-fn runs_policy(command: &Command) -> bool {
+/// Commands that use the cores with threads of their own: a policy step encodes the two cameras
+/// on two threads (`fiveshot_adapt::runtime::encode_cameras`), and `adapt` trains batch shards
+/// on one thread per core (`--threads`).
+fn threads_its_own_work(command: &Command) -> bool {
     matches!(
         command,
-        Command::Execute { .. } | Command::Eval(_) | Command::Demo(_)
+        Command::Execute { .. } | Command::Eval(_) | Command::Demo(_) | Command::Adapt(_)
     )
 }
 
 /// candle splits every CPU op (matrix products, element-wise maps, the stem conv) over
-/// `RAYON_NUM_THREADS` threads, all cores by default. At batch 1 the split costs more than it
-/// gains, and the two cameras on their own threads then contend for both cores inside every op;
-/// one thread per op lets each camera have a core (docs/BENCHMARKS.md, policy step). So the
-/// commands that run a policy default to `RAYON_NUM_THREADS=1`; a value the user set wins.
-/// `fiveshot demo` also adapts in this process: encoding five demonstrations (two views) and 20
-/// training steps took 39.3 s with one thread against 40.5 s with two.
+/// `RAYON_NUM_THREADS` threads, all cores by default. For our small ops the split costs about
+/// what it gains, and threads of our own then contend for both cores inside every op; one
+/// thread per op lets each of them have a core (docs/BENCHMARKS.md: the policy step 1.5x, a
+/// Stage II training step 1.5-1.75x with two shards). So those commands default to
+/// `RAYON_NUM_THREADS=1`; a value the user set wins. Encoding the demonstrations for `adapt`
+/// (batches of 32 frames) took 29.7 s with one thread per op against 30.0 s with two.
 fn prefer_one_thread_per_op(command: &Command) {
-    if runs_policy(command) && std::env::var_os("RAYON_NUM_THREADS").is_none() {
+    if threads_its_own_work(command) && std::env::var_os("RAYON_NUM_THREADS").is_none() {
         // SAFETY: called before any thread exists, as for `prefer_inline_rasterizer`.
         #[allow(unsafe_code)]
         unsafe {

@@ -79,7 +79,16 @@ pub struct AdaptArgs {
     /// demonstrations apart, and a policy can follow it instead of looking; noise makes it look.
     #[arg(long, default_value_t = 0.0)]
     pub proprio_noise: f64,
+    /// Training threads: every batch is split into this many shards, trained at the same time
+    /// and their gradients summed, so the step is the whole batch's (default: one per core, at
+    /// most [`MAX_THREADS`]; the CPU only).
+    #[arg(long)]
+    pub threads: Option<usize>,
 }
+
+/// At most this many data-parallel shards by default: batches of 32 split further only add
+/// merging.
+pub const MAX_THREADS: usize = 4;
 
 fn parse_source(s: &str) -> Result<SkillSource, String> {
     match s {
@@ -121,6 +130,9 @@ pub struct PolicyInfo {
     #[serde(default)]
     pub proprio_noise: f64,
     pub train_steps: usize,
+    /// Data-parallel training threads (`--threads`).
+    #[serde(default)]
+    pub train_threads: usize,
     pub train_wall_s: f64,
     /// The whole `adapt`, loading and encoding included, s.
     #[serde(default)]
@@ -380,6 +392,18 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         args.seed,
         &device,
     )?;
+    let threads = if device.is_cpu() {
+        args.threads
+            .unwrap_or_else(|| {
+                std::thread::available_parallelism().map_or(1, |n| n.get().min(MAX_THREADS))
+            })
+            .clamp(1, args.batch.max(1))
+    } else {
+        1
+    };
+    // A step does not get faster on a second core by itself (small ops); two shards of the
+    // batch on two threads do (docs/MODELS.md).
+    trainer.set_shards(threads);
     if let Some(stage1) = &skill_actions {
         let (decoder, scale, shift) = stage1_decoder(&skills, stage1, &action_norm, &device)?;
         trainer.set_decoder(&decoder, &scale, &shift)?;
@@ -441,6 +465,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         augment_views: args.views,
         proprio_noise: args.proprio_noise,
         train_steps: steps,
+        train_threads: threads,
         train_wall_s: train_start.elapsed().as_secs_f64(),
         adapt_wall_s: start.elapsed().as_secs_f64(),
     };

@@ -218,6 +218,7 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         no_task_tokens: false,
         no_skill_decoder: false,
         proprio_noise: 0.0,
+        threads: None,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt).unwrap();
     assert_eq!(summary.steps, 4);

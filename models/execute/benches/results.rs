@@ -239,6 +239,7 @@ fn run_in_child(o: &Options, task: &str, method: &str, seed: u64) -> anyhow::Res
     let status = std::process::Command::new(std::env::current_exe()?)
         .args(["--bench", "--steps", &o.steps.to_string()])
         .args(["--rollouts", &o.rollouts.to_string()])
+        .args(["--jobs", &o.jobs.to_string()])
         .args(["--child-run", task, method, &seed.to_string()])
         .env("RAYON_NUM_THREADS", "1")
         .status()?;
@@ -439,6 +440,8 @@ fn run_one(
             no_task_tokens: method == "boost-no-task-tokens",
             no_skill_decoder: method == "boost-no-decoder",
             proprio_noise: 0.0,
+            // Children of `--jobs 2` share the cores: one thread each.
+            threads: (o.jobs > 1).then_some(1),
         })?;
         println!(
             "{task} {method} seed {seed}: adapted in {:.0} s",

@@ -235,6 +235,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         no_task_tokens: false,
         no_skill_decoder: false,
         proprio_noise: 0.0,
+        threads: None,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt)?;
     println!(

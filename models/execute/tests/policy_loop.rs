@@ -71,6 +71,7 @@ fn policy(dir: &Path) -> PathBuf {
         no_task_tokens: false,
         no_skill_decoder: false,
         proprio_noise: 0.0,
+        threads: None,
     })
     .unwrap();
     policy
