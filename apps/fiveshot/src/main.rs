@@ -183,7 +183,7 @@ fn threads_its_own_work(command: &Command) -> bool {
 /// thread per op lets each of them have a core (docs/BENCHMARKS.md: the policy step 1.5x, a
 /// Stage II training step 1.5-1.75x with two shards). So those commands default to
 /// `RAYON_NUM_THREADS=1`; a value the user set wins. Encoding the demonstrations for `adapt`
-/// (batches of 32 frames) took 29.7 s with one thread per op against 30.0 s with two.
+/// also puts its batches on one thread per core then (`features::encode_batches`).
 fn prefer_one_thread_per_op(command: &Command) {
     if threads_its_own_work(command) && std::env::var_os("RAYON_NUM_THREADS").is_none() {
         // SAFETY: called before any thread exists, as for `prefer_inline_rasterizer`.

@@ -106,6 +106,58 @@ pub fn encode_frames(
     encode_view(episode, backbone, batch, None, device)
 }
 
+/// Threads to encode batches on: one per core (at most 4) when candle runs each op on one
+/// thread (`RAYON_NUM_THREADS=1`, as `fiveshot adapt` does); otherwise candle already spreads
+/// every op over the cores, and threads of our own would only contend with it.
+fn encode_threads(device: &Device) -> usize {
+    if device.is_cpu() && candle_core::utils::get_num_threads() == 1 {
+        std::thread::available_parallelism().map_or(1, |n| n.get().min(4))
+    } else {
+        1
+    }
+}
+
+/// The backbone's tokens of every batch in `inputs`, in order, on `threads` threads (each
+/// taking every n-th batch).
+fn encode_batches(
+    backbone: &dyn VisionBackbone,
+    inputs: &[Tensor],
+    threads: usize,
+) -> candle_core::Result<Vec<Tensor>> {
+    let threads = threads.min(inputs.len());
+    if threads <= 1 {
+        return inputs.iter().map(|x| backbone.encode(x)).collect();
+    }
+    let encode_every = |first: usize| -> candle_core::Result<Vec<(usize, Tensor)>> {
+        (first..inputs.len())
+            .step_by(threads)
+            .map(|i| Ok((i, backbone.encode(&inputs[i])?)))
+            .collect()
+    };
+    let parts = std::thread::scope(|scope| {
+        let encode_every = &encode_every;
+        let handles: Vec<_> = (1..threads)
+            .map(|t| scope.spawn(move || encode_every(t)))
+            .collect();
+        let mut parts = vec![encode_every(0)];
+        for h in handles {
+            parts.push(h.join().unwrap_or_else(|_| {
+                Err(candle_core::Error::Msg("a backbone thread panicked".into()))
+            }));
+        }
+        parts
+    });
+    let mut out: Vec<Option<Tensor>> = vec![None; inputs.len()];
+    for part in parts {
+        for (i, t) in part? {
+            out[i] = Some(t);
+        }
+    }
+    out.into_iter()
+        .map(|t| t.ok_or_else(|| candle_core::Error::Msg("a batch was not encoded".into())))
+        .collect()
+}
+
 /// One augmented view: `rng` draws every frame's shift and colour change.
 fn encode_view(
     episode: &Episode,
@@ -135,15 +187,17 @@ fn encode_view(
             message: "no aligned samples".into(),
         });
     }
-    let mut out = Vec::new();
+    // The inputs in order (the augmentation draws stay in frame order), then the backbone.
+    let mut inputs = Vec::new();
     for chunk in frames.chunks(batch.max(2)) {
         let mut x =
             frames_to_tensor(chunk, backbone.input_size(), Fit::Stretch, device).map_err(candle)?;
         if let Some((aug, rng)) = augment.as_mut() {
             x = augment_images(&x, *aug, rng).map_err(candle)?;
         }
-        out.push(backbone.encode(&x).map_err(candle)?);
+        inputs.push(x);
     }
+    let out = encode_batches(backbone, &inputs, encode_threads(device)).map_err(candle)?;
     let tokens = Tensor::cat(&out, 0).map_err(candle)?;
     let (n, t, c) = tokens.dims3().map_err(candle)?;
     tokens.reshape((n / 2, 2, t, c)).map_err(candle)
@@ -358,6 +412,46 @@ fn cached_view(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Tokens that name their input: the mean of every image, as one token.
+    struct MeanBackbone;
+
+    impl VisionBackbone for MeanBackbone {
+        fn name(&self) -> &str {
+            "mean"
+        }
+        fn input_size(&self) -> usize {
+            4
+        }
+        fn token_dim(&self) -> usize {
+            1
+        }
+        fn num_tokens(&self) -> usize {
+            1
+        }
+        fn encode(&self, images: &Tensor) -> candle_core::Result<Tensor> {
+            images.flatten_from(1)?.mean_keepdim(1)?.unsqueeze(2)
+        }
+    }
+
+    #[test]
+    fn batches_on_threads_come_back_in_order() {
+        let inputs: Vec<Tensor> = (0..7)
+            .map(|i| (ramp(1 + i % 3, 4) + i as f64).unwrap())
+            .collect();
+        let want = encode_batches(&MeanBackbone, &inputs, 1).unwrap();
+        for threads in [2, 3, 4, 9] {
+            let got = encode_batches(&MeanBackbone, &inputs, threads).unwrap();
+            assert_eq!(got.len(), want.len());
+            for (g, w) in got.iter().zip(&want) {
+                assert_eq!(
+                    g.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                    w.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                    "{threads} threads"
+                );
+            }
+        }
+    }
 
     fn ramp(b: usize, s: usize) -> Tensor {
         let v: Vec<f32> = (0..b * 3 * s * s)
