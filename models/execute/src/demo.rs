@@ -262,6 +262,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         timeout_s: None,
         aggregation: 0.01,
         record: Some(out.join("rollouts")),
+        no_keys: true,
         tasks: fiveshot_tasks::cli::TasksArgs::default(),
     };
     let stop = Arc::new(AtomicBool::new(false));

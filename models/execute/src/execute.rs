@@ -9,7 +9,7 @@
 //!
 //! Fail safe: on a non-finite action, a state older than [`STALE`], a lost link, a safety stop
 //! (a watchdog stop from late targets is ridden through up to [`MAX_WATCHDOG_STOPS`] times: the
-//! arm holds and resumes on the next target), the time limit or Ctrl-C, no further target is sent and a `MODE_STOP` goes out: the driver
+//! arm holds and resumes on the next target), the time limit, an operator key (Enter) or Ctrl-C, no further target is sent and a `MODE_STOP` goes out: the driver
 //! holds the last target and stops the arm once targets stop (its 100 ms watchdog).
 //!
 //! With `--task`, a simulator is reset to the task and seed first (`sim/reset`) and success is
@@ -66,6 +66,9 @@ pub struct ExecuteArgs {
     /// Record every rollout as an episode into this folder.
     #[arg(long)]
     pub record: Option<PathBuf>,
+    /// Ignore the terminal: no operator keys (Enter ends the rollout, q + Enter the session).
+    #[arg(long)]
+    pub no_keys: bool,
     #[command(flatten)]
     pub tasks: fiveshot_tasks::cli::TasksArgs,
 }
@@ -103,6 +106,54 @@ struct Session<'a> {
     runner: Arc<Mutex<PolicyRunner>>,
     args: &'a ExecuteArgs,
     task: Option<&'a Task>,
+    keys: &'a OperatorKeys,
+}
+
+/// The operator's keys, read from the terminal a line at a time (works over SSH): Enter (or
+/// any line) ends the current rollout, a line starting with `q` ends it and the session. The
+/// arm holds either way, as on every other stop.
+#[derive(Debug, Default)]
+pub struct OperatorKeys {
+    end_rollout: AtomicBool,
+    quit: AtomicBool,
+}
+
+impl OperatorKeys {
+    /// Starts reading stdin when it is a terminal (otherwise no key ever arrives).
+    pub fn from_terminal() -> Arc<Self> {
+        use std::io::{BufRead, IsTerminal};
+        let keys = Arc::new(Self::default());
+        if std::io::stdin().is_terminal() {
+            let k = keys.clone();
+            let _ = std::thread::Builder::new()
+                .name("execute keys".into())
+                .spawn(move || {
+                    for line in std::io::stdin().lock().lines() {
+                        let Ok(line) = line else { return };
+                        k.press(&line);
+                    }
+                });
+            println!("keys: Enter ends the rollout (the arm holds), q + Enter ends the session");
+        }
+        keys
+    }
+
+    /// Acts on one line typed by the operator.
+    pub fn press(&self, line: &str) {
+        if line.trim().to_ascii_lowercase().starts_with('q') {
+            self.quit.store(true, Ordering::Relaxed);
+        }
+        self.end_rollout.store(true, Ordering::Relaxed);
+    }
+
+    /// Whether a key ended the rollout (and forgets it, so the next rollout runs).
+    fn take_end_rollout(&self) -> bool {
+        self.end_rollout.swap(false, Ordering::Relaxed)
+    }
+
+    pub fn quit(&self) -> bool {
+        self.quit.load(Ordering::Relaxed)
+    }
 }
 
 async fn world(bus: &Bus) -> Option<WorldState> {
@@ -212,6 +263,8 @@ impl Session<'_> {
             .or(self.task.map(|t| t.file.time_limit_s))
             .unwrap_or(60.0);
         self.lock()?.reset();
+        // A key pressed between rollouts does not end the next one.
+        let _ = self.keys.take_end_rollout();
         // The target stream runs as its own task, so neither inference nor the success query
         // ever delays a target (the driver stops the arm when they are > 100 ms apart).
         let stream = Arc::new(Mutex::new(Stream {
@@ -248,6 +301,9 @@ impl Session<'_> {
         let stopped_by = loop {
             if stop.load(Ordering::Relaxed) {
                 break "operator (Ctrl-C)".to_owned();
+            }
+            if self.keys.take_end_rollout() {
+                break "operator key".to_owned();
             }
             for s in or_stop!(joints.drain(), "bus") {
                 let mut q = [0.0; 6];
@@ -545,6 +601,21 @@ pub fn run(
     args: &ExecuteArgs,
     stop: &Arc<AtomicBool>,
 ) -> anyhow::Result<Vec<BusRollout>> {
+    let keys = if args.no_keys {
+        Arc::new(OperatorKeys::default())
+    } else {
+        OperatorKeys::from_terminal()
+    };
+    run_with_keys(bus_args, args, stop, &keys)
+}
+
+/// [`run`] with the operator's keys from `keys` (tests press them).
+pub fn run_with_keys(
+    bus_args: &BusArgs,
+    args: &ExecuteArgs,
+    stop: &Arc<AtomicBool>,
+    keys: &OperatorKeys,
+) -> anyhow::Result<Vec<BusRollout>> {
     let registry = args.tasks.registry()?;
     let runner = PolicyRunner::load(&args.policy, None, args.seed)?;
     let task_id = args
@@ -584,6 +655,7 @@ pub fn run(
             runner: Arc::new(Mutex::new(runner)),
             args,
             task,
+            keys,
         };
         let mut out = Vec::new();
         for i in 0..args.rollouts {
@@ -598,7 +670,7 @@ pub fn run(
                 r.inference_ms_p50,
                 r.targets_sent
             );
-            let interrupted = stop.load(Ordering::Relaxed);
+            let interrupted = stop.load(Ordering::Relaxed) || keys.quit();
             out.push(r);
             if interrupted {
                 break;
@@ -625,4 +697,24 @@ pub fn run(
         }
     }
     result
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn enter_ends_the_rollout_once_and_q_the_session() {
+        let keys = OperatorKeys::default();
+        assert!(!keys.take_end_rollout());
+        keys.press("");
+        assert!(keys.take_end_rollout(), "Enter ends the rollout");
+        assert!(!keys.take_end_rollout(), "and only that one");
+        assert!(!keys.quit());
+        keys.press(" Q\n");
+        assert!(
+            keys.take_end_rollout() && keys.quit(),
+            "q ends rollout and session"
+        );
+    }
 }

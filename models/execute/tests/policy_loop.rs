@@ -170,6 +170,7 @@ fn execute_drives_the_simulator_over_the_bus_and_records() {
         timeout_s: Some(3.0),
         aggregation: 0.01,
         record: Some(rollouts_dir.clone()),
+        no_keys: true,
         tasks: Default::default(),
     };
     let bus = BusArgs::loopback("exec_test", None, &[port]);
