@@ -43,10 +43,12 @@ pub struct AdaptArgs {
     /// Plain behaviour cloning: the same policy network without the skill prior.
     #[arg(long)]
     pub bc: bool,
-    /// Wall-clock training budget.
-    #[arg(long, default_value_t = 8.0)]
+    /// Wall-clock training budget. The default keeps the whole `adapt` within 10 minutes on a
+    /// 2-core machine, where 2,000 steps train in about 8.6 (docs/RESULTS.md).
+    #[arg(long, default_value_t = 9.0)]
     pub minutes: f64,
-    #[arg(long, default_value_t = 3000)]
+    /// Training steps (the results in docs/RESULTS.md use 2,000; fewer underfit).
+    #[arg(long, default_value_t = 2000)]
     pub max_steps: usize,
     #[arg(long, default_value_t = 32)]
     pub batch: usize,
