@@ -599,8 +599,13 @@ fn write_results(o: &Options, p: &Progress<'_>) -> anyhow::Result<()> {
         p.coverage.join("\n")
     );
     let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/RESULTS.md");
-    // One section per task list, so runs over different tasks sit side by side.
-    report::write_section(&file, &format!("results-{}", o.tasks.join("+")), &body)?;
+    // One section per task list (and first training seed), so runs over different tasks, and
+    // seeds added later, sit side by side.
+    let section = match o.first_seed {
+        0 => format!("results-{}", o.tasks.join("+")),
+        first => format!("results-{}-from-seed-{first}", o.tasks.join("+")),
+    };
+    report::write_section(&file, &section, &body)?;
     println!("{body}");
     Ok(())
 }
