@@ -177,19 +177,26 @@ impl SyncTracker {
                 .push("joint states: none recorded".to_owned());
         }
         // Two topics per camera are possible (raw and compressed); pair distinct cameras.
-        let mut pairs: Vec<(String, String, &[i64], &[i64])> = Vec::new();
+        // (a, b, their stamps, the silence of b that already has its own warning).
+        let mut pairs: Vec<(String, String, &[i64], &[i64], f64)> = Vec::new();
         for (i, (ca, sa)) in camera_stamps.iter().enumerate() {
             for (cb, sb) in &camera_stamps[i + 1..] {
                 if ca != cb {
-                    pairs.push((ca.to_string(), cb.to_string(), sa, sb));
+                    pairs.push((ca.to_string(), cb.to_string(), sa, sb, cfg.camera_stall_ms));
                 }
             }
             if let Some(j) = joints {
-                pairs.push((ca.to_string(), "joint_states".into(), sa, j));
+                pairs.push((
+                    ca.to_string(),
+                    "joint_states".into(),
+                    sa,
+                    j,
+                    cfg.state_stall_ms,
+                ));
             }
         }
-        for (a, b, sa, sb) in pairs {
-            if let Some((max_ms, mean_ms)) = skew_ms(sa, sb) {
+        for (a, b, sa, sb, silence_ms) in pairs {
+            if let Some((max_ms, mean_ms)) = skew_ms(sa, sb, (silence_ms * 1e6) as i64) {
                 if max_ms > cfg.max_skew_ms {
                     report.warnings.push(format!(
                         "{a} vs {b}: capture stamps up to {max_ms:.1} ms apart"
@@ -245,8 +252,11 @@ fn topic_line(topic: &str, times: &[i64], cfg: &SyncConfig) -> TopicSync {
 /// both streams cover. Frames of one camera before the other's first or after its last (one
 /// stream starting or ending a few frames apart at the episode's edges, as when a loaded
 /// machine delivers one camera late) are not skew; a camera that stops early is the stall
-/// check's business. Streams that do not overlap at all are compared whole.
-fn skew_ms(a: &[i64], b: &[i64]) -> Option<(f64, f64)> {
+/// check's business. Likewise a stamp of `a` inside a silence of `b` of `silence_ns` or more
+/// (a stall of the whole machine, say, which the stall and missing-state warnings already
+/// report) is not compared: the two streams' stalls start and end a frame apart. Streams that
+/// do not overlap at all are compared whole.
+fn skew_ms(a: &[i64], b: &[i64], silence_ns: i64) -> Option<(f64, f64)> {
     if a.is_empty() || b.is_empty() {
         return None;
     }
@@ -264,15 +274,22 @@ fn skew_ms(a: &[i64], b: &[i64]) -> Option<(f64, f64)> {
         .collect();
     let mut max = 0i64;
     let mut sum = 0f64;
+    let mut n = 0usize;
     for &t in &inside {
         let i = sorted_b.partition_point(|&s| s < t);
+        if let (Some(&next), Some(j)) = (sorted_b.get(i), i.checked_sub(1))
+            && next - sorted_b[j] >= silence_ns
+        {
+            continue;
+        }
         let after = sorted_b.get(i).map(|s| s - t);
         let before = i.checked_sub(1).map(|j| t - sorted_b[j]);
         let d = after.into_iter().chain(before).min().unwrap_or(0);
         max = max.max(d);
         sum += d as f64;
+        n += 1;
     }
-    Some((max as f64 * 1e-6, sum / inside.len() as f64 * 1e-6))
+    Some((max as f64 * 1e-6, sum / n.max(1) as f64 * 1e-6))
 }
 
 impl SyncReport {
@@ -385,6 +402,40 @@ mod tests {
         let fj = skew(&r, "front", "joint_states");
         assert!(fj.max_ms <= 1.0, "{fj:?}");
         assert_eq!(SyncReport::from_map(&r.to_map()).unwrap(), r);
+    }
+
+    #[test]
+    fn frames_inside_a_stall_of_the_other_stream_are_not_skew() {
+        // Seen on CI: the real-time simulator stalled ~1.4 s; the joint states' silence began
+        // 56 ms before the wrist camera's. The stall is reported; the edge is not skew.
+        let mut t = SyncTracker::default();
+        for i in 0..2000 {
+            let ns = i * 2 * MS;
+            if !(1000 * MS..2400 * MS).contains(&ns) {
+                t.note(JOINT_STATES_TOPIC, ns, Some(ns));
+            }
+        }
+        for i in 0..121 {
+            let ns = i * 33 * MS;
+            if !(1056 * MS..2400 * MS).contains(&ns) {
+                t.note("/camera/wrist/image/compressed", ns + MS, Some(ns));
+            }
+        }
+        let r = t.report(4000 * MS, &SyncConfig::default());
+        let wj = skew(&r, "wrist", "joint_states");
+        assert!(wj.max_ms <= 1.0, "{wj:?}");
+        assert!(
+            r.warnings
+                .iter()
+                .any(|w| w.contains("joint states: no message for")),
+            "{:?}",
+            r.warnings
+        );
+        assert!(
+            !r.warnings.iter().any(|w| w.contains("apart")),
+            "{:?}",
+            r.warnings
+        );
     }
 
     #[test]
