@@ -177,25 +177,37 @@ impl SyncTracker {
                 .push("joint states: none recorded".to_owned());
         }
         // Two topics per camera are possible (raw and compressed); pair distinct cameras.
-        // (a, b, their stamps, the silence of b that already has its own warning).
-        let mut pairs: Vec<(String, String, &[i64], &[i64], f64)> = Vec::new();
+        let mut pairs: Vec<SkewPair<'_>> = Vec::new();
         for (i, (ca, sa)) in camera_stamps.iter().enumerate() {
             for (cb, sb) in &camera_stamps[i + 1..] {
                 if ca != cb {
-                    pairs.push((ca.to_string(), cb.to_string(), sa, sb, cfg.camera_stall_ms));
+                    pairs.push(SkewPair {
+                        a: ca.to_string(),
+                        b: cb.to_string(),
+                        sa,
+                        sb,
+                        silence_ms: cfg.camera_stall_ms,
+                    });
                 }
             }
             if let Some(j) = joints {
-                pairs.push((
-                    ca.to_string(),
-                    "joint_states".into(),
+                pairs.push(SkewPair {
+                    a: ca.to_string(),
+                    b: "joint_states".into(),
                     sa,
-                    j,
-                    cfg.state_stall_ms,
-                ));
+                    sb: j,
+                    silence_ms: cfg.state_stall_ms,
+                });
             }
         }
-        for (a, b, sa, sb, silence_ms) in pairs {
+        for SkewPair {
+            a,
+            b,
+            sa,
+            sb,
+            silence_ms,
+        } in pairs
+        {
             if let Some((max_ms, mean_ms)) = skew_ms(sa, sb, (silence_ms * 1e6) as i64) {
                 if max_ms > cfg.max_skew_ms {
                     report.warnings.push(format!(
@@ -246,6 +258,16 @@ fn topic_line(topic: &str, times: &[i64], cfg: &SyncConfig) -> TopicSync {
         gaps,
         repeated_stamps,
     }
+}
+
+/// Two streams whose skew is measured.
+struct SkewPair<'a> {
+    a: String,
+    b: String,
+    sa: &'a [i64],
+    sb: &'a [i64],
+    /// A silence of `b` this long already has its own warning.
+    silence_ms: f64,
 }
 
 /// Max and mean distance from each stamp of `a` to the nearest stamp of `b`, over the span
