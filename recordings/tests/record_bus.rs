@@ -143,6 +143,29 @@ impl Driver {
     }
 }
 
+/// A bus for `robot` listening on a free loopback port, and the recorder (`args`, its bus
+/// connecting there) on its own thread until a QUIT event.
+async fn bus_and_recorder(
+    robot: &str,
+    args: RecordArgs,
+) -> (
+    Bus,
+    std::thread::JoinHandle<anyhow::Result<fiveshot_recordings::RecordSummary>>,
+) {
+    let port = free_port();
+    let bus = BusArgs::loopback(robot, Some(port), &[])
+        .open()
+        .await
+        .unwrap();
+    let args = RecordArgs {
+        bus: BusArgs::loopback(robot, None, &[port]),
+        ..args
+    };
+    let recorder =
+        std::thread::spawn(move || record_with_stop(&args, &Arc::new(AtomicBool::new(false))));
+    (bus, recorder)
+}
+
 fn count(ep: &EpisodeFile, topic: &str) -> u64 {
     ep.channels
         .iter()
@@ -154,24 +177,17 @@ fn count(ep: &EpisodeFile, topic: &str) -> u64 {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn episode_events_make_discard_and_replace_files() {
     let out = tempfile::tempdir().unwrap();
-    let port = free_port();
-    let bus = BusArgs::loopback("rec_e2e", Some(port), &[])
-        .open()
-        .await
-        .unwrap();
-    let args = RecordArgs {
-        bus: BusArgs::loopback("rec_e2e", None, &[port]),
-        out: out.path().to_owned(),
-        front_format: ImageFormat::Raw,
-        wrist_format: ImageFormat::Jpeg,
-        flush_interval_ms: 100,
-        ..RecordArgs::default()
-    };
-    let stop = Arc::new(AtomicBool::new(false));
-    let recorder = {
-        let stop = stop.clone();
-        std::thread::spawn(move || record_with_stop(&args, &stop))
-    };
+    let (bus, recorder) = bus_and_recorder(
+        "rec_e2e",
+        RecordArgs {
+            out: out.path().to_owned(),
+            front_format: ImageFormat::Raw,
+            wrist_format: ImageFormat::Jpeg,
+            flush_interval_ms: 100,
+            ..RecordArgs::default()
+        },
+    )
+    .await;
     let status = bus.publisher(&topics::status()).await.unwrap();
     let front_info = bus
         .publisher(&topics::camera_info(Camera::Front))
@@ -313,23 +329,16 @@ async fn episode_events_make_discard_and_replace_files() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn frames_in_flight_at_the_end_are_kept() {
     let out = tempfile::tempdir().unwrap();
-    let port = free_port();
-    let bus = BusArgs::loopback("rec_late", Some(port), &[])
-        .open()
-        .await
-        .unwrap();
-    let args = RecordArgs {
-        bus: BusArgs::loopback("rec_late", None, &[port]),
-        out: out.path().to_owned(),
-        front_format: ImageFormat::Raw,
-        wrist_format: ImageFormat::Raw,
-        ..RecordArgs::default()
-    };
-    let stop = Arc::new(AtomicBool::new(false));
-    let recorder = {
-        let stop = stop.clone();
-        std::thread::spawn(move || record_with_stop(&args, &stop))
-    };
+    let (bus, recorder) = bus_and_recorder(
+        "rec_late",
+        RecordArgs {
+            out: out.path().to_owned(),
+            front_format: ImageFormat::Raw,
+            wrist_format: ImageFormat::Raw,
+            ..RecordArgs::default()
+        },
+    )
+    .await;
     let mut d = Driver::new(&bus).await;
     d.event(EpisodeEvent::START, 0, "").await;
     let (_, frames) = d.stream(300).await;
@@ -387,24 +396,17 @@ async fn a_full_disk_stops_the_episode_and_the_recorder_goes_on() {
         eprintln!("needs root to mount a tmpfs; skipped");
         return;
     };
-    let port = free_port();
-    let bus = BusArgs::loopback("rec_full", Some(port), &[])
-        .open()
-        .await
-        .unwrap();
-    let args = RecordArgs {
-        bus: BusArgs::loopback("rec_full", None, &[port]),
-        out: fs.0.path().to_owned(),
-        front_format: ImageFormat::Raw,
-        wrist_format: ImageFormat::Raw,
-        flush_interval_ms: 50,
-        ..RecordArgs::default()
-    };
-    let stop = Arc::new(AtomicBool::new(false));
-    let recorder = {
-        let stop = stop.clone();
-        std::thread::spawn(move || record_with_stop(&args, &stop))
-    };
+    let (bus, recorder) = bus_and_recorder(
+        "rec_full",
+        RecordArgs {
+            out: fs.0.path().to_owned(),
+            front_format: ImageFormat::Raw,
+            wrist_format: ImageFormat::Raw,
+            flush_interval_ms: 50,
+            ..RecordArgs::default()
+        },
+    )
+    .await;
     let mut d = Driver::new(&bus).await;
     d.noise = true;
     d.event(EpisodeEvent::START, 0, "").await;

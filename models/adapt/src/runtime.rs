@@ -389,6 +389,7 @@ mod tests {
 
     #[test]
     fn cameras_on_two_threads_give_the_tokens_of_one_batch() {
+        use fiveshot_models::nn::max_abs_diff;
         let weights = DefaultWeights::find(None).expect("embedded weights: run .ci/setup");
         let dev = Device::Cpu;
         let vision = EfficientNetLite0::load(&weights.efficientnet, &dev).unwrap();
@@ -412,24 +413,11 @@ mod tests {
         });
         let want = encode_cameras(&vision, frames, &dev, false).unwrap();
         assert_eq!(want.dims(), &[2, vision.num_tokens(), vision.token_dim()]);
-        let front_wrist_differ = (want.get(0).unwrap() - want.get(1).unwrap())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let front_wrist_differ =
+            max_abs_diff(&want.get(0).unwrap(), &want.get(1).unwrap()).unwrap();
         assert!(front_wrist_differ > 1e-2, "{front_wrist_differ}");
         let got = encode_cameras(&vision, frames, &dev, true).unwrap();
-        let diff = (got - &want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = max_abs_diff(&got, &want).unwrap();
         assert!(diff < 1e-3, "{diff}");
     }
 
