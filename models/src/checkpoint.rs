@@ -144,6 +144,17 @@ pub fn load_weights(
     expected: &VarMap,
     device: &Device,
 ) -> Result<HashMap<String, Tensor>, CheckpointError> {
+    load_weights_skipping(dir, expected, &[], device)
+}
+
+/// [`load_weights`], with the tensors under the groups `other` (`"vision"` for `vision.*`)
+/// allowed beside `expected`: another model reads them (they are returned too).
+pub fn load_weights_skipping(
+    dir: &Path,
+    expected: &VarMap,
+    other: &[&str],
+    device: &Device,
+) -> Result<HashMap<String, Tensor>, CheckpointError> {
     let path = dir.join(WEIGHTS_FILE);
     if !path.exists() {
         return Err(CheckpointError::Io {
@@ -187,7 +198,11 @@ pub fn load_weights(
             Some(_) => {}
         }
     }
-    let mut extra: Vec<&String> = tensors.keys().filter(|k| !data.contains_key(*k)).collect();
+    let mut extra: Vec<&String> = tensors
+        .keys()
+        .filter(|k| !data.contains_key(*k))
+        .filter(|k| !other.iter().any(|g| k.starts_with(&format!("{g}."))))
+        .collect();
     extra.sort();
     if let Some(name) = extra.first() {
         return Err(CheckpointError::UnexpectedTensor {

@@ -561,6 +561,10 @@ pub mod groups {
     /// `decoder.*`) and the affine map `scale`, `shift` from its normalised action space into
     /// the policy's.
     pub const DECODER: &str = "skill_decoder";
+    /// An image encoder trained with the prior and the policy (the scratch-backbone ablation,
+    /// [`super::Stage2Trainer::with_image_encoder`]). Its variables are saved with the
+    /// checkpoint; [`super::Stage2::load`] leaves them to the backbone that reads them.
+    pub const VISION: &str = "vision";
 }
 
 /// Stage I's `D_act`, frozen, with the map between the two action normalisations.
@@ -813,10 +817,29 @@ fn set_var(varmap: &candle_nn::VarMap, key: &str, value: &Tensor) -> Result<()> 
     var.set(&value.to_dtype(DType::F32)?.to_device(var.device())?)
 }
 
+/// Pixels `[b, l, cams, 3, side * side]` through `encoder` to tokens `[b, l, cams, n, d]`.
+fn encode_pixels(encoder: &ImageEncoder, pixels: &Tensor, side: usize) -> Result<Tensor> {
+    let (b, l, cams, c, hw) = pixels.dims5()?;
+    if c != 3 || hw != side * side {
+        candle_core::bail!(
+            "the trained image encoder takes pixels [b, l, cams, 3, {}], the batch has [{b}, {l}, {cams}, {c}, {hw}]",
+            side * side
+        );
+    }
+    let tokens = encoder(&pixels.reshape((b * l * cams, 3, side, side))?)?;
+    let (_, n, d) = tokens.dims3()?;
+    tokens.reshape((b, l, cams, n, d))
+}
+
 /// Kind tag of Stage II checkpoints.
 pub const CHECKPOINT_KIND: &str = "boost-stage2";
 
-/// Stage II training: one AdamW over the prior and the policy (disjoint weights).
+/// An image encoder trained with the policy: `[n, 3, s, s]` images in 0..1 to `[n, tokens,
+/// dim]` ([`Stage2Trainer::with_image_encoder`]).
+pub type ImageEncoder = Box<dyn Fn(&Tensor) -> Result<Tensor> + Send + Sync>;
+
+/// Stage II training: one AdamW over the prior and the policy (disjoint weights), and the
+/// image encoder when one is trained with them.
 pub struct Stage2Trainer {
     varmap: candle_nn::VarMap,
     model: Stage2,
@@ -826,6 +849,9 @@ pub struct Stage2Trainer {
     step: usize,
     rng: ChaCha8Rng,
     shards: usize,
+    seed: u64,
+    /// The trained image encoder and its input side.
+    images: Option<(ImageEncoder, usize)>,
 }
 
 /// A batch's losses, summed over its shards weighted by their share of the batch.
@@ -879,7 +905,33 @@ impl Stage2Trainer {
             step: 0,
             rng: ChaCha8Rng::seed_from_u64(seed),
             shards: 1,
+            seed,
+            images: None,
         })
+    }
+
+    /// Trains an image encoder with the prior and the policy. `build` makes it from a
+    /// VarBuilder over the trainer's variables under [`groups::VISION`] (drawn from the
+    /// trainer's seed like the rest). Batches then carry pixels in `obs.vision`, `[b, history,
+    /// cameras, 3, side * side]` in 0..1, which every step turns into the config's
+    /// `vision_tokens x vision_dim` tokens with the encoder, so its weights learn from the
+    /// prior's and the policy's losses. The checkpoint [`Self::save`] writes holds the encoder's
+    /// variables under `vision.`.
+    pub fn with_image_encoder(
+        mut self,
+        side: usize,
+        device: &Device,
+        build: impl FnOnce(VarBuilder<'_>) -> Result<ImageEncoder>,
+    ) -> Result<Self> {
+        let vb = crate::init::seeded_builder(&self.varmap, self.seed, DType::F32, device);
+        let encoder = build(vb.pp(groups::VISION))?;
+        self.group = crate::train::Group::new(
+            &self.varmap,
+            &[groups::PRIOR, groups::POLICY, groups::VISION],
+            &self.optim,
+        )?;
+        self.images = Some((encoder, side));
+        Ok(self)
     }
 
     /// Data-parallel steps: every batch is split into `shards` parts whose losses and
@@ -942,7 +994,10 @@ impl Stage2Trainer {
     }
 
     pub fn parameter_count(&self) -> usize {
-        crate::train::parameter_count(&self.varmap, &[groups::PRIOR, groups::POLICY])
+        crate::train::parameter_count(
+            &self.varmap,
+            &[groups::PRIOR, groups::POLICY, groups::VISION],
+        )
     }
 
     /// The batch's training losses and the gradients of the trained variables, computed in
@@ -952,8 +1007,23 @@ impl Stage2Trainer {
         let shards = batch.shards(self.shards)?;
         let seeds: Vec<u64> = shards.iter().map(|_| self.rng.random()).collect();
         let model = &self.model;
+        let images = &self.images;
         let run = |(shard, seed): (&PolicyBatch, u64)| -> Result<(GradStore, ShardLosses)> {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let encoded;
+            let shard = match images {
+                Some((encoder, side)) => {
+                    encoded = PolicyBatch {
+                        obs: Observation {
+                            vision: encode_pixels(encoder, &shard.obs.vision, *side)?,
+                            ..shard.obs.clone()
+                        },
+                        ..shard.clone()
+                    };
+                    &encoded
+                }
+                None => shard,
+            };
             let losses = model.losses(shard, true, &mut rng)?;
             let w = shard.samples()? as f64 / b as f64;
             let grads = (&losses.total * w)?.backward()?;
@@ -1049,7 +1119,10 @@ impl Stage2 {
             VarBuilder::from_varmap(&expected, DType::F32, device),
         )
         .map_err(candle)?;
-        let tensors = crate::checkpoint::load_weights(dir, &expected, device)?;
+        let mut tensors =
+            crate::checkpoint::load_weights_skipping(dir, &expected, &[groups::VISION], device)?;
+        let vision = format!("{}.", groups::VISION);
+        tensors.retain(|name, _| !name.starts_with(&vision));
         Stage2::new(
             &config,
             crate::checkpoint::inference_builder(tensors, device),

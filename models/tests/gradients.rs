@@ -179,3 +179,77 @@ fn sharded_gradients_equal_the_whole_batch() {
         }
     }
 }
+
+/// The scratch-backbone path: an image encoder built in the trainer's variables gets gradients
+/// from the prior's and the policy's losses through pixels in `obs.vision` (also when the batch
+/// is sharded), its weights move with a step, and the saved checkpoint loads for inference
+/// with its variables left aside.
+#[test]
+fn a_trained_image_encoder_gets_gradients_and_is_saved_beside_the_policy() {
+    let cfg = common::stage2_config(true, SkillSource::Prior);
+    let cb = common::codebook(&cfg);
+    let side = 4;
+    let (tokens, dim) = (cfg.vision_tokens, cfg.vision_dim);
+    let mut trainer = Stage2Trainer::new(
+        &cfg,
+        Some(&cb),
+        &OptimConfig::default(),
+        10,
+        0,
+        &Device::Cpu,
+    )
+    .unwrap()
+    .with_image_encoder(side, &Device::Cpu, |vb| {
+        let w = vb.get_with_hints(
+            (3 * side * side, tokens * dim),
+            "proj",
+            candle_nn::init::DEFAULT_KAIMING_NORMAL,
+        )?;
+        Ok(Box::new(move |x: &candle_core::Tensor| {
+            let n = x.dim(0)?;
+            x.flatten_from(1)?.matmul(&w)?.reshape((n, tokens, dim))
+        }))
+    })
+    .unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut batch = common::policy_batch(&cfg, 6, &mut rng);
+    batch.obs.vision = candle_core::Tensor::rand(
+        0f32,
+        1.0,
+        (6, cfg.history, cfg.cameras, 3, side * side),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let proj = vars_with_prefix(trainer.varmap(), &[stage2::groups::VISION]).unwrap();
+    assert_eq!(proj.len(), 1);
+    for shards in [1, 2] {
+        trainer.set_shards(shards);
+        let (grads, _) = trainer.gradients(&batch).unwrap();
+        check(
+            trainer.varmap(),
+            &grads,
+            &[
+                stage2::groups::VISION,
+                stage2::groups::PRIOR,
+                stage2::groups::POLICY,
+            ],
+            &[stage2::groups::CODEBOOK],
+        );
+    }
+    let before = proj[0].as_tensor().copy().unwrap();
+    trainer.step(&batch).unwrap();
+    assert!(common::max_diff(&before, proj[0].as_tensor()) > 0.0);
+    // A batch of tokens instead of pixels is refused, naming the shape it wanted.
+    let tokens_batch = common::policy_batch(&cfg, 2, &mut rng);
+    let err = trainer.gradients(&tokens_batch).unwrap_err().to_string();
+    assert!(err.contains("pixels [b, l, cams, 3, 16]"), "{err}");
+    let dir = tempfile::tempdir().unwrap();
+    trainer.save(dir.path()).unwrap();
+    let saved = candle_core::safetensors::load(
+        dir.path().join(fiveshot_models::checkpoint::WEIGHTS_FILE),
+        &Device::Cpu,
+    )
+    .unwrap();
+    assert!(saved.contains_key("vision.proj"));
+    Stage2::load(dir.path(), &Device::Cpu).unwrap();
+}

@@ -14,7 +14,9 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use candle_core::Device;
-use fiveshot_backbones::{BackboneKind, TextEncoder, VisionBackbone};
+use fiveshot_backbones::{
+    BackboneKind, PixelInput, ScratchCnn, ScratchCnnConfig, TextEncoder, VisionBackbone,
+};
 use fiveshot_models::norm::Normalizer;
 use fiveshot_models::stage1::SkillEncoder;
 use fiveshot_models::stage2::{SkillSource, Stage2Config, Stage2Step, Stage2Trainer, codebooks};
@@ -86,6 +88,14 @@ pub struct AdaptArgs {
     /// most [`MAX_THREADS`]; the CPU only).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// The policy's image encoder: `efficientnet-minilm` (the embedded frozen backbone) or
+    /// `scratch`, a small CNN trained with the prior and the policy from these demonstrations
+    /// alone (the paper's scratch-backbone ablation; [`ScratchCnnConfig::adapt`]). With
+    /// `scratch` the policy sees no pretrained visual features: no Stage I task tokens and no
+    /// Stage I decoder, which read them. Its skill labels still come from the frozen Stage I
+    /// encoder (training only).
+    #[arg(long, default_value = "efficientnet-minilm")]
+    pub backbone: BackboneKind,
 }
 
 /// At most this many data-parallel shards by default: batches of 32 split further only add
@@ -139,6 +149,10 @@ pub struct PolicyInfo {
     /// The whole `adapt`, loading and encoding included, s.
     #[serde(default)]
     pub adapt_wall_s: f64,
+    /// The trained CNN's shape when `backbone` is `scratch` (its weights are the checkpoint's
+    /// `vision.*`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scratch_cnn: Option<ScratchCnnConfig>,
 }
 
 pub const POLICY_INFO_FILE: &str = "policy.json";
@@ -289,6 +303,17 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     if tasks.len() > 1 {
         bail!("the demonstrations mix tasks {tasks:?}: adapt one task at a time");
     }
+    let scratch = match args.backbone {
+        BackboneKind::EfficientnetMinilm => None,
+        BackboneKind::Scratch => Some(ScratchCnnConfig::adapt()),
+        BackboneKind::Clip => bail!(
+            "--backbone clip: adapt runs on the shipped Stage I skills, pretrained on \
+             efficientnet-minilm tokens (efficientnet-minilm or scratch)"
+        ),
+    };
+    // The task tokens and the decoder read the frozen backbone's tokens: a policy that sees
+    // only its own CNN has neither.
+    let no_task_tokens = args.no_task_tokens || scratch.is_some();
     let skills = args.skills.clone().unwrap_or_else(shipped_skills);
     let encoder = if args.bc {
         None
@@ -301,7 +326,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         })?)
     };
     // Read before encoding the demonstrations (minutes), so a missing file costs nothing.
-    let skill_actions = if !args.bc && !args.no_task_tokens && !args.no_skill_decoder {
+    let skill_actions = if !args.bc && !no_task_tokens && !args.no_skill_decoder {
         Some(read_skill_actions(&skills)?)
     } else {
         None
@@ -310,15 +335,40 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         .cache
         .clone()
         .unwrap_or_else(|| args.out.join("features"));
+    let augment = Augment {
+        views: args.views,
+        ..Augment::ADAPT
+    };
+    // With the scratch CNN the frozen backbone's tokens of the plain frames only label skills;
+    // the policy trains on the frames themselves (and their views), kept in memory.
     let (corpus, vision, text) = crate::load::encode(
         &dataset,
         &cache,
-        Augment {
-            views: args.views,
-            ..Augment::ADAPT
+        if scratch.is_some() {
+            Augment::NONE
+        } else {
+            augment
         },
         &device,
     )?;
+    let pixel_corpus = match &scratch {
+        Some(cfg) => Some(crate::load::encode_with(
+            &dataset,
+            None,
+            augment,
+            &PixelInput {
+                input_size: cfg.input_size,
+            },
+            &text,
+            &device,
+        )?),
+        None => None,
+    };
+    // The policy's tokens: the scratch CNN's shape, or the frozen backbone's.
+    let (obs_tokens, obs_dim, obs_side) = match &scratch {
+        Some(cfg) => (cfg.num_tokens(), cfg.token_dim(), cfg.input_size),
+        None => (vision.num_tokens(), vision.token_dim(), vision.input_size()),
+    };
     let (image_width, image_height) = dataset
         .episodes
         .iter()
@@ -330,8 +380,8 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     let (action_norm, proprio_norm) = corpus.fit_normalizers().map_err(anyhow::Error::msg)?;
     let code_dim = encoder.as_ref().map_or(64, |e| e.config().rvq.dim);
     let mut config = Stage2Config::new(
-        vision.num_tokens(),
-        vision.token_dim(),
+        obs_tokens,
+        obs_dim,
         text.dim(),
         PROPRIO_DIM,
         ACTION_DIM,
@@ -358,7 +408,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         }
         config.codes = c.rvq.codes;
         config.levels = c.rvq.levels;
-        if !args.no_task_tokens {
+        if !no_task_tokens {
             config.task_tokens = c.queries;
             config.task_dim = c.width;
         }
@@ -375,6 +425,17 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         proprio_norm.clone(),
         &device,
     )?;
+    if let Some(pixel_corpus) = &pixel_corpus {
+        sampler = Stage2Sampler::new(
+            pixel_corpus,
+            None,
+            config.history,
+            action_norm.clone(),
+            proprio_norm.clone(),
+            &device,
+        )?
+        .with_labels(sampler.labels())?;
+    }
     if let Some(enc) = encoder.as_ref().filter(|_| config.task_tokens > 0) {
         sampler = sampler.with_task_tokens(enc, &device)?;
     }
@@ -394,6 +455,12 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         args.seed,
         &device,
     )?;
+    if let Some(cfg) = &scratch {
+        trainer = trainer.with_image_encoder(cfg.input_size, &device, |vb| {
+            let cnn = ScratchCnn::new(vb, cfg.clone())?;
+            Ok(Box::new(move |x: &candle_core::Tensor| cnn.encode(x)))
+        })?;
+    }
     let threads = if device.is_cpu() {
         args.threads
             .unwrap_or_else(|| {
@@ -447,8 +514,8 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     }
     let info = PolicyInfo {
         format_version: 1,
-        backbone: BackboneKind::EfficientnetMinilm,
-        backbone_input_size: vision.input_size(),
+        backbone: args.backbone,
+        backbone_input_size: obs_side,
         instruction,
         instruction_embedding: embedding,
         task_id: corpus.episodes[0].task_id.clone(),
@@ -470,6 +537,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         train_threads: threads,
         train_wall_s: train_start.elapsed().as_secs_f64(),
         adapt_wall_s: start.elapsed().as_secs_f64(),
+        scratch_cnn: scratch,
     };
     fiveshot_models::checkpoint::write_atomic(
         &args.out.join(POLICY_INFO_FILE),

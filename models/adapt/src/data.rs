@@ -216,6 +216,25 @@ impl<'a> Stage2Sampler<'a> {
         })
     }
 
+    /// Every sample's skill label (`[level 1, level 2]`), in sample order.
+    pub fn labels(&self) -> &[[u32; 2]] {
+        &self.labels
+    }
+
+    /// The same samples with `labels` (one per sample, as [`Self::labels`] of a sampler over
+    /// the same episodes encoded by another backbone gives them).
+    pub fn with_labels(mut self, labels: &[[u32; 2]]) -> Result<Self> {
+        if labels.len() != self.labels.len() {
+            candle_core::bail!(
+                "{} skill labels for {} samples",
+                labels.len(),
+                self.labels.len()
+            );
+        }
+        self.labels = labels.to_vec();
+        Ok(self)
+    }
+
     /// Also gives every observation the frozen Stage I task tokens `(f_vl)_t` of each of its
     /// steps ([`task_tokens`]), in every view.
     pub fn with_task_tokens(mut self, encoder: &SkillEncoder, device: &Device) -> Result<Self> {

@@ -109,7 +109,7 @@ pub fn encode_frames(
 /// Threads to encode batches on: one per core (at most 4) when candle runs each op on one
 /// thread (`RAYON_NUM_THREADS=1`, as `fiveshot adapt` does); otherwise candle already spreads
 /// every op over the cores, and threads of our own would only contend with it.
-fn encode_threads(device: &Device) -> usize {
+pub(crate) fn encode_threads(device: &Device) -> usize {
     if device.is_cpu() && candle_core::utils::get_num_threads() == 1 {
         std::thread::available_parallelism().map_or(1, |n| n.get().min(4))
     } else {

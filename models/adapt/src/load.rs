@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use candle_core::Device;
-use fiveshot_backbones::{DefaultWeights, EfficientNetLite0, MiniLm, TextEncoder};
+use fiveshot_backbones::{DefaultWeights, EfficientNetLite0, MiniLm, TextEncoder, VisionBackbone};
 use fiveshot_recordings::dataset::{Dataset, DatasetConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -42,10 +42,23 @@ pub fn encode(
     device: &Device,
 ) -> anyhow::Result<(Corpus, EfficientNetLite0, MiniLm)> {
     let (vision, text) = DefaultWeights::find(None)?.load(device)?;
+    let corpus = encode_with(dataset, Some(cache), augment, &vision, &text, device)?;
+    Ok((corpus, vision, text))
+}
+
+/// The dataset encoded with `vision` (cached in `cache` when given) and `text`.
+pub fn encode_with(
+    dataset: &Dataset,
+    cache: Option<&Path>,
+    augment: Augment,
+    vision: &dyn VisionBackbone,
+    text: &dyn TextEncoder,
+    device: &Device,
+) -> anyhow::Result<Corpus> {
     let bar = progress(dataset.episodes.len() as u64, "episodes encoded");
     let mut episodes = Vec::with_capacity(dataset.episodes.len());
     for ep in &dataset.episodes {
-        episodes.push(episode_features(ep, &vision, Some(cache), augment, device)?);
+        episodes.push(episode_features(ep, vision, cache, augment, device)?);
         bar.inc(1);
     }
     bar.finish_and_clear();
@@ -59,14 +72,10 @@ pub fn encode(
             embeddings.insert(e.instruction.clone(), v);
         }
     }
-    Ok((
-        Corpus {
-            episodes,
-            text: embeddings,
-        },
-        vision,
-        text,
-    ))
+    Ok(Corpus {
+        episodes,
+        text: embeddings,
+    })
 }
 
 /// A progress bar (drawn only on a terminal) over `len` units of `what`.

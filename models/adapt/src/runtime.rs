@@ -19,7 +19,8 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use candle_core::{Device, Tensor};
 use fiveshot_backbones::{
-    DefaultWeights, EfficientNetLite0, Fit, RgbFrame, VisionBackbone, frames_to_tensor,
+    BackboneKind, DefaultWeights, EfficientNetLite0, Fit, RgbFrame, ScratchCnn, VisionBackbone,
+    frames_to_tensor,
 };
 use fiveshot_models::stage1::SkillEncoder;
 use fiveshot_models::stage2::{Observation, Stage2};
@@ -62,7 +63,8 @@ pub struct Chunk {
 pub struct PolicyRunner {
     info: PolicyInfo,
     model: Stage2,
-    vision: EfficientNetLite0,
+    /// The frozen backbone, or the policy's own trained CNN (`--backbone scratch`).
+    vision: Box<dyn VisionBackbone>,
     /// The frozen Stage I encoder of the policy's task tokens (the folder's `skills/`).
     task_encoder: Option<SkillEncoder>,
     text: Tensor,
@@ -70,7 +72,10 @@ pub struct PolicyRunner {
     history: VecDeque<(Tensor, Option<Tensor>, Vec<f32>)>,
     rng: ChaCha8Rng,
     device: Device,
-    /// Encode the two cameras on two threads (see [`encode_cameras`]).
+    /// Encode the two cameras on two threads (see [`encode_cameras`]): only when candle runs
+    /// each op on one thread, as for the demonstrations' encoding; with candle splitting ops
+    /// over the cores, two camera threads contend inside every op (0.86x in the policy-step
+    /// bench).
     camera_threads: bool,
 }
 
@@ -91,9 +96,7 @@ impl PolicyRunner {
         let info = PolicyInfo::load(dir)?;
         let model = Stage2::load(dir, &device)
             .with_context(|| format!("loading the policy in {}", dir.display()))?;
-        let weights = DefaultWeights::find(models_dir)?;
-        let vision = EfficientNetLite0::load(&weights.efficientnet, &device)?
-            .with_input_size(info.backbone_input_size)?;
+        let vision = load_vision(dir, &info, models_dir, &device)?;
         let c = model.config();
         if c.vision_tokens != vision.num_tokens() || c.vision_dim != vision.token_dim() {
             bail!(
@@ -146,8 +149,7 @@ impl PolicyRunner {
             text,
             history: VecDeque::new(),
             rng: ChaCha8Rng::seed_from_u64(seed),
-            camera_threads: device.is_cpu()
-                && std::thread::available_parallelism().is_ok_and(|n| n.get() >= 2),
+            camera_threads: crate::features::encode_threads(&device) >= 2,
             device,
         })
     }
@@ -175,7 +177,7 @@ impl PolicyRunner {
     pub fn step(&mut self, obs: &LiveObservation<'_>, stamp_s: f64) -> anyhow::Result<Chunk> {
         let start = Instant::now();
         let tokens = encode_cameras(
-            &self.vision,
+            self.vision.as_ref(),
             [obs.front, obs.wrist],
             &self.device,
             self.camera_threads,
@@ -251,6 +253,51 @@ impl PolicyRunner {
     }
 }
 
+/// The image encoder a policy was trained with: the embedded EfficientNet-Lite0 at the
+/// policy's input size, or (`backbone: scratch`) its own CNN from the checkpoint's `vision.*`.
+fn load_vision(
+    dir: &Path,
+    info: &PolicyInfo,
+    models_dir: Option<&Path>,
+    device: &Device,
+) -> anyhow::Result<Box<dyn VisionBackbone>> {
+    let info_path = dir.join(crate::adapt::POLICY_INFO_FILE);
+    match info.backbone {
+        BackboneKind::EfficientnetMinilm => {
+            let weights = DefaultWeights::find(models_dir)?;
+            Ok(Box::new(
+                EfficientNetLite0::load(&weights.efficientnet, device)?
+                    .with_input_size(info.backbone_input_size)?,
+            ))
+        }
+        BackboneKind::Scratch => {
+            let Some(cfg) = info.scratch_cnn.clone() else {
+                bail!(
+                    "{}: backbone is scratch but there is no scratch_cnn",
+                    info_path.display()
+                );
+            };
+            let weights = dir.join(fiveshot_models::checkpoint::WEIGHTS_FILE);
+            let tensors = candle_core::safetensors::load(&weights, device)
+                .with_context(|| format!("reading {}", weights.display()))?;
+            let vb = fiveshot_models::checkpoint::inference_builder(tensors, device)
+                .pp(fiveshot_models::stage2::groups::VISION);
+            let cnn = ScratchCnn::new(vb, cfg).with_context(|| {
+                format!(
+                    "{}: the scratch CNN's weights (vision.*) do not fit {}",
+                    weights.display(),
+                    info_path.display()
+                )
+            })?;
+            Ok(Box::new(cnn))
+        }
+        BackboneKind::Clip => bail!(
+            "{}: backbone clip: execution runs efficientnet-minilm and scratch policies",
+            info_path.display()
+        ),
+    }
+}
+
 /// Both cameras' backbone tokens, `[2, N, D]` (front, wrist), for one policy step.
 ///
 /// With `threads`, the wrist frame is encoded on a second thread while the calling thread
@@ -260,7 +307,7 @@ impl PolicyRunner {
 /// (docs/BENCHMARKS.md, policy step). With candle splitting every op over all cores the two
 /// threads contend inside each op and gain nothing. Without `threads`, one B=2 call.
 pub fn encode_cameras(
-    vision: &EfficientNetLite0,
+    vision: &dyn VisionBackbone,
     frames: [RgbFrame<'_>; 2],
     device: &Device,
     threads: bool,

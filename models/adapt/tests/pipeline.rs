@@ -219,6 +219,7 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         no_skill_decoder: false,
         proprio_noise: 0.0,
         threads: None,
+        backbone: fiveshot_backbones::BackboneKind::EfficientnetMinilm,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt).unwrap();
     assert_eq!(summary.steps, 4);
@@ -279,6 +280,50 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     assert!(head_only.config().use_skills);
     assert_eq!(head_only.config().decoder_hidden, 0);
     adapt.no_skill_decoder = false;
+
+    // The scratch-backbone ablation: the policy's own CNN, trained with it, saved in its
+    // checkpoint, and run by the runtime from there (no task tokens, no decoder).
+    adapt.backbone = fiveshot_backbones::BackboneKind::Scratch;
+    adapt.out = dir.path().join("boost-scratch");
+    fiveshot_adapt::adapt::run(&adapt).unwrap();
+    let scratch = Stage2::load(&adapt.out, &Device::Cpu).unwrap();
+    let cnn = fiveshot_backbones::ScratchCnnConfig::adapt();
+    assert!(scratch.config().use_skills);
+    assert_eq!(
+        (
+            scratch.config().vision_tokens,
+            scratch.config().vision_dim,
+            scratch.config().task_tokens,
+            scratch.config().decoder_hidden
+        ),
+        (cnn.num_tokens(), cnn.token_dim(), 0, 0)
+    );
+    let info = PolicyInfo::load(&adapt.out).unwrap();
+    assert_eq!(info.backbone, fiveshot_backbones::BackboneKind::Scratch);
+    assert_eq!(info.scratch_cnn.as_ref(), Some(&cnn));
+    assert_eq!(info.backbone_input_size, cnn.input_size);
+    let mut runner = fiveshot_adapt::runtime::PolicyRunner::load(&adapt.out, None, 0).unwrap();
+    let grey = vec![128u8; 128 * 128 * 3];
+    let frame = fiveshot_backbones::RgbFrame {
+        data: &grey,
+        width: 128,
+        height: 128,
+    };
+    let chunk = runner
+        .step(
+            &fiveshot_adapt::runtime::LiveObservation {
+                front: frame,
+                wrist: frame,
+                joints: [0.0, -1.57, 1.57, -1.57, -1.57, 0.0],
+                tcp: nalgebra::Isometry3::translation(0.3, 0.0, 0.2),
+                gripper_opening_m: 0.08,
+            },
+            0.0,
+        )
+        .unwrap();
+    assert_eq!(chunk.actions.len(), scratch.config().horizon);
+    assert!(chunk.skill.is_some());
+    adapt.backbone = fiveshot_backbones::BackboneKind::EfficientnetMinilm;
 
     // A Stage I checkpoint without its action statistics is refused, naming the file and the
     // fixes.

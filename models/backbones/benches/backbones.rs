@@ -1,6 +1,7 @@
 //! Encode latency of the backbones on this machine's CPU.
 //!
 //!     cargo bench -p fiveshot-backbones            # full measurement, a table on stdout
+//!     cargo bench -p fiveshot-backbones -- --scratch-only   # the scratch CNN's training step
 //!
 //! Under `cargo test --all-targets` (no `--bench` argument) each case runs once, as a smoke
 //! test. The EfficientNet and MiniLM cases need the weights from `.ci/setup`.
@@ -108,6 +109,10 @@ fn main() {
     let full = std::env::args().any(|a| a == "--bench");
     let b = Bench { full };
     let dev = Device::Cpu;
+    if std::env::args().any(|a| a == "--scratch-only") {
+        scratch_training(full, &dev);
+        return;
+    }
     println!(
         "fiveshot-backbones encode latency ({} mode, {} rayon threads)\n",
         if full { "bench" } else { "smoke" },
@@ -258,6 +263,8 @@ fn main() {
         Err(e) => println!("\n(EfficientNet/MiniLM skipped: {e})"),
     }
 
+    scratch_training(full, &dev);
+
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
     let scratch = ScratchCnn::new(vb, ScratchCnnConfig::default()).unwrap();
@@ -271,4 +278,58 @@ fn main() {
             },
         );
     }
+}
+
+/// One training step's forward and backward of the scratch CNN on 128 images (a Stage II batch
+/// of 32 samples x 2 history steps x 2 cameras), through the reshape-and-matmul convolutions it
+/// trains with and through candle's `conv2d`, alternating, for both configs.
+fn scratch_training(full: bool, dev: &Device) {
+    let rounds = if full { 5 } else { 1 };
+    let images = if full { 128 } else { 2 };
+    println!(
+        "\nScratch CNN training step (forward + backward, {images} images; median of {rounds} \
+         alternating rounds)\n\n| config | patch matmul ms | candle conv2d ms | ratio |\n|---|---|---|---|"
+    );
+    for (name, cfg) in [
+        (
+            "adapt (64 px, 8 px patches, 64-128 ch)",
+            ScratchCnnConfig::adapt(),
+        ),
+        (
+            "default (96 px, 4 px patches, 32-256 ch)",
+            ScratchCnnConfig::default(),
+        ),
+    ] {
+        let varmap = VarMap::new();
+        let cnn = ScratchCnn::new(VarBuilder::from_varmap(&varmap, DType::F32, dev), cfg).unwrap();
+        let s = cnn.input_size();
+        let x = Tensor::rand(0f32, 1f32, (images, 3, s, s), dev).unwrap();
+        let step = |tokens: Tensor| {
+            let t = Instant::now();
+            tokens
+                .sqr()
+                .unwrap()
+                .mean_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            t
+        };
+        let (mut fast, mut slow) = (Vec::new(), Vec::new());
+        for _ in 0..rounds {
+            let t = Instant::now();
+            step(cnn.encode(&x).unwrap());
+            fast.push(t.elapsed().as_secs_f64() * 1e3);
+            let t = Instant::now();
+            step(cnn.encode_candle_conv(&x).unwrap());
+            slow.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        let median = |v: &mut Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        let (f, c) = (median(&mut fast), median(&mut slow));
+        println!("| {name} | {f:.0} | {c:.0} | {:.1}x |", c / f);
+    }
+    println!();
 }

@@ -41,7 +41,7 @@ pub use efficientnet::EfficientNetLite0;
 pub use error::{Error, Result};
 pub use minilm::MiniLm;
 pub use preprocess::{Fit, RgbFrame, frames_to_tensor};
-pub use scratch::{ScratchCnn, ScratchCnnConfig};
+pub use scratch::{PixelInput, ScratchCnn, ScratchCnnConfig};
 
 /// Input side the embedded EfficientNet-Lite0 (and the scratch CNN) run at unless told
 /// otherwise: 96 px, 3x3 = 9 tokens per camera. The largest size whose policy step comes near

@@ -18,7 +18,9 @@
 //!
 //! Methods: `boost` (the default `fiveshot adapt`: the policy refines Stage I's decoder),
 //! `boost-no-decoder` (`--no-skill-decoder`, the paper's policy head alone), `bc` (`--bc`) and
-//! `boost-no-task-tokens` (`--no-task-tokens`, the ablation, which has no decoder either).
+//! `boost-no-task-tokens` (`--no-task-tokens`, the ablation, which has no decoder either) and
+//! `boost-scratch` (`--backbone scratch`, the paper's scratch-backbone ablation: a CNN trained
+//! from the demonstrations with the prior and the policy, no task tokens, no decoder).
 //!
 //! Demonstrations: `fiveshot corpus --split eval --episodes-per-task 5` (corpus seeds from
 //! 1,000,000; the expert as `fiveshot teleop --device expert` would record them). Writes the
@@ -43,7 +45,13 @@ use fiveshot_models::stage2::SkillSource;
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-const METHODS: [&str; 4] = ["boost", "boost-no-decoder", "bc", "boost-no-task-tokens"];
+const METHODS: [&str; 5] = [
+    "boost",
+    "boost-no-decoder",
+    "bc",
+    "boost-no-task-tokens",
+    "boost-scratch",
+];
 
 struct Options {
     tasks: Vec<String>,
@@ -442,6 +450,11 @@ fn run_one(
             proprio_noise: 0.0,
             // Children of `--jobs 2` share the cores: one thread each.
             threads: (o.jobs > 1).then_some(1),
+            backbone: if method == "boost-scratch" {
+                fiveshot_backbones::BackboneKind::Scratch
+            } else {
+                fiveshot_backbones::BackboneKind::EfficientnetMinilm
+            },
         })?;
         println!(
             "{task} {method} seed {seed}: adapted in {:.0} s",
@@ -599,12 +612,16 @@ fn write_results(o: &Options, p: &Progress<'_>) -> anyhow::Result<()> {
         p.coverage.join("\n")
     );
     let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/RESULTS.md");
-    // One section per task list (and first training seed), so runs over different tasks, and
-    // seeds added later, sit side by side.
-    let section = match o.first_seed {
+    // One section per task list (and first training seed, and methods other than the
+    // default's), so runs over different tasks, seeds added later and other methods sit side
+    // by side.
+    let mut section = match o.first_seed {
         0 => format!("results-{}", o.tasks.join("+")),
         first => format!("results-{}-from-seed-{first}", o.tasks.join("+")),
     };
+    if o.methods.join(",") != "boost,bc" {
+        section = format!("{section}-{}", o.methods.join("+"));
+    }
     report::write_section(&file, &section, &body)?;
     println!("{body}");
     Ok(())

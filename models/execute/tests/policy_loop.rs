@@ -72,6 +72,7 @@ fn policy(dir: &Path) -> PathBuf {
         no_skill_decoder: false,
         proprio_noise: 0.0,
         threads: None,
+        backbone: fiveshot_backbones::BackboneKind::EfficientnetMinilm,
     })
     .unwrap();
     policy
