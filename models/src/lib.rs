@@ -6,7 +6,7 @@
 //! - [`stage2`]: the downstream skill prior `p_psi(z | O, l)` and the BAKU-style low-level policy
 //!   `pi_theta(a | sg(z), O)`, trained from a handful of demonstrations with the frozen encoder's
 //!   labels.
-//! - [`rvq`], [`nn`], [`train`], [`checkpoint`], [`init`]: the parts they share.
+//! - [`rvq`], [`nn`], [`train`], [`checkpoint`], [`init`], [`threads`]: the parts they share.
 //!
 //! The models take backbone features as tensors; the frozen backbones themselves (EfficientNet-
 //! Lite0, MiniLM, CLIP) live in `fiveshot-backbones`. Design choices the paper leaves open are in
@@ -22,6 +22,7 @@ pub mod norm;
 pub mod rvq;
 pub mod stage1;
 pub mod stage2;
+pub mod threads;
 pub mod train;
 
 pub use checkpoint::CheckpointError;

@@ -1035,27 +1035,11 @@ impl Stage2Trainer {
             };
             Ok((grads, scalars))
         };
-        let mut parts: Vec<(GradStore, ShardLosses)> = if shards.len() == 1 {
-            vec![run((&shards[0], seeds[0]))?]
-        } else {
-            // One thread per shard (the first on this one), not rayon's pool: candle's own ops
-            // run on that pool, and with `RAYON_NUM_THREADS=1` it has a single thread.
-            std::thread::scope(|scope| {
-                let run = &run;
-                let handles: Vec<_> = shards[1..]
-                    .iter()
-                    .zip(&seeds[1..])
-                    .map(|(shard, &seed)| scope.spawn(move || run((shard, seed))))
-                    .collect();
-                let mut parts = vec![run((&shards[0], seeds[0]))];
-                for h in handles {
-                    parts.push(h.join().unwrap_or_else(|_| {
-                        Err(candle_core::Error::Msg("a shard's thread panicked".into()))
-                    }));
-                }
-                parts.into_iter().collect::<Result<Vec<_>>>()
-            })?
-        };
+        // One thread per shard, the first on this one.
+        let work: Vec<(&PolicyBatch, u64)> = shards.iter().zip(seeds).collect();
+        let mut parts = crate::threads::map_on_threads(&work, work.len(), |&w| run(w))
+            .into_iter()
+            .collect::<Result<Vec<_>>>()?;
         let (mut grads, mut sum) = parts.remove(0);
         for (other, losses) in parts {
             for var in &self.group.vars {

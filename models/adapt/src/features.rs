@@ -124,37 +124,8 @@ fn encode_batches(
     inputs: &[Tensor],
     threads: usize,
 ) -> candle_core::Result<Vec<Tensor>> {
-    let threads = threads.min(inputs.len());
-    if threads <= 1 {
-        return inputs.iter().map(|x| backbone.encode(x)).collect();
-    }
-    let encode_every = |first: usize| -> candle_core::Result<Vec<(usize, Tensor)>> {
-        (first..inputs.len())
-            .step_by(threads)
-            .map(|i| Ok((i, backbone.encode(&inputs[i])?)))
-            .collect()
-    };
-    let parts = std::thread::scope(|scope| {
-        let encode_every = &encode_every;
-        let handles: Vec<_> = (1..threads)
-            .map(|t| scope.spawn(move || encode_every(t)))
-            .collect();
-        let mut parts = vec![encode_every(0)];
-        for h in handles {
-            parts.push(h.join().unwrap_or_else(|_| {
-                Err(candle_core::Error::Msg("a backbone thread panicked".into()))
-            }));
-        }
-        parts
-    });
-    let mut out: Vec<Option<Tensor>> = vec![None; inputs.len()];
-    for part in parts {
-        for (i, t) in part? {
-            out[i] = Some(t);
-        }
-    }
-    out.into_iter()
-        .map(|t| t.ok_or_else(|| candle_core::Error::Msg("a batch was not encoded".into())))
+    fiveshot_models::threads::map_on_threads(inputs, threads, |x| backbone.encode(x))
+        .into_iter()
         .collect()
 }
 

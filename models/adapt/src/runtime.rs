@@ -320,13 +320,11 @@ pub fn encode_cameras(
     if !threads {
         return encode(&frames);
     }
-    let (front, wrist) = std::thread::scope(|s| {
-        let wrist = s.spawn(|| encode(&frames[1..]));
-        let front = encode(&frames[..1]);
-        (front, wrist.join())
-    });
-    let wrist = wrist.map_err(|_| anyhow::anyhow!("the wrist camera's encoder thread panicked"))?;
-    Ok(Tensor::cat(&[front?, wrist?], 0)?)
+    let cameras = [&frames[..1], &frames[1..]];
+    let tokens = fiveshot_models::threads::map_on_threads(&cameras, 2, |f| encode(f))
+        .into_iter()
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    Ok(Tensor::cat(&tokens, 0)?)
 }
 
 /// Temporal ensemble of overlapping chunks.
