@@ -58,7 +58,12 @@ fn decoder(skills: &Path, episodes: &[PathBuf]) -> anyhow::Result<()> {
     )?;
     let dataset = fiveshot_adapt::load::load_dataset(episodes, "the episodes")?;
     let cache = std::env::temp_dir().join("fiveshot-decoder-probe");
-    let (corpus, _, _) = fiveshot_adapt::load::encode(&dataset, &cache, Augment::NONE, &device)?;
+    let frozen = fiveshot_adapt::load::Frozen::load(
+        fiveshot_backbones::BackboneKind::EfficientnetMinilm,
+        None,
+        &device,
+    )?;
+    let corpus = fiveshot_adapt::load::encode(&dataset, &cache, Augment::NONE, &frozen, &device)?;
     let sampler = Stage1Sampler::new(&corpus, model.config().horizon, stats);
     let picks: Vec<usize> = (0..sampler.len()).collect();
     let mut rows: Vec<(&str, Vec<Tensor>)> = vec![
@@ -116,7 +121,12 @@ fn policy(policy: &Path, episodes: &[PathBuf]) -> anyhow::Result<()> {
     };
     let dataset = fiveshot_adapt::load::load_dataset(episodes, "the episodes")?;
     let cache = std::env::temp_dir().join("fiveshot-policy-probe");
-    let (corpus, _, _) = fiveshot_adapt::load::encode(&dataset, &cache, Augment::NONE, &device)?;
+    let frozen = fiveshot_adapt::load::Frozen::load(
+        fiveshot_backbones::BackboneKind::EfficientnetMinilm,
+        None,
+        &device,
+    )?;
+    let corpus = fiveshot_adapt::load::encode(&dataset, &cache, Augment::NONE, &frozen, &device)?;
     let mut sampler = Stage2Sampler::new(
         &corpus,
         encoder.as_ref(),

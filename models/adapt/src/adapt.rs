@@ -14,9 +14,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use candle_core::Device;
-use fiveshot_backbones::{
-    BackboneKind, PixelInput, ScratchCnn, ScratchCnnConfig, TextEncoder, VisionBackbone,
-};
+use fiveshot_backbones::{BackboneKind, PixelInput, ScratchCnn, ScratchCnnConfig, VisionBackbone};
 use fiveshot_models::norm::Normalizer;
 use fiveshot_models::stage1::SkillEncoder;
 use fiveshot_models::stage2::{SkillSource, Stage2Config, Stage2Step, Stage2Trainer, codebooks};
@@ -88,14 +86,15 @@ pub struct AdaptArgs {
     /// most [`MAX_THREADS`]; the CPU only).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// The policy's image encoder: `efficientnet-minilm` (the embedded frozen backbone) or
-    /// `scratch`, a small CNN trained with the prior and the policy from these demonstrations
-    /// alone (the paper's scratch-backbone ablation; [`ScratchCnnConfig::adapt`]). With
-    /// `scratch` the policy sees no pretrained visual features: no Stage I task tokens and no
-    /// Stage I decoder, which read them. Its skill labels still come from the frozen Stage I
-    /// encoder (training only).
-    #[arg(long, default_value = "efficientnet-minilm")]
-    pub backbone: BackboneKind,
+    /// The policy's image encoder. By default the frozen backbone the Stage I skills were
+    /// pretrained on (their `backbone.json`: the embedded `efficientnet-minilm`, or `clip`),
+    /// for BooST and BC alike. `scratch`: a small CNN trained with the prior and the policy
+    /// from these demonstrations alone (the paper's scratch-backbone ablation;
+    /// [`ScratchCnnConfig::adapt`]). With `scratch` the policy sees no pretrained visual
+    /// features: no Stage I task tokens and no Stage I decoder, which read them. Its skill
+    /// labels still come from the frozen Stage I encoder (training only).
+    #[arg(long)]
+    pub backbone: Option<BackboneKind>,
 }
 
 /// At most this many data-parallel shards by default: batches of 32 split further only add
@@ -153,6 +152,9 @@ pub struct PolicyInfo {
     /// `vision.*`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scratch_cnn: Option<ScratchCnnConfig>,
+    /// The Hugging Face CLIP folder when `backbone` is `clip` (execution loads it from there).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clip_dir: Option<PathBuf>,
 }
 
 pub const POLICY_INFO_FILE: &str = "policy.json";
@@ -173,10 +175,12 @@ fn copy_skills(from: &Path, to: &Path) -> anyhow::Result<()> {
             format!("copying {} to {}", from.join(name).display(), to.display())
         })?;
     }
-    let stats = from.join(SKILL_ACTIONS_FILE);
-    if stats.exists() {
-        std::fs::copy(&stats, to.join(SKILL_ACTIONS_FILE))
-            .with_context(|| format!("copying {} to {}", stats.display(), to.display()))?;
+    for name in [SKILL_ACTIONS_FILE, SKILL_BACKBONE_FILE] {
+        let file = from.join(name);
+        if file.exists() {
+            std::fs::copy(&file, to.join(name))
+                .with_context(|| format!("copying {} to {}", file.display(), to.display()))?;
+        }
     }
     Ok(())
 }
@@ -230,6 +234,47 @@ pub fn stage1_decoder(
         candle_core::Tensor::new(scale, device)?,
         candle_core::Tensor::new(shift, device)?,
     ))
+}
+
+/// File of a Stage I checkpoint naming the frozen backbone pair it was pretrained on
+/// ([`SkillBackbone`] as JSON; `fiveshot pretrain` writes it). A checkpoint without one was
+/// pretrained on the embedded `efficientnet-minilm`.
+pub const SKILL_BACKBONE_FILE: &str = "backbone.json";
+
+/// The frozen backbone pair of a Stage I checkpoint: `adapt` encodes demonstrations with it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SkillBackbone {
+    pub backbone: BackboneKind,
+    /// The Hugging Face CLIP folder (absolute) for `clip`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clip_dir: Option<PathBuf>,
+}
+
+impl SkillBackbone {
+    /// `<skills>/backbone.json`, or the embedded default when there is none.
+    pub fn read(skills: &Path) -> anyhow::Result<Self> {
+        let path = skills.join(SKILL_BACKBONE_FILE);
+        match std::fs::read_to_string(&path) {
+            Ok(text) => {
+                serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Self {
+                backbone: BackboneKind::EfficientnetMinilm,
+                clip_dir: None,
+            }),
+            Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
+        }
+    }
+
+    pub fn write(&self, skills: &Path) -> anyhow::Result<()> {
+        let path = skills.join(SKILL_BACKBONE_FILE);
+        fiveshot_models::checkpoint::write_atomic(
+            &path,
+            serde_json::to_string_pretty(self)?.as_bytes(),
+        )
+        .with_context(|| format!("writing {}", path.display()))
+    }
 }
 
 /// Environment variable naming the default Stage I checkpoint.
@@ -303,18 +348,24 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     if tasks.len() > 1 {
         bail!("the demonstrations mix tasks {tasks:?}: adapt one task at a time");
     }
+    let skills = args.skills.clone().unwrap_or_else(shipped_skills);
+    // The frozen backbone: the skills' own (behaviour cloning uses the same, so the two
+    // compare on the same features).
+    let frozen_kind = SkillBackbone::read(&skills)?;
     let scratch = match args.backbone {
-        BackboneKind::EfficientnetMinilm => None,
-        BackboneKind::Scratch => Some(ScratchCnnConfig::adapt()),
-        BackboneKind::Clip => bail!(
-            "--backbone clip: adapt runs on the shipped Stage I skills, pretrained on \
-             efficientnet-minilm tokens (efficientnet-minilm or scratch)"
+        None => None,
+        Some(BackboneKind::Scratch) => Some(ScratchCnnConfig::adapt()),
+        Some(kind) if kind == frozen_kind.backbone => None,
+        Some(kind) => bail!(
+            "--backbone {kind}: the Stage I skills in {} were pretrained on {}; adapt encodes \
+             with their backbone (or trains a scratch CNN: --backbone scratch)",
+            skills.display(),
+            frozen_kind.backbone
         ),
     };
     // The task tokens and the decoder read the frozen backbone's tokens: a policy that sees
     // only its own CNN has neither.
     let no_task_tokens = args.no_task_tokens || scratch.is_some();
-    let skills = args.skills.clone().unwrap_or_else(shipped_skills);
     let encoder = if args.bc {
         None
     } else {
@@ -341,7 +392,13 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     };
     // With the scratch CNN the frozen backbone's tokens of the plain frames only label skills;
     // the policy trains on the frames themselves (and their views), kept in memory.
-    let (corpus, vision, text) = crate::load::encode(
+    let frozen = crate::load::Frozen::load(
+        frozen_kind.backbone,
+        frozen_kind.clip_dir.as_deref(),
+        &device,
+    )
+    .with_context(|| format!("the frozen backbone of {}", skills.display()))?;
+    let corpus = crate::load::encode(
         &dataset,
         &cache,
         if scratch.is_some() {
@@ -349,8 +406,10 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         } else {
             augment
         },
+        &frozen,
         &device,
     )?;
+    let (vision, text) = (frozen.vision(), frozen.text());
     let pixel_corpus = match &scratch {
         Some(cfg) => Some(crate::load::encode_with(
             &dataset,
@@ -359,7 +418,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
             &PixelInput {
                 input_size: cfg.input_size,
             },
-            &text,
+            text,
             &device,
         )?),
         None => None,
@@ -514,7 +573,11 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     }
     let info = PolicyInfo {
         format_version: 1,
-        backbone: args.backbone,
+        backbone: if scratch.is_some() {
+            BackboneKind::Scratch
+        } else {
+            frozen.kind()
+        },
         backbone_input_size: obs_side,
         instruction,
         instruction_embedding: embedding,
@@ -537,6 +600,11 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         train_threads: threads,
         train_wall_s: train_start.elapsed().as_secs_f64(),
         adapt_wall_s: start.elapsed().as_secs_f64(),
+        clip_dir: if scratch.is_none() {
+            frozen_kind.clip_dir.clone()
+        } else {
+            None
+        },
         scratch_cnn: scratch,
     };
     fiveshot_models::checkpoint::write_atomic(

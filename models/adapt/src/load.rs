@@ -1,12 +1,14 @@
 //! What `pretrain` and `adapt` both do first: load episodes as samples, encode them with the
-//! embedded backbones (cached), and embed every distinct instruction once.
+//! frozen backbones (cached), and embed every distinct instruction once.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use candle_core::Device;
-use fiveshot_backbones::{DefaultWeights, EfficientNetLite0, MiniLm, TextEncoder, VisionBackbone};
+use fiveshot_backbones::{
+    BackboneKind, Clip, DefaultWeights, EfficientNetLite0, MiniLm, TextEncoder, VisionBackbone,
+};
 use fiveshot_recordings::dataset::{Dataset, DatasetConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -33,17 +35,83 @@ pub fn load_dataset(paths: &[PathBuf], what: &str) -> anyhow::Result<Dataset> {
     Ok(dataset)
 }
 
-/// The dataset encoded with the embedded backbones (and `augment`'s views), which are returned
-/// for the model shapes.
+/// The frozen backbone pair a Stage I checkpoint was pretrained on, loaded.
+pub enum Frozen {
+    /// The embedded default.
+    Default(EfficientNetLite0, MiniLm),
+    /// CLIP from a local Hugging Face folder: both towers.
+    Clip(Clip),
+}
+
+impl std::fmt::Debug for Frozen {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.kind().as_str())
+    }
+}
+
+impl Frozen {
+    /// `kind` (`clip` needs `clip_dir`); the embedded weights are looked up as
+    /// [`DefaultWeights::find`] does.
+    pub fn load(
+        kind: BackboneKind,
+        clip_dir: Option<&Path>,
+        device: &Device,
+    ) -> anyhow::Result<Self> {
+        match kind {
+            BackboneKind::EfficientnetMinilm => {
+                let (vision, text) = DefaultWeights::find(None)?.load(device)?;
+                Ok(Self::Default(vision, text))
+            }
+            BackboneKind::Clip => {
+                let Some(dir) = clip_dir else {
+                    bail!("the clip backbone needs --clip-dir DIR (a Hugging Face CLIP folder)");
+                };
+                Ok(Self::Clip(Clip::load(dir, device)?))
+            }
+            BackboneKind::Scratch => bail!(
+                "scratch is not a frozen backbone: it is trained with the policy (adapt --backbone scratch)"
+            ),
+        }
+    }
+
+    pub fn kind(&self) -> BackboneKind {
+        match self {
+            Self::Default(..) => BackboneKind::EfficientnetMinilm,
+            Self::Clip(_) => BackboneKind::Clip,
+        }
+    }
+
+    pub fn vision(&self) -> &dyn VisionBackbone {
+        match self {
+            Self::Default(v, _) => v,
+            Self::Clip(c) => c,
+        }
+    }
+
+    pub fn text(&self) -> &dyn TextEncoder {
+        match self {
+            Self::Default(_, t) => t,
+            Self::Clip(c) => c,
+        }
+    }
+}
+
+/// The dataset encoded with `frozen` (and `augment`'s views), cached in `cache`.
 pub fn encode(
     dataset: &Dataset,
     cache: &Path,
     augment: Augment,
+    frozen: &Frozen,
     device: &Device,
-) -> anyhow::Result<(Corpus, EfficientNetLite0, MiniLm)> {
-    let (vision, text) = DefaultWeights::find(None)?.load(device)?;
-    let corpus = encode_with(dataset, Some(cache), augment, &vision, &text, device)?;
-    Ok((corpus, vision, text))
+) -> anyhow::Result<Corpus> {
+    encode_with(
+        dataset,
+        Some(cache),
+        augment,
+        frozen.vision(),
+        frozen.text(),
+        device,
+    )
 }
 
 /// The dataset encoded with `vision` (cached in `cache` when given) and `text`.

@@ -12,7 +12,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use candle_core::Device;
-use fiveshot_backbones::{BackboneKind, TextEncoder, VisionBackbone};
+use fiveshot_backbones::BackboneKind;
 use fiveshot_models::stage1::{Stage1Config, Stage1Step, Stage1Trainer};
 use fiveshot_models::train::OptimConfig;
 use rand::SeedableRng;
@@ -30,9 +30,14 @@ pub struct PretrainArgs {
     /// Output folder of the Stage I checkpoint.
     #[arg(long)]
     pub out: PathBuf,
-    /// Frozen backbone pair. Only the embedded default is wired to this command so far.
+    /// Frozen backbone pair: `efficientnet-minilm` (embedded) or `clip` (with `--clip-dir`).
+    /// The checkpoint records it (`backbone.json`), and `adapt` encodes with the same.
     #[arg(long, default_value = "efficientnet-minilm")]
     pub backbone: BackboneKind,
+    /// A Hugging Face CLIP folder (`config.json`, `model.safetensors`, `tokenizer.json`), for
+    /// `--backbone clip`.
+    #[arg(long)]
+    pub clip_dir: Option<PathBuf>,
     #[arg(long, default_value_t = 4000)]
     pub steps: usize,
     #[arg(long, default_value_t = 64)]
@@ -63,9 +68,9 @@ pub struct PretrainSummary {
 }
 
 pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
-    if args.backbone != BackboneKind::EfficientnetMinilm {
+    if args.clip_dir.is_some() && args.backbone != BackboneKind::Clip {
         bail!(
-            "--backbone {}: only efficientnet-minilm is wired to `fiveshot pretrain` yet",
+            "--clip-dir is for --backbone clip (got --backbone {})",
             args.backbone
         );
     }
@@ -98,12 +103,34 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
             last: None,
         });
     }
-    let (corpus, vision, text) = crate::load::encode(
+    let frozen = crate::load::Frozen::load(args.backbone, args.clip_dir.as_deref(), &device)?;
+    let record = crate::adapt::SkillBackbone {
+        backbone: args.backbone,
+        clip_dir: args
+            .clip_dir
+            .as_ref()
+            .map(|d| std::path::absolute(d).unwrap_or_else(|_| d.clone())),
+    };
+    if args.resume {
+        let before = crate::adapt::SkillBackbone::read(&args.out)?;
+        if before.backbone != record.backbone {
+            bail!(
+                "--resume: {} was pretrained on {}, not {}",
+                args.out.display(),
+                before.backbone,
+                record.backbone
+            );
+        }
+    }
+    record.write(&args.out)?;
+    let corpus = crate::load::encode(
         &dataset,
         &args.out.join("features"),
         crate::features::Augment::NONE,
+        &frozen,
         &device,
     )?;
+    let (vision, text) = (frozen.vision(), frozen.text());
     let mut config = Stage1Config::new(
         vision.token_dim(),
         2 * vision.num_tokens(),

@@ -19,8 +19,8 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use candle_core::{Device, Tensor};
 use fiveshot_backbones::{
-    BackboneKind, DefaultWeights, EfficientNetLite0, Fit, RgbFrame, ScratchCnn, VisionBackbone,
-    frames_to_tensor,
+    BackboneKind, Clip, DefaultWeights, EfficientNetLite0, Fit, RgbFrame, ScratchCnn,
+    VisionBackbone, frames_to_tensor,
 };
 use fiveshot_models::stage1::SkillEncoder;
 use fiveshot_models::stage2::{Observation, Stage2};
@@ -254,7 +254,8 @@ impl PolicyRunner {
 }
 
 /// The image encoder a policy was trained with: the embedded EfficientNet-Lite0 at the
-/// policy's input size, or (`backbone: scratch`) its own CNN from the checkpoint's `vision.*`.
+/// policy's input size, CLIP from the folder `policy.json` names, or (`backbone: scratch`) its
+/// own CNN from the checkpoint's `vision.*`.
 fn load_vision(
     dir: &Path,
     info: &PolicyInfo,
@@ -291,10 +292,22 @@ fn load_vision(
             })?;
             Ok(Box::new(cnn))
         }
-        BackboneKind::Clip => bail!(
-            "{}: backbone clip: execution runs efficientnet-minilm and scratch policies",
-            info_path.display()
-        ),
+        BackboneKind::Clip => {
+            let Some(clip_dir) = &info.clip_dir else {
+                bail!(
+                    "{}: backbone is clip but there is no clip_dir",
+                    info_path.display()
+                );
+            };
+            let clip = Clip::load(clip_dir, device).with_context(|| {
+                format!(
+                    "loading the CLIP folder {} that {} names",
+                    clip_dir.display(),
+                    info_path.display()
+                )
+            })?;
+            Ok(Box::new(clip))
+        }
     }
 }
 

@@ -171,6 +171,7 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         corpus: vec![corpus.clone()],
         out: skills.clone(),
         backbone: Default::default(),
+        clip_dir: None,
         steps: 6,
         batch: 8,
         lr: 3e-4,
@@ -219,7 +220,7 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         no_skill_decoder: false,
         proprio_noise: 0.0,
         threads: None,
-        backbone: fiveshot_backbones::BackboneKind::EfficientnetMinilm,
+        backbone: None,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt).unwrap();
     assert_eq!(summary.steps, 4);
@@ -283,7 +284,7 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
 
     // The scratch-backbone ablation: the policy's own CNN, trained with it, saved in its
     // checkpoint, and run by the runtime from there (no task tokens, no decoder).
-    adapt.backbone = fiveshot_backbones::BackboneKind::Scratch;
+    adapt.backbone = Some(fiveshot_backbones::BackboneKind::Scratch);
     adapt.out = dir.path().join("boost-scratch");
     fiveshot_adapt::adapt::run(&adapt).unwrap();
     let scratch = Stage2::load(&adapt.out, &Device::Cpu).unwrap();
@@ -323,7 +324,7 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         .unwrap();
     assert_eq!(chunk.actions.len(), scratch.config().horizon);
     assert!(chunk.skill.is_some());
-    adapt.backbone = fiveshot_backbones::BackboneKind::EfficientnetMinilm;
+    adapt.backbone = None;
 
     // A Stage I checkpoint without its action statistics is refused, naming the file and the
     // fixes.
@@ -341,4 +342,70 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     adapt.skills = Some(dir.path().join("no-such-skills"));
     let err = format!("{:#}", fiveshot_adapt::adapt::run(&adapt).unwrap_err());
     assert!(err.contains("no-such-skills"), "{err}");
+
+    // CLIP (a tiny random one in the Hugging Face layout: no real weights can be had here):
+    // pretrain records the backbone, adapt encodes with it, execution loads it from the folder
+    // the policy names.
+    let clip = dir.path().join("clip");
+    fiveshot_backbones::tiny_clip::write_random(&clip).unwrap();
+    pre.backbone = fiveshot_backbones::BackboneKind::Clip;
+    pre.resume = false;
+    pre.clip_dir = None;
+    pre.out = dir.path().join("skills-clip");
+    let err = format!("{:#}", fiveshot_adapt::pretrain::run(&pre).unwrap_err());
+    assert!(err.contains("--clip-dir"), "{err}");
+    pre.clip_dir = Some(clip.clone());
+    fiveshot_adapt::pretrain::run(&pre).unwrap();
+    let record = fiveshot_adapt::adapt::SkillBackbone::read(&pre.out).unwrap();
+    assert_eq!(record.backbone, fiveshot_backbones::BackboneKind::Clip);
+    let encoder = SkillEncoder::load(&pre.out, &Device::Cpu).unwrap();
+    assert_eq!(
+        encoder.config().vision_dim,
+        fiveshot_backbones::tiny_clip::VISION_WIDTH
+    );
+    // Resuming on another backbone is refused.
+    pre.resume = true;
+    pre.backbone = fiveshot_backbones::BackboneKind::EfficientnetMinilm;
+    pre.clip_dir = None;
+    let err = format!("{:#}", fiveshot_adapt::pretrain::run(&pre).unwrap_err());
+    assert!(err.contains("pretrained on clip"), "{err}");
+
+    adapt.skills = Some(pre.out.clone());
+    adapt.out = dir.path().join("boost-clip");
+    adapt.backbone = Some(fiveshot_backbones::BackboneKind::EfficientnetMinilm);
+    let err = format!("{:#}", fiveshot_adapt::adapt::run(&adapt).unwrap_err());
+    assert!(err.contains("were pretrained on clip"), "{err}");
+    adapt.backbone = None;
+    fiveshot_adapt::adapt::run(&adapt).unwrap();
+    let info = PolicyInfo::load(&adapt.out).unwrap();
+    assert_eq!(info.backbone, fiveshot_backbones::BackboneKind::Clip);
+    assert_eq!(
+        info.backbone_input_size,
+        fiveshot_backbones::tiny_clip::IMAGE
+    );
+    assert_eq!(
+        info.instruction_embedding.len(),
+        fiveshot_backbones::tiny_clip::PROJECTION
+    );
+    assert_eq!(info.clip_dir.as_deref(), Some(clip.as_path()));
+    let mut runner = fiveshot_adapt::runtime::PolicyRunner::load(&adapt.out, None, 0).unwrap();
+    let grey = vec![128u8; 64 * 64 * 3];
+    let frame = fiveshot_backbones::RgbFrame {
+        data: &grey,
+        width: 64,
+        height: 64,
+    };
+    let chunk = runner
+        .step(
+            &fiveshot_adapt::runtime::LiveObservation {
+                front: frame,
+                wrist: frame,
+                joints: [0.0, -1.57, 1.57, -1.57, -1.57, 0.0],
+                tcp: nalgebra::Isometry3::translation(0.3, 0.0, 0.2),
+                gripper_opening_m: 0.08,
+            },
+            0.0,
+        )
+        .unwrap();
+    assert!(chunk.actions.iter().flatten().all(|v| v.is_finite()));
 }

@@ -27,6 +27,7 @@ mod error;
 pub mod minilm;
 pub mod preprocess;
 pub mod scratch;
+pub mod tiny_clip;
 pub mod weights;
 
 use std::fmt;

@@ -7,145 +7,19 @@
 #![allow(clippy::unwrap_used)]
 
 use std::collections::HashMap;
-use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{VarBuilder, VarMap};
-use candle_transformers::models::clip::text_model::{
-    Activation, ClipTextConfig, ClipTextTransformer,
+use fiveshot_backbones::tiny_clip::{
+    IMAGE, PATCH, PROJECTION, VISION_WIDTH, config_json, random_weights, write as write_clip,
 };
-use candle_transformers::models::clip::vision_model::{ClipVisionConfig, ClipVisionTransformer};
 use fiveshot_backbones::{Clip, Error, TextEncoder, VisionBackbone};
-
-const IMAGE: usize = 32;
-const PATCH: usize = 8;
-const VISION_WIDTH: usize = 48;
-const TEXT_WIDTH: usize = 32;
-const PROJECTION: usize = 24;
-const WORDS: [&str; 8] = ["pick", "up", "the", "red", "cube", "open", "drawer", "blue"];
-
-fn config_json() -> String {
-    // A subset of a real HF CLIPConfig, plus fields we do not read (they must be ignored).
-    serde_json::json!({
-        "architectures": ["CLIPModel"],
-        "model_type": "clip",
-        "projection_dim": PROJECTION,
-        "logit_scale_init_value": 2.6592,
-        "text_config": {
-            "vocab_size": WORDS.len() + 3,
-            "hidden_size": TEXT_WIDTH,
-            "intermediate_size": 64,
-            "num_hidden_layers": 2,
-            "num_attention_heads": 4,
-            "max_position_embeddings": 16,
-            "hidden_act": "quick_gelu",
-            "bos_token_id": 0,
-            "eos_token_id": 1
-        },
-        "vision_config": {
-            "hidden_size": VISION_WIDTH,
-            "intermediate_size": 96,
-            "num_hidden_layers": 2,
-            "num_attention_heads": 4,
-            "image_size": IMAGE,
-            "patch_size": PATCH,
-            "hidden_act": "quick_gelu",
-            "layer_norm_eps": 1e-5
-        }
-    })
-    .to_string()
-}
-
-/// A word-level tokenizer in tokenizer.json form: `<bos> words <eos>`, lower-cased.
-fn tokenizer_json() -> String {
-    let mut vocab = serde_json::Map::new();
-    for (i, t) in ["<bos>", "<eos>", "<unk>"]
-        .iter()
-        .chain(WORDS.iter())
-        .enumerate()
-    {
-        vocab.insert(t.to_string(), i.into());
-    }
-    serde_json::json!({
-        "version": "1.0",
-        "truncation": null,
-        "padding": null,
-        "added_tokens": [],
-        "normalizer": {"type": "Lowercase"},
-        "pre_tokenizer": {"type": "Whitespace"},
-        "post_processor": {
-            "type": "TemplateProcessing",
-            "single": [{"SpecialToken": {"id": "<bos>", "type_id": 0}}, {"Sequence": {"id": "A", "type_id": 0}},
-                       {"SpecialToken": {"id": "<eos>", "type_id": 0}}],
-            "pair": [{"Sequence": {"id": "A", "type_id": 0}}, {"Sequence": {"id": "B", "type_id": 1}}],
-            "special_tokens": {
-                "<bos>": {"id": "<bos>", "ids": [0], "tokens": ["<bos>"]},
-                "<eos>": {"id": "<eos>", "ids": [1], "tokens": ["<eos>"]}
-            }
-        },
-        "decoder": null,
-        "model": {"type": "WordLevel", "vocab": vocab, "unk_token": "<unk>"}
-    })
-    .to_string()
-}
-
-/// Random CLIP weights under Hugging Face's tensor names.
-fn random_weights() -> HashMap<String, Tensor> {
-    let dev = Device::Cpu;
-    let varmap = VarMap::new();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
-    let vision = ClipVisionConfig {
-        embed_dim: VISION_WIDTH,
-        activation: Activation::QuickGelu,
-        intermediate_size: 96,
-        num_hidden_layers: 2,
-        num_attention_heads: 4,
-        projection_dim: PROJECTION,
-        num_channels: 3,
-        image_size: IMAGE,
-        patch_size: PATCH,
-    };
-    let text = ClipTextConfig {
-        vocab_size: WORDS.len() + 3,
-        embed_dim: TEXT_WIDTH,
-        activation: Activation::QuickGelu,
-        intermediate_size: 64,
-        max_position_embeddings: 16,
-        pad_with: None,
-        num_hidden_layers: 2,
-        num_attention_heads: 4,
-        projection_dim: PROJECTION,
-    };
-    // candle only reads class_embedding when present: create it first so it is saved.
-    vb.pp("vision_model.embeddings")
-        .get_with_hints(
-            VISION_WIDTH,
-            "class_embedding",
-            candle_nn::init::DEFAULT_KAIMING_NORMAL,
-        )
-        .unwrap();
-    ClipVisionTransformer::new(vb.pp("vision_model"), &vision).unwrap();
-    ClipTextTransformer::new(vb.pp("text_model"), &text).unwrap();
-    candle_nn::linear_no_bias(VISION_WIDTH, PROJECTION, vb.pp("visual_projection")).unwrap();
-    candle_nn::linear_no_bias(TEXT_WIDTH, PROJECTION, vb.pp("text_projection")).unwrap();
-    let data = varmap.data().lock().unwrap();
-    data.iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-        .collect()
-}
-
-fn write_clip(dir: &Path, weights: &HashMap<String, Tensor>) {
-    std::fs::write(dir.join("config.json"), config_json()).unwrap();
-    std::fs::write(dir.join("tokenizer.json"), tokenizer_json()).unwrap();
-    candle_core::safetensors::save(weights, dir.join("model.safetensors")).unwrap();
-}
 
 #[test]
 fn tiny_clip_loads_and_gives_patch_tokens_and_text_embeddings() {
     let dir = tempfile::tempdir().unwrap();
-    let weights = random_weights();
+    let weights = random_weights().unwrap();
     assert!(weights.contains_key("vision_model.embeddings.class_embedding"));
-    write_clip(dir.path(), &weights);
+    write_clip(dir.path(), &weights).unwrap();
     let clip = Clip::load(dir.path(), &Device::Cpu).unwrap();
 
     let n = (IMAGE / PATCH).pow(2);
@@ -229,7 +103,7 @@ fn tiny_clip_loads_and_gives_patch_tokens_and_text_embeddings() {
 
 fn load_err(weights: &HashMap<String, Tensor>) -> (String, Error) {
     let dir = tempfile::tempdir().unwrap();
-    write_clip(dir.path(), weights);
+    write_clip(dir.path(), weights).unwrap();
     let err = Clip::load(dir.path(), &Device::Cpu).unwrap_err();
     (
         dir.path().join("model.safetensors").display().to_string(),
@@ -239,7 +113,7 @@ fn load_err(weights: &HashMap<String, Tensor>) -> (String, Error) {
 
 #[test]
 fn missing_class_embedding_is_an_error_not_a_random_draw() {
-    let mut w = random_weights();
+    let mut w = random_weights().unwrap();
     w.remove("vision_model.embeddings.class_embedding");
     let (file, err) = load_err(&w);
     assert!(matches!(err, Error::MissingTensor { .. }), "{err:?}");
@@ -252,7 +126,7 @@ fn missing_class_embedding_is_an_error_not_a_random_draw() {
 
 #[test]
 fn missing_encoder_tensor_names_file_and_tensor() {
-    let mut w = random_weights();
+    let mut w = random_weights().unwrap();
     let name = "text_model.encoder.layers.1.self_attn.q_proj.bias";
     assert!(w.remove(name).is_some());
     let (file, err) = load_err(&w);
@@ -263,7 +137,7 @@ fn missing_encoder_tensor_names_file_and_tensor() {
 
 #[test]
 fn wrong_shape_names_file_tensor_and_both_shapes() {
-    let mut w = random_weights();
+    let mut w = random_weights().unwrap();
     let name = "vision_model.encoder.layers.0.mlp.fc1.weight";
     w.insert(
         name.to_string(),

@@ -450,11 +450,8 @@ fn run_one(
             proprio_noise: 0.0,
             // Children of `--jobs 2` share the cores: one thread each.
             threads: (o.jobs > 1).then_some(1),
-            backbone: if method == "boost-scratch" {
-                fiveshot_backbones::BackboneKind::Scratch
-            } else {
-                fiveshot_backbones::BackboneKind::EfficientnetMinilm
-            },
+            backbone: (method == "boost-scratch")
+                .then_some(fiveshot_backbones::BackboneKind::Scratch),
         })?;
         println!(
             "{task} {method} seed {seed}: adapted in {:.0} s",

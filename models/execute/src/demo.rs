@@ -236,7 +236,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         no_skill_decoder: false,
         proprio_noise: 0.0,
         threads: None,
-        backbone: fiveshot_backbones::BackboneKind::EfficientnetMinilm,
+        backbone: None,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt)?;
     println!(

@@ -45,6 +45,7 @@ fn policy(dir: &Path) -> PathBuf {
         corpus: vec![demos.clone()],
         out: skills.clone(),
         backbone: Default::default(),
+        clip_dir: None,
         steps: 4,
         batch: 8,
         lr: 3e-4,
@@ -72,7 +73,7 @@ fn policy(dir: &Path) -> PathBuf {
         no_skill_decoder: false,
         proprio_noise: 0.0,
         threads: None,
-        backbone: fiveshot_backbones::BackboneKind::EfficientnetMinilm,
+        backbone: None,
     })
     .unwrap();
     policy
