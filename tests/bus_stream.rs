@@ -220,3 +220,71 @@ async fn default_flags_meet_on_the_loopback_hub() {
         .unwrap();
     assert_eq!(got.msg, clock);
 }
+
+/// Control requests over two sessions: an answer, a refusal (naming the server's message), and
+/// a request nobody answers in time, which is `NoReply` naming the key and the timeout (zenoh
+/// answers it with an error reply of its own, which once read as a refusal "Timeout").
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn control_requests_are_answered_refused_or_time_out() {
+    let port = free_port();
+    let server = BusArgs::loopback("control_test", Some(port), &[])
+        .open()
+        .await
+        .unwrap();
+    let client = BusArgs::loopback("control_test", None, &[port])
+        .open()
+        .await
+        .unwrap();
+    let control = server.serve_control("sim/reset").await.unwrap();
+    let answering = tokio::spawn(async move {
+        let mut answered = 0;
+        while answered < 2 {
+            for request in control.drain().unwrap() {
+                if request.payload() == b"ok" {
+                    request.reply(b"done".to_vec()).await.unwrap();
+                } else {
+                    request.refuse("no such task").await.unwrap();
+                }
+                answered += 1;
+            }
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        control
+    });
+    // Queryables are declared asynchronously: retry until the first answer arrives.
+    let mut reply = None;
+    for _ in 0..100 {
+        match client
+            .request("sim/reset", b"ok".to_vec(), Duration::from_millis(500))
+            .await
+        {
+            Ok(r) => {
+                reply = Some(r);
+                break;
+            }
+            Err(_) => tokio::time::sleep(Duration::from_millis(50)).await,
+        }
+    }
+    assert_eq!(reply.as_deref(), Some(&b"done"[..]));
+    let err = client
+        .request("sim/reset", b"bad".to_vec(), Duration::from_secs(2))
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(&err, fiveshot_bus::BusError::Refused { message, .. } if message == "no such task"),
+        "{err}"
+    );
+    // The server stops answering (it still serves the key): the request times out.
+    let _control = answering.await.unwrap();
+    let err = client
+        .request("sim/reset", b"ok".to_vec(), Duration::from_millis(300))
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(&err, fiveshot_bus::BusError::NoReply { key, .. } if key.ends_with("control_test/sim/reset")),
+        "{err}"
+    );
+    assert!(err.to_string().contains("0.3 s"), "{err}");
+    client.close().await.unwrap();
+    server.close().await.unwrap();
+}

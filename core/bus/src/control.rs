@@ -12,8 +12,12 @@ use crate::{Bus, BusError};
 
 /// `sim/reset`: lay the scene out again (JSON request, JSON reply).
 pub const SIM_RESET: &str = "sim/reset";
+
 /// `sim/objects`: ground-truth poses of the free objects (simulation only).
 pub const SIM_OBJECTS: &str = "sim/objects";
+
+/// The payload of the error reply zenoh itself gives a query that timed out.
+const ZENOH_TIMEOUT_REPLY: &[u8] = b"Timeout";
 
 /// A served control key: poll it from the owner's loop.
 #[derive(Debug)]
@@ -128,6 +132,13 @@ impl Bus {
         match replies.recv_async().await {
             Ok(reply) => match reply.into_result() {
                 Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
+                // zenoh answers a query that timed out with an error reply of its own.
+                Err(err) if err.payload().to_bytes().as_ref() == ZENOH_TIMEOUT_REPLY => {
+                    Err(BusError::NoReply {
+                        key,
+                        timeout_s: timeout.as_secs_f64(),
+                    })
+                }
                 Err(err) => Err(BusError::Refused {
                     key,
                     message: String::from_utf8_lossy(&err.payload().to_bytes()).into_owned(),
