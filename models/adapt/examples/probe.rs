@@ -48,6 +48,21 @@ fn r2(pred: &Tensor, target: &Tensor) -> anyhow::Result<Vec<f64>> {
     Ok(out)
 }
 
+/// `dataset` through the embedded backbones, cached in the temp dir's `cache`.
+fn encode(
+    dataset: &fiveshot_recordings::dataset::Dataset,
+    cache: &str,
+    device: &Device,
+) -> anyhow::Result<fiveshot_adapt::data::Corpus> {
+    let frozen = fiveshot_adapt::load::Frozen::load(
+        fiveshot_backbones::BackboneKind::EfficientnetMinilm,
+        None,
+        device,
+    )?;
+    let cache = std::env::temp_dir().join(cache);
+    fiveshot_adapt::load::encode(dataset, &cache, Augment::NONE, &frozen, device)
+}
+
 fn decoder(skills: &Path, episodes: &[PathBuf]) -> anyhow::Result<()> {
     let device = Device::Cpu;
     let model = SkillEncoder::load(skills, &device)?;
@@ -57,13 +72,7 @@ fn decoder(skills: &Path, episodes: &[PathBuf]) -> anyhow::Result<()> {
             .with_context(|| format!("reading {}", stats_path.display()))?,
     )?;
     let dataset = fiveshot_adapt::load::load_dataset(episodes, "the episodes")?;
-    let cache = std::env::temp_dir().join("fiveshot-decoder-probe");
-    let frozen = fiveshot_adapt::load::Frozen::load(
-        fiveshot_backbones::BackboneKind::EfficientnetMinilm,
-        None,
-        &device,
-    )?;
-    let corpus = fiveshot_adapt::load::encode(&dataset, &cache, Augment::NONE, &frozen, &device)?;
+    let corpus = encode(&dataset, "fiveshot-decoder-probe", &device)?;
     let sampler = Stage1Sampler::new(&corpus, model.config().horizon, stats);
     let picks: Vec<usize> = (0..sampler.len()).collect();
     let mut rows: Vec<(&str, Vec<Tensor>)> = vec![
@@ -120,13 +129,7 @@ fn policy(policy: &Path, episodes: &[PathBuf]) -> anyhow::Result<()> {
         None
     };
     let dataset = fiveshot_adapt::load::load_dataset(episodes, "the episodes")?;
-    let cache = std::env::temp_dir().join("fiveshot-policy-probe");
-    let frozen = fiveshot_adapt::load::Frozen::load(
-        fiveshot_backbones::BackboneKind::EfficientnetMinilm,
-        None,
-        &device,
-    )?;
-    let corpus = fiveshot_adapt::load::encode(&dataset, &cache, Augment::NONE, &frozen, &device)?;
+    let corpus = encode(&dataset, "fiveshot-policy-probe", &device)?;
     let mut sampler = Stage2Sampler::new(
         &corpus,
         encoder.as_ref(),

@@ -148,6 +148,31 @@ fn corpus_to_features_to_stage1_labels_to_stage2() {
     }
 }
 
+/// One policy step on uniform grey `side` x `side` camera frames at a fixed arm pose.
+fn step_on_grey_frames(
+    runner: &mut fiveshot_adapt::runtime::PolicyRunner,
+    side: usize,
+) -> fiveshot_adapt::runtime::Chunk {
+    let grey = vec![128u8; side * side * 3];
+    let frame = fiveshot_backbones::RgbFrame {
+        data: &grey,
+        width: side,
+        height: side,
+    };
+    runner
+        .step(
+            &fiveshot_adapt::runtime::LiveObservation {
+                front: frame,
+                wrist: frame,
+                joints: [0.0, -1.57, 1.57, -1.57, -1.57, 0.0],
+                tcp: nalgebra::Isometry3::translation(0.3, 0.0, 0.2),
+                gripper_opening_m: 0.08,
+            },
+            0.0,
+        )
+        .unwrap()
+}
+
 #[test]
 fn pretrain_and_adapt_commands_write_loadable_folders() {
     use fiveshot_adapt::adapt::{AdaptArgs, PolicyInfo};
@@ -304,24 +329,7 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     assert_eq!(info.scratch_cnn.as_ref(), Some(&cnn));
     assert_eq!(info.backbone_input_size, cnn.input_size);
     let mut runner = fiveshot_adapt::runtime::PolicyRunner::load(&adapt.out, None, 0).unwrap();
-    let grey = vec![128u8; 128 * 128 * 3];
-    let frame = fiveshot_backbones::RgbFrame {
-        data: &grey,
-        width: 128,
-        height: 128,
-    };
-    let chunk = runner
-        .step(
-            &fiveshot_adapt::runtime::LiveObservation {
-                front: frame,
-                wrist: frame,
-                joints: [0.0, -1.57, 1.57, -1.57, -1.57, 0.0],
-                tcp: nalgebra::Isometry3::translation(0.3, 0.0, 0.2),
-                gripper_opening_m: 0.08,
-            },
-            0.0,
-        )
-        .unwrap();
+    let chunk = step_on_grey_frames(&mut runner, 128);
     assert_eq!(chunk.actions.len(), scratch.config().horizon);
     assert!(chunk.skill.is_some());
     adapt.backbone = None;
@@ -389,23 +397,6 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     );
     assert_eq!(info.clip_dir.as_deref(), Some(clip.as_path()));
     let mut runner = fiveshot_adapt::runtime::PolicyRunner::load(&adapt.out, None, 0).unwrap();
-    let grey = vec![128u8; 64 * 64 * 3];
-    let frame = fiveshot_backbones::RgbFrame {
-        data: &grey,
-        width: 64,
-        height: 64,
-    };
-    let chunk = runner
-        .step(
-            &fiveshot_adapt::runtime::LiveObservation {
-                front: frame,
-                wrist: frame,
-                joints: [0.0, -1.57, 1.57, -1.57, -1.57, 0.0],
-                tcp: nalgebra::Isometry3::translation(0.3, 0.0, 0.2),
-                gripper_opening_m: 0.08,
-            },
-            0.0,
-        )
-        .unwrap();
+    let chunk = step_on_grey_frames(&mut runner, 64);
     assert!(chunk.actions.iter().flatten().all(|v| v.is_finite()));
 }
