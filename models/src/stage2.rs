@@ -21,6 +21,8 @@
 //! statistics into the demonstrations') plus the head's output: the policy learns a residual on
 //! what the pretrained decoder already makes of the skill and the scene (docs/MODELS.md).
 
+use std::collections::HashMap;
+
 use candle_core::backprop::GradStore;
 use candle_core::{D, DType, Device, Module, Result, Tensor};
 use candle_nn::{Embedding, Linear, VarBuilder, embedding, linear};
@@ -956,7 +958,7 @@ impl Stage2Trainer {
     /// be given, with the config's shapes.
     pub fn set_decoder(
         &mut self,
-        decoder: &std::collections::HashMap<String, Tensor>,
+        decoder: &HashMap<String, Tensor>,
         scale: &Tensor,
         shift: &Tensor,
     ) -> Result<()> {
@@ -1091,6 +1093,17 @@ impl Stage2 {
         dir: &std::path::Path,
         device: &Device,
     ) -> std::result::Result<Self, crate::checkpoint::CheckpointError> {
+        Self::load_with_vision(dir, device).map(|(model, _)| model)
+    }
+
+    /// [`Self::load`], also giving the checkpoint's `vision.*` tensors (a trained image
+    /// encoder's, [`Stage2Trainer::with_image_encoder`]; empty for a frozen backbone), so the
+    /// file is read once.
+    pub fn load_with_vision(
+        dir: &std::path::Path,
+        device: &Device,
+    ) -> std::result::Result<(Self, HashMap<String, Tensor>), crate::checkpoint::CheckpointError>
+    {
         use crate::checkpoint::CheckpointError;
         let candle = |source| CheckpointError::Candle {
             path: dir.into(),
@@ -1103,15 +1116,18 @@ impl Stage2 {
             VarBuilder::from_varmap(&expected, DType::F32, device),
         )
         .map_err(candle)?;
-        let mut tensors =
+        let tensors =
             crate::checkpoint::load_weights_skipping(dir, &expected, &[groups::VISION], device)?;
-        let vision = format!("{}.", groups::VISION);
-        tensors.retain(|name, _| !name.starts_with(&vision));
-        Stage2::new(
+        let prefix = format!("{}.", groups::VISION);
+        let (vision, tensors): (HashMap<_, _>, HashMap<_, _>) = tensors
+            .into_iter()
+            .partition(|(name, _)| name.starts_with(&prefix));
+        let model = Stage2::new(
             &config,
             crate::checkpoint::inference_builder(tensors, device),
         )
-        .map_err(candle)
+        .map_err(candle)?;
+        Ok((model, vision))
     }
 }
 

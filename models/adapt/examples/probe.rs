@@ -19,9 +19,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use candle_core::{D, DType, Device, Tensor};
-use fiveshot_adapt::adapt::{PolicyInfo, TASK_ENCODER_DIR};
+use fiveshot_adapt::adapt::{PolicyInfo, SkillBackbone, TASK_ENCODER_DIR};
 use fiveshot_adapt::data::{Stage1Sampler, Stage2Sampler};
 use fiveshot_adapt::features::Augment;
+use fiveshot_backbones::BackboneKind;
 use fiveshot_models::norm::Normalizer;
 use fiveshot_models::stage1::SkillEncoder;
 use fiveshot_models::stage2::Stage2;
@@ -48,15 +49,19 @@ fn r2(pred: &Tensor, target: &Tensor) -> anyhow::Result<Vec<f64>> {
     Ok(out)
 }
 
-/// `dataset` through the embedded backbones, cached in the temp dir's `cache`.
+/// `dataset` through the frozen backbone `backbone`, cached in the temp dir's `cache`.
 fn encode(
     dataset: &fiveshot_recordings::dataset::Dataset,
+    backbone: &SkillBackbone,
     cache: &str,
     device: &Device,
 ) -> anyhow::Result<fiveshot_adapt::data::Corpus> {
+    if backbone.backbone == BackboneKind::Scratch {
+        bail!("the probe reads policies on a frozen backbone; this one trained its own CNN");
+    }
     let frozen = fiveshot_adapt::load::Frozen::load(
-        fiveshot_backbones::BackboneKind::EfficientnetMinilm,
-        None,
+        backbone.backbone,
+        backbone.clip_dir.as_deref(),
         device,
     )?;
     let cache = std::env::temp_dir().join(cache);
@@ -72,7 +77,8 @@ fn decoder(skills: &Path, episodes: &[PathBuf]) -> anyhow::Result<()> {
             .with_context(|| format!("reading {}", stats_path.display()))?,
     )?;
     let dataset = fiveshot_adapt::load::load_dataset(episodes, "the episodes")?;
-    let corpus = encode(&dataset, "fiveshot-decoder-probe", &device)?;
+    let backbone = SkillBackbone::read(skills)?;
+    let corpus = encode(&dataset, &backbone, "fiveshot-decoder-probe", &device)?;
     let sampler = Stage1Sampler::new(&corpus, model.config().horizon, stats);
     let picks: Vec<usize> = (0..sampler.len()).collect();
     let mut rows: Vec<(&str, Vec<Tensor>)> = vec![
@@ -129,7 +135,11 @@ fn policy(policy: &Path, episodes: &[PathBuf]) -> anyhow::Result<()> {
         None
     };
     let dataset = fiveshot_adapt::load::load_dataset(episodes, "the episodes")?;
-    let corpus = encode(&dataset, "fiveshot-policy-probe", &device)?;
+    let backbone = SkillBackbone {
+        backbone: info.backbone,
+        clip_dir: info.clip_dir.clone(),
+    };
+    let corpus = encode(&dataset, &backbone, "fiveshot-policy-probe", &device)?;
     let mut sampler = Stage2Sampler::new(
         &corpus,
         encoder.as_ref(),

@@ -390,25 +390,28 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         views: args.views,
         ..Augment::ADAPT
     };
-    // With the scratch CNN the frozen backbone's tokens of the plain frames only label skills;
-    // the policy trains on the frames themselves (and their views), kept in memory.
+    // With the scratch CNN the frozen backbone's tokens of the plain frames only label skills
+    // (so behaviour cloning on it encodes none); the policy trains on the frames themselves
+    // (and their views), kept in memory.
     let frozen = crate::load::Frozen::load(
         frozen_kind.backbone,
         frozen_kind.clip_dir.as_deref(),
         &device,
     )
     .with_context(|| format!("the frozen backbone of {}", skills.display()))?;
-    let corpus = crate::load::encode(
-        &dataset,
-        &cache,
-        if scratch.is_some() {
-            Augment::NONE
-        } else {
-            augment
-        },
-        &frozen,
-        &device,
-    )?;
+    let frozen_corpus = match (&scratch, &encoder) {
+        (Some(_), None) => None,
+        (Some(_), Some(_)) => Some(crate::load::encode(
+            &dataset,
+            &cache,
+            Augment::NONE,
+            &frozen,
+            &device,
+        )?),
+        (None, _) => Some(crate::load::encode(
+            &dataset, &cache, augment, &frozen, &device,
+        )?),
+    };
     let (vision, text) = (frozen.vision(), frozen.text());
     let pixel_corpus = match &scratch {
         Some(cfg) => Some(crate::load::encode_with(
@@ -422,6 +425,9 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
             &device,
         )?),
         None => None,
+    };
+    let Some(corpus) = frozen_corpus.as_ref().or(pixel_corpus.as_ref()) else {
+        bail!("internal: neither the frozen tokens nor the pixels were encoded");
     };
     // The policy's tokens: the scratch CNN's shape, or the frozen backbone's.
     let (obs_tokens, obs_dim, obs_side) = match &scratch {
@@ -477,14 +483,15 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         }
     }
     let mut sampler = Stage2Sampler::new(
-        &corpus,
+        corpus,
         encoder.as_ref(),
         config.history,
         action_norm.clone(),
         proprio_norm.clone(),
         &device,
     )?;
-    if let Some(pixel_corpus) = &pixel_corpus {
+    if let Some(pixel_corpus) = pixel_corpus.as_ref().filter(|_| frozen_corpus.is_some()) {
+        // The labels of the frozen tokens, on the samples of the frames.
         sampler = Stage2Sampler::new(
             pixel_corpus,
             None,

@@ -12,7 +12,7 @@
 //!   interpolated, so it can be streamed faster than the policy runs (the driver stops the arm
 //!   when targets are more than 100 ms apart).
 
-use std::collections::VecDeque;
+use std::collections::{HashMap, VecDeque};
 use std::path::Path;
 use std::time::Instant;
 
@@ -94,9 +94,9 @@ impl PolicyRunner {
     pub fn load(dir: &Path, models_dir: Option<&Path>, seed: u64) -> anyhow::Result<Self> {
         let device = Device::Cpu;
         let info = PolicyInfo::load(dir)?;
-        let model = Stage2::load(dir, &device)
+        let (model, trained_vision) = Stage2::load_with_vision(dir, &device)
             .with_context(|| format!("loading the policy in {}", dir.display()))?;
-        let vision = load_vision(dir, &info, models_dir, &device)?;
+        let vision = load_vision(dir, &info, trained_vision, models_dir, &device)?;
         let c = model.config();
         if c.vision_tokens != vision.num_tokens() || c.vision_dim != vision.token_dim() {
             bail!(
@@ -255,10 +255,11 @@ impl PolicyRunner {
 
 /// The image encoder a policy was trained with: the embedded EfficientNet-Lite0 at the
 /// policy's input size, CLIP from the folder `policy.json` names, or (`backbone: scratch`) its
-/// own CNN from the checkpoint's `vision.*`.
+/// own CNN from the checkpoint's `vision.*` (`trained`).
 fn load_vision(
     dir: &Path,
     info: &PolicyInfo,
+    trained: HashMap<String, Tensor>,
     models_dir: Option<&Path>,
     device: &Device,
 ) -> anyhow::Result<Box<dyn VisionBackbone>> {
@@ -279,9 +280,7 @@ fn load_vision(
                 );
             };
             let weights = dir.join(fiveshot_models::checkpoint::WEIGHTS_FILE);
-            let tensors = candle_core::safetensors::load(&weights, device)
-                .with_context(|| format!("reading {}", weights.display()))?;
-            let vb = fiveshot_models::checkpoint::inference_builder(tensors, device)
+            let vb = fiveshot_models::checkpoint::inference_builder(trained, device)
                 .pp(fiveshot_models::stage2::groups::VISION);
             let cnn = ScratchCnn::new(vb, cfg).with_context(|| {
                 format!(

@@ -332,6 +332,22 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     let chunk = step_on_grey_frames(&mut runner, 128);
     assert_eq!(chunk.actions.len(), scratch.config().horizon);
     assert!(chunk.skill.is_some());
+
+    // Behaviour cloning on the scratch CNN has no skills to label, so it encodes nothing with
+    // the frozen backbone (no feature cache).
+    adapt.bc = true;
+    adapt.skills = None;
+    adapt.out = dir.path().join("bc-scratch");
+    fiveshot_adapt::adapt::run(&adapt).unwrap();
+    assert!(!adapt.out.join("features").exists());
+    let bc_scratch = Stage2::load(&adapt.out, &Device::Cpu).unwrap();
+    assert!(!bc_scratch.config().use_skills);
+    assert_eq!(bc_scratch.config().vision_tokens, cnn.num_tokens());
+    let mut runner = fiveshot_adapt::runtime::PolicyRunner::load(&adapt.out, None, 0).unwrap();
+    let chunk = step_on_grey_frames(&mut runner, 128);
+    assert!(chunk.skill.is_none());
+    adapt.bc = false;
+    adapt.skills = Some(skills.clone());
     adapt.backbone = None;
 
     // A Stage I checkpoint without its action statistics is refused, naming the file and the

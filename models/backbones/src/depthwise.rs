@@ -348,13 +348,13 @@ mod tests {
                 let act = BiasAct { relu6 }.forward(&x, &bias)?;
                 let want = x.broadcast_add(&bias)?;
                 let want = if relu6 { want.clamp(0f32, 6f32)? } else { want };
-                let diff = (act - want)?.abs()?.max_all()?.to_scalar::<f32>()?;
+                let diff = crate::max_abs_diff(&act, &want)?;
                 assert!(diff < 1e-6, "bias-relu6: {diff}");
                 let conv = DepthwiseConv::new(&weight, &bias, stride, relu6)?.with_max_threads(3);
                 let fast = conv.forward(&x)?;
                 let slow = conv.forward_grouped(&x)?;
                 assert_eq!(fast.dims(), slow.dims());
-                let diff = (fast - slow)?.abs()?.max_all()?.to_scalar::<f32>()?;
+                let diff = crate::max_abs_diff(&fast, &slow)?;
                 assert!(diff < 1e-5, "k={k} s={stride} {h}x{w}: max diff {diff}");
             }
         }

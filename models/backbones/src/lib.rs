@@ -51,6 +51,16 @@ pub use scratch::{PixelInput, ScratchCnn, ScratchCnnConfig};
 /// Figures and the trade-off: docs/BACKBONES.md.
 pub const DEFAULT_INPUT_SIZE: usize = 96;
 
+/// Largest absolute element of `t` (for checks against a reference, and tests).
+pub fn max_abs(t: &Tensor) -> candle_core::Result<f32> {
+    t.abs()?.max_all()?.to_scalar::<f32>()
+}
+
+/// Largest absolute element-wise difference of two same-shape tensors.
+pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> candle_core::Result<f32> {
+    max_abs(&(a - b)?)
+}
+
 /// Environment variable that overrides the models directory.
 pub const MODELS_DIR_ENV: &str = "FIVESHOT_MODELS_DIR";
 

@@ -357,14 +357,7 @@ mod tests {
     }
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
+        crate::max_abs_diff(a, b).unwrap()
     }
 
     #[test]
@@ -434,7 +427,7 @@ mod tests {
         for (name, var) in vars(&varmap) {
             let a = g_fast.get(var.as_tensor()).expect("gradient");
             let b = g_ref.get(var.as_tensor()).expect("gradient");
-            let scale = b.abs()?.max_all()?.to_scalar::<f32>()?.max(1e-6);
+            let scale = crate::max_abs(b)?.max(1e-6);
             let d = max_diff(a, b) / scale;
             assert!(d < 1e-3, "{name}: gradients differ by {d} of their size");
         }

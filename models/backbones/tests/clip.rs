@@ -12,7 +12,7 @@ use candle_core::{DType, Device, Tensor};
 use fiveshot_backbones::tiny_clip::{
     IMAGE, PATCH, PROJECTION, VISION_WIDTH, config_json, random_weights, write as write_clip,
 };
-use fiveshot_backbones::{Clip, Error, TextEncoder, VisionBackbone};
+use fiveshot_backbones::{Clip, Error, TextEncoder, VisionBackbone, max_abs, max_abs_diff};
 
 #[test]
 fn tiny_clip_loads_and_gives_patch_tokens_and_text_embeddings() {
@@ -31,24 +31,9 @@ fn tiny_clip_loads_and_gives_patch_tokens_and_text_embeddings() {
     let tokens = clip.encode(&images).unwrap();
     assert_eq!(tokens.dims(), &[2, n, VISION_WIDTH]);
     // post_layernorm (weight 1, bias 0 here) was applied: every token has mean 0, variance 1.
-    let mean = tokens
-        .mean_keepdim(2)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let mean = max_abs(&tokens.mean_keepdim(2).unwrap()).unwrap();
     let var = tokens.sqr().unwrap().mean_keepdim(2).unwrap();
-    let var_err = (var - 1.0)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let var_err = max_abs(&(var - 1.0).unwrap()).unwrap();
     assert!(
         mean < 1e-4 && var_err < 1e-3,
         "mean {mean}, variance error {var_err}"
@@ -58,14 +43,7 @@ fn tiny_clip_loads_and_gives_patch_tokens_and_text_embeddings() {
         .unwrap()
         .encode(&images)
         .unwrap();
-    let diff = (&tokens - again)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let diff = max_abs_diff(&tokens, &again).unwrap();
     assert!(diff < 1e-6, "two loads differ by {diff}");
     // Wrong input size is refused.
     assert!(

@@ -145,14 +145,7 @@ fn batch_of_two_equals_two_single_encodes() {
     let b = image_tensor("coffee_224.png", s);
     let both = model.encode(&Tensor::cat(&[&a, &b], 0).unwrap()).unwrap();
     let single = Tensor::cat(&[model.encode(&a).unwrap(), model.encode(&b).unwrap()], 0).unwrap();
-    let diff = (both - single)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let diff = fiveshot_backbones::max_abs_diff(&both, &single).unwrap();
     assert!(diff < 1e-4, "{diff}");
     // Wrong input size is refused rather than giving another number of tokens.
     let err = model

@@ -127,13 +127,12 @@ fn eval_runs_the_policy_in_lockstep_and_refuses_demo_seeds() {
 }
 
 /// On the bus: `fiveshot sim` in a thread, the policy streaming targets, the recorder saving the
-/// rollout with its action chunks and skill codes. Ignored in CI: on the 2-core CI machine the
-/// simulator saw more than 100 ms of simulated time without a target several times per rollout
-/// although `execute` sent them at 50 Hz, so the driver's watchdog stopped the arm (the
-/// fail-safe; `execute` rides through three such stops). It passed 4 of 10 runs here; the cause is
-/// not found yet (docs/ADAPT.md). Run with `cargo test -p fiveshot-execute -- --ignored`.
+/// rollout with its action chunks and skill codes. Real time: the driver's 100 ms watchdog
+/// stops the arm if targets come late, and more than three such stops end the rollout, which
+/// fails the `stopped_by` check below. It was ignored for that on 2026-12-16 (4 of 10 runs
+/// passed); after the policy step got cheaper no watchdog stop was seen in 17 runs on the
+/// 2-core machine, idle or with two or three busy loops beside it (2026-12-18, docs/ADAPT.md).
 #[test]
-#[ignore = "real time on the bus; the driver's 100 ms watchdog trips on 2 shared cores"]
 fn execute_drives_the_simulator_over_the_bus_and_records() {
     let _serial = SERIAL
         .lock()
@@ -187,14 +186,24 @@ fn execute_drives_the_simulator_over_the_bus_and_records() {
         "{}",
         r.stopped_by
     );
-    // Real time: about 10 policy steps and 50 targets per simulated second.
+    // The policy steps on new frame pairs, never faster than its 10 Hz data rate; how close it
+    // comes to 10 Hz is the machine's (docs/BENCHMARKS.md measures it): with both cores taken
+    // by other work a step took 120-170 ms here, 6 steps/s.
     assert!(
-        r.policy_steps as f64 >= 0.7 * 10.0 * r.duration_s,
+        r.policy_steps as f64 >= 0.3 * 10.0 * r.duration_s
+            && r.policy_steps as f64 <= 10.0 * r.duration_s + 2.0,
         "{} steps in {:.1} s",
         r.policy_steps,
         r.duration_s
     );
-    assert!(r.targets_sent as f64 >= 0.7 * 50.0 * (r.duration_s - 0.5));
+    // The target stream does not wait for inference: about 50 targets per second whatever a
+    // step costs (it sent 45-50/s in the run above).
+    assert!(
+        r.targets_sent as f64 >= 0.7 * 50.0 * (r.duration_s - 0.5),
+        "{} targets in {:.1} s",
+        r.targets_sent,
+        r.duration_s
+    );
 
     let episodes = fiveshot_recordings::episode_paths(&rollouts_dir).unwrap();
     assert_eq!(episodes.len(), 1, "{episodes:?}");
