@@ -130,7 +130,7 @@ fn eval_runs_the_policy_in_lockstep_and_refuses_demo_seeds() {
 /// rollout with its action chunks and skill codes. Real time: the driver's 100 ms watchdog
 /// stops the arm if targets come late, and more than three such stops end the rollout, which
 /// fails the `stopped_by` check below. It was ignored for that on 2026-12-16 (4 of 10 runs
-/// passed); after the policy step got cheaper no watchdog stop was seen in 17 runs on the
+/// passed); after the policy step got cheaper no watchdog stop was seen in 22 runs on the
 /// 2-core machine, idle or with two or three busy loops beside it (2026-12-18, docs/ADAPT.md).
 #[test]
 fn execute_drives_the_simulator_over_the_bus_and_records() {
