@@ -5,7 +5,7 @@
 
 use std::time::Duration;
 
-use fiveshot_bus::{BusArgs, Camera, Subscriber, topics};
+use fiveshot_bus::{Bus, BusArgs, Camera, Subscriber, topics};
 use fiveshot_integration::free_port;
 use fiveshot_msgs::Message;
 use fiveshot_msgs::sensor_msgs::{Image, JointState};
@@ -47,17 +47,23 @@ async fn collect<M: Message>(
     out
 }
 
+/// Two sessions on a fresh loopback port: the first listens, the second connects to it.
+async fn two_sessions(robot: &str) -> (Bus, Bus) {
+    let port = free_port();
+    let listening = BusArgs::loopback(robot, Some(port), &[])
+        .open()
+        .await
+        .unwrap();
+    let connecting = BusArgs::loopback(robot, None, &[port])
+        .open()
+        .await
+        .unwrap();
+    (listening, connecting)
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn joint_states_and_two_cameras_stream_without_loss() {
-    let port = free_port();
-    let driver = BusArgs::loopback("stream_test", Some(port), &[])
-        .open()
-        .await
-        .unwrap();
-    let reader = BusArgs::loopback("stream_test", None, &[port])
-        .open()
-        .await
-        .unwrap();
+    let (driver, reader) = two_sessions("stream_test").await;
 
     let js_sub = reader.subscriber(&topics::joint_states()).await.unwrap();
     let front_sub = reader
@@ -149,15 +155,7 @@ async fn joint_states_and_two_cameras_stream_without_loss() {
 /// delivering the next good message.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn malformed_payload_names_key_and_type_and_subscription_survives() {
-    let port = free_port();
-    let a = BusArgs::loopback("bad_input", Some(port), &[])
-        .open()
-        .await
-        .unwrap();
-    let b = BusArgs::loopback("bad_input", None, &[port])
-        .open()
-        .await
-        .unwrap();
+    let (a, b) = two_sessions("bad_input").await;
     let sub = b.subscriber(&topics::joint_states()).await.unwrap();
     let publ = a.publisher(&topics::joint_states()).await.unwrap();
     assert!(
@@ -226,15 +224,7 @@ async fn default_flags_meet_on_the_loopback_hub() {
 /// answers it with an error reply of its own, which once read as a refusal "Timeout").
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn control_requests_are_answered_refused_or_time_out() {
-    let port = free_port();
-    let server = BusArgs::loopback("control_test", Some(port), &[])
-        .open()
-        .await
-        .unwrap();
-    let client = BusArgs::loopback("control_test", None, &[port])
-        .open()
-        .await
-        .unwrap();
+    let (server, client) = two_sessions("control_test").await;
     let control = server.serve_control("sim/reset").await.unwrap();
     let answering = tokio::spawn(async move {
         let mut answered = 0;

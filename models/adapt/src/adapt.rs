@@ -399,18 +399,17 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         &device,
     )
     .with_context(|| format!("the frozen backbone of {}", skills.display()))?;
-    let frozen_corpus = match (&scratch, &encoder) {
-        (Some(_), None) => None,
-        (Some(_), Some(_)) => Some(crate::load::encode(
-            &dataset,
-            &cache,
-            Augment::NONE,
-            &frozen,
-            &device,
-        )?),
-        (None, _) => Some(crate::load::encode(
-            &dataset, &cache, augment, &frozen, &device,
-        )?),
+    let frozen_corpus = if scratch.is_some() && encoder.is_none() {
+        None
+    } else {
+        let views = if scratch.is_some() {
+            Augment::NONE
+        } else {
+            augment
+        };
+        Some(crate::load::encode(
+            &dataset, &cache, views, &frozen, &device,
+        )?)
     };
     let (vision, text) = (frozen.vision(), frozen.text());
     let pixel_corpus = match &scratch {
