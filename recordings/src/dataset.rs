@@ -13,7 +13,9 @@
 //!   and gripper opening of the latest `Target` stamped at or before that time (TCP-pose targets
 //!   for the pose, targets with a gripper command for the gripper); where the episode has no
 //!   such targets, the measured TCP pose / gripper opening at that time. Steps past the end of
-//!   the episode repeat the last valid step and are marked invalid in `action_valid`.
+//!   the episode repeat the last valid step (or, when none is valid, the hold target at `t_k`:
+//!   the latest target at or before it, else the measured pose) and are marked invalid in
+//!   `action_valid`.
 
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -74,7 +76,10 @@ pub struct Sample {
     pub time_s: f64,
     pub front: RgbImage,
     pub wrist: RgbImage,
+    /// The arm's joints in `fiveshot_robot::JOINT_NAMES` order, found by name in the joint
+    /// state (a message without one of them is an error when the episode loads).
     pub joint_positions: Vec<f64>,
+    /// The same order; empty when the joint states carry no velocities.
     pub joint_velocities: Vec<f64>,
     /// TCP pose in base_link: x y z (m), qx qy qz qw.
     pub tcp: [f64; 7],
@@ -230,7 +235,7 @@ pub fn load_episode(
     };
     // Pass 1: proprioception and targets decoded, frames only by stamp (their order in the file
     // is their number).
-    let mut joints: Series<JointState> = Series::default();
+    let mut joints: Series<ArmJoints> = Series::default();
     let mut tcp: Series<[f64; 7]> = Series::default();
     let mut gripper: Series<f64> = Series::default();
     let mut pose_targets: Series<[f64; 7]> = Series::default();
@@ -250,7 +255,13 @@ pub fn load_episode(
         match topic {
             JOINT_STATES_TOPIC => {
                 let js: JointState = fiveshot_msgs::decode(&m.data).map_err(decode_err)?;
-                joints.push(js.header.stamp.to_nanos(), js);
+                let arm = ArmJoints::of(&js).map_err(|(field, e)| RecordingError::Field {
+                    path: path.to_owned(),
+                    topic: topic.to_owned(),
+                    field: field.to_owned(),
+                    reason: e.to_string(),
+                })?;
+                joints.push(js.header.stamp.to_nanos(), arm);
             }
             "/tcp_pose" => {
                 let p: PoseStamped = fiveshot_msgs::decode(&m.data).map_err(decode_err)?;
@@ -387,7 +398,16 @@ pub fn load_episode(
         };
         let mut actions = Vec::with_capacity(cfg.horizon);
         let mut valid = Vec::with_capacity(cfg.horizon);
+        // Padding starts from the hold target at t (the latest target at or before t, else the
+        // measured pose): a chunk whose first step is already past the end says "stay", never
+        // an all-zero pose (which the relative encoding turns into "dive to the base").
         let mut last = [0.0; ACTION_DIM];
+        let (hold_pose, hold_grip) = state_at(t).unwrap_or((
+            tcp.values[ti],
+            gripper.latest_at(t).map_or(0.0, |i| gripper.values[i]),
+        ));
+        last[..7].copy_from_slice(&hold_pose);
+        last[7] = hold_grip;
         for j in 1..=cfg.horizon {
             let tj = t + j as i64 * dt_ns;
             match state_at(tj).filter(|_| tj <= t_last) {
@@ -407,7 +427,7 @@ pub fn load_episode(
             time_s: (t - t0) as f64 * 1e-9,
             front: front_img.clone(),
             wrist: wrist_img.clone(),
-            joint_positions: js.position.clone(),
+            joint_positions: js.position.to_vec(),
             joint_velocities: js.velocity.clone(),
             tcp: tcp.values[ti],
             gripper_opening_m: gripper.latest_at(t).map_or(0.0, |i| gripper.values[i]),
@@ -422,6 +442,29 @@ pub fn load_episode(
         samples,
         stats,
     })
+}
+
+/// A joint state's arm joints, found by name ([`fiveshot_robot::joints_by_name`]): a message
+/// without an arm joint is an error that names the field, never a 0.
+struct ArmJoints {
+    position: fiveshot_robot::Joints,
+    /// Empty when the message carries no velocities.
+    velocity: Vec<f64>,
+}
+
+impl ArmJoints {
+    fn of(js: &JointState) -> Result<Self, (&'static str, fiveshot_robot::JointNameError)> {
+        let position =
+            fiveshot_robot::joints_by_name(&js.name, &js.position).map_err(|e| ("position", e))?;
+        let velocity = if js.velocity.is_empty() {
+            Vec::new()
+        } else {
+            fiveshot_robot::joints_by_name(&js.name, &js.velocity)
+                .map_err(|e| ("velocity", e))?
+                .to_vec()
+        };
+        Ok(Self { position, velocity })
+    }
 }
 
 fn camera_key(camera: &str) -> Option<&'static str> {

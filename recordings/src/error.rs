@@ -38,6 +38,15 @@ pub enum RecordingError {
     /// A camera frame could not be compressed or decompressed.
     #[error("{topic}: {reason}")]
     Image { topic: String, reason: String },
+    /// A message decoded but one of its fields cannot be used (a joint state without an arm
+    /// joint, say).
+    #[error("{}: {topic}: {field}: {reason}", path.display())]
+    Field {
+        path: PathBuf,
+        topic: String,
+        field: String,
+        reason: String,
+    },
     /// A message did not decode as its channel's type.
     #[error("{}: {source}", path.display())]
     Decode {

@@ -22,6 +22,17 @@ fn jitter(i: i64, amp: i64) -> i64 {
     ((i * 7919 + 13) % (2 * amp + 1)) - amp
 }
 
+/// The arm's joint names sorted alphabetically (a ROS bag's order), `shoulder_pan_joint` third.
+fn alphabetical_joints() -> Vec<String> {
+    let mut names: Vec<String> = fiveshot_robot::JOINT_NAMES
+        .iter()
+        .map(|n| (*n).to_owned())
+        .collect();
+    names.sort();
+    assert_eq!(names[2], "shoulder_pan_joint");
+    names
+}
+
 /// A frame whose pixel value encodes its number, so a test can tell which frame a sample used.
 fn frame(n: i64, stamp: i64) -> Image {
     let v = (n % 250) as u8;
@@ -53,12 +64,13 @@ fn write(dir: &Path, wrist_format: ImageFormat) -> PathBuf {
     let mut i = 0;
     while t <= end {
         let stamp = (t + jitter(i, MS)).max(0);
+        // Joints in a ROS bag's alphabetical order: the reader finds them by name.
         let js = JointState {
             header: Header::new(stamp, "base_link"),
-            name: vec!["j".into()],
-            position: vec![stamp as f64 * 1e-9],
-            velocity: vec![1.0],
-            effort: vec![0.0],
+            name: alphabetical_joints(),
+            position: [0.5, 0.4, stamp as f64 * 1e-9, 0.3, 0.2, 0.1].to_vec(),
+            velocity: vec![1.0; 6],
+            effort: vec![0.0; 6],
         };
         w.write("/joint_states", LOG0 + t, Some(stamp), &js)
             .unwrap();
@@ -153,7 +165,9 @@ fn samples_follow_the_alignment_rule_and_skip_dropped_frames() {
         );
         assert_eq!(x.front.dimensions(), (16, 12));
         assert_eq!(x.wrist.dimensions(), (8, 6));
-        // Proprioception: the latest joint state at or before t, never from the future.
+        // Proprioception: the latest joint state at or before t, never from the future; the
+        // joints in JOINT_NAMES order, whatever the message's order.
+        assert_eq!(&x.joint_positions[1..], &[0.4, 0.5, 0.3, 0.2, 0.1]);
         let q = x.joint_positions[0];
         assert!(
             q * 1e9 <= x.stamp_ns as f64 + 1.0,
@@ -177,6 +191,22 @@ fn samples_follow_the_alignment_rule_and_skip_dropped_frames() {
     assert!(!last.action_valid[4]);
     assert_eq!(last.actions[4], last.actions[3]);
     assert!(ep.samples[0].action_valid.iter().all(|&v| v));
+    // The last sample's chunk starts past the episode's end (the next slot would be after it):
+    // it is padded with the hold target at t (the latest target at or before it), not zeros.
+    assert!(!last.action_valid[0], "{:?}", last.action_valid);
+    let hold = (last.stamp_ns / (20 * MS)) * 20 * MS;
+    for a in &last.actions {
+        assert!(
+            (a[0] * 1e9 - hold as f64).abs() < 1e3,
+            "{a:?} for t {}",
+            last.stamp_ns
+        );
+        assert_eq!(a[6], 1.0, "{a:?}");
+        assert!(
+            (a[7] - 0.01 * (hold / (20 * MS)) as f64).abs() < 1e-9,
+            "{a:?}"
+        );
+    }
 }
 
 #[test]
@@ -209,4 +239,35 @@ fn tolerances_decide_what_is_skipped_and_folders_load() {
         ds.episodes[0].stats
     );
     assert!(ds.samples().all(|s| s.front.dimensions() == (4, 4)));
+}
+
+/// A joint state without one of the arm's joints is refused with the file, topic and field
+/// named: the reader never fills a joint in with 0 or takes joints by position.
+#[test]
+fn a_joint_state_missing_an_arm_joint_is_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("missing_0000.mcap");
+    let mut w = EpisodeWriter::create(&path, EpisodeMeta::default(), &[], WriterOptions::default())
+        .unwrap();
+    let mut names = alphabetical_joints();
+    names.retain(|n| n != "wrist_2_joint");
+    let js = JointState {
+        header: Header::new(MS, "base_link"),
+        name: names,
+        position: vec![0.0; 5],
+        velocity: vec![],
+        effort: vec![],
+    };
+    w.write("/joint_states", LOG0 + MS, Some(MS), &js).unwrap();
+    w.finish(Label::Success, "", LOG0 + 2 * MS, &[]).unwrap();
+    let err = load_episode(&path, 0, &DatasetConfig::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("missing_0000.mcap")
+            && err.contains("/joint_states")
+            && err.contains("position")
+            && err.contains("wrist_2_joint"),
+        "{err}"
+    );
 }

@@ -68,7 +68,10 @@ pub use mjcf::{
     MJCF_GRIPPER_TENDON, MJCF_PAD_CLASS, MJCF_ROBOT_CLASS, MJCF_VISUAL_CLASS, MJCF_WRIST_CAMERA,
     MjcfParts,
 };
-pub use pose_io::{HOME_JOINTS, ParseError, format_pose, joints_from_slice, pose_from_xyz_rpy};
+pub use pose_io::{
+    HOME_JOINTS, JointNameError, ParseError, format_pose, joints_by_name, joints_from_slice,
+    pose_from_xyz_rpy,
+};
 
 /// ROS joint names of the arm, base to wrist.
 pub const JOINT_NAMES: [&str; 6] = [

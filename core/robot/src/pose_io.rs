@@ -58,6 +58,40 @@ pub fn joints_from_slice(values: &[f64]) -> Result<Joints, ParseError> {
     Ok(q)
 }
 
+/// A named joint vector (a `sensor_msgs/JointState`'s names with its positions or velocities)
+/// in [`crate::JOINT_NAMES`] order: joints are found by name, never by position, so a message
+/// in another order (a ROS bag's alphabetical one) reads right and one that lacks an arm joint
+/// is an error, never a 0.
+pub fn joints_by_name(names: &[String], values: &[f64]) -> Result<Joints, JointNameError> {
+    if names.len() != values.len() {
+        return Err(JointNameError::Lengths {
+            names: names.len(),
+            values: values.len(),
+        });
+    }
+    let mut q = [0.0; 6];
+    for (slot, joint) in q.iter_mut().zip(crate::JOINT_NAMES) {
+        let k = names
+            .iter()
+            .position(|n| n == joint)
+            .ok_or_else(|| JointNameError::Missing {
+                joint,
+                names: names.join(", "),
+            })?;
+        *slot = values[k];
+    }
+    Ok(q)
+}
+
+/// Why [`joints_by_name`] failed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum JointNameError {
+    #[error("{names} joint names for {values} values")]
+    Lengths { names: usize, values: usize },
+    #[error("no {joint} among the joints [{names}]")]
+    Missing { joint: &'static str, names: String },
+}
+
 /// A pose from `x y z` (m) and `roll pitch yaw` (rad, extrinsic X-Y-Z as in ROS).
 pub fn pose_from_xyz_rpy(values: &[f64]) -> Result<Isometry3<f64>, ParseError> {
     check(values, "x y z roll pitch yaw", 6)?;
@@ -88,6 +122,25 @@ mod tests {
         let (r, p, y) = pose.rotation.euler_angles();
         assert!((r - 3.0).abs() < 1e-12 && (p - 0.1).abs() < 1e-12 && (y + 0.5).abs() < 1e-12);
         assert!(format_pose(&pose).starts_with("xyz_m: 0.300000 -0.100000 0.200000"));
+    }
+
+    #[test]
+    fn joints_are_found_by_name() {
+        // ROS bags list joints alphabetically; a gripper joint may ride along.
+        let mut names: Vec<String> = crate::JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect();
+        names.reverse();
+        names.push("finger_joint".into());
+        let values = [5.0, 4.0, 3.0, 2.0, 1.0, 0.0, 9.0];
+        assert_eq!(
+            joints_by_name(&names, &values).unwrap(),
+            [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+        );
+        names.remove(2);
+        let err = joints_by_name(&names, &values[1..])
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("no wrist_1_joint among"), "{err}");
+        assert!(joints_by_name(&names, &values).is_err());
     }
 
     #[test]

@@ -52,7 +52,11 @@ impl Corpus {
     /// Normalisation statistics of every action step and proprio vector, each standard deviation
     /// at least [`MIN_STD`].
     pub fn fit_normalizers(&self) -> std::result::Result<(Normalizer, Normalizer), String> {
-        let actions = fit_action_normalizer(self.episodes.iter().map(|e| e.actions.as_slice()))?;
+        let actions = fit_action_normalizer(
+            self.episodes
+                .iter()
+                .map(|e| (e.actions.as_slice(), e.action_valid.as_slice())),
+        )?;
         let proprio = Normalizer::fit(
             self.episodes
                 .iter()
@@ -63,18 +67,31 @@ impl Corpus {
     }
 }
 
-/// Normalisation statistics of every step of every chunk of `episodes` (each a list of
-/// per-sample chunks), each standard deviation at least [`MIN_STD`]. Stage I's are saved with
-/// its checkpoint ([`crate::adapt::SKILL_ACTIONS_FILE`]): its decoder speaks in them.
+/// Normalisation statistics of every valid step of every chunk of `episodes` (each a list of
+/// per-sample chunks and their steps' validity), each standard deviation at least [`MIN_STD`].
+/// Padding steps (past the episode's end) are left out: they repeat a hold target and would
+/// pull the statistics toward "stay". Stage I's are saved with its checkpoint
+/// ([`crate::adapt::SKILL_ACTIONS_FILE`]): its decoder speaks in them.
 pub fn fit_action_normalizer<'a>(
-    episodes: impl IntoIterator<Item = &'a [Vec<[f64; crate::actions::ACTION_DIM]>]>,
+    episodes: impl IntoIterator<
+        Item = (
+            &'a [Vec<[f64; crate::actions::ACTION_DIM]>],
+            &'a [Vec<bool>],
+        ),
+    >,
 ) -> std::result::Result<Normalizer, String> {
-    Ok(Normalizer::fit(episodes.into_iter().flat_map(|chunks| {
-        chunks
-            .iter()
-            .flat_map(|chunk| chunk.iter().map(|a| a.as_slice()))
-    }))?
-    .with_min_std(MIN_STD))
+    Ok(
+        Normalizer::fit(episodes.into_iter().flat_map(|(chunks, valid)| {
+            chunks.iter().zip(valid).flat_map(|(chunk, ok)| {
+                chunk
+                    .iter()
+                    .zip(ok)
+                    .filter(|(_, ok)| **ok)
+                    .map(|(a, _)| a.as_slice())
+            })
+        }))?
+        .with_min_std(MIN_STD),
+    )
 }
 
 fn chunk_tensor(

@@ -219,9 +219,11 @@ struct State {
     tcp: Vec<[f64; 7]>,
 }
 
-/// Every sample's action chunk, relative to the TCP at the sample (as training sees it).
-pub fn action_chunks(episode: &Episode) -> Vec<Vec<[f64; ACTION_DIM]>> {
-    state(episode).actions
+/// Every sample's action chunk, relative to the TCP at the sample (as training sees it), and
+/// which of its steps lie inside the episode.
+pub fn action_chunks(episode: &Episode) -> (Vec<Vec<[f64; ACTION_DIM]>>, Vec<Vec<bool>>) {
+    let st = state(episode);
+    (st.actions, st.action_valid)
 }
 
 fn state(episode: &Episode) -> State {

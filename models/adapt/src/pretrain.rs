@@ -83,8 +83,10 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
         .iter()
         .map(crate::features::action_chunks)
         .collect();
-    let action_norm = crate::data::fit_action_normalizer(chunks.iter().map(Vec::as_slice))
-        .map_err(|e| anyhow::anyhow!("fitting the corpus's action statistics: {e}"))?;
+    let action_norm = crate::data::fit_action_normalizer(
+        chunks.iter().map(|(c, v)| (c.as_slice(), v.as_slice())),
+    )
+    .map_err(|e| anyhow::anyhow!("fitting the corpus's action statistics: {e}"))?;
     drop(chunks);
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
