@@ -54,7 +54,7 @@ impl FromStr for ImageFormat {
 pub fn to_rgb(img: &Image) -> Result<RgbImage, String> {
     img.validate().map_err(|e| e.to_string())?;
     let (w, h) = (img.width, img.height);
-    let px = (w * h) as usize;
+    let px = w as usize * h as usize;
     let data = &img.data;
     let rgb: Vec<u8> = match img.encoding.as_str() {
         "rgb8" => data.clone(),

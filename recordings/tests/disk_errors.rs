@@ -81,7 +81,7 @@ fn meta() -> EpisodeMeta {
 #[test]
 fn disk_full_stops_the_episode_and_keeps_what_was_written() {
     let Some(fs) = Tmpfs::mount("size=3m") else {
-        eprintln!("disk-full test needs root to mount a tmpfs; skipped");
+        prerequisite_missing("mounting a tmpfs for the disk-full test failed (needs root)");
         return;
     };
     // A first, small episode completes.
@@ -181,4 +181,14 @@ fn an_unwritable_folder_refuses_the_episode_naming_the_path() {
         "{err}"
     );
     assert!(!path.exists());
+}
+
+/// A prerequisite of a test is missing: under CI (`CI` set, as `.ci/run` does) that is a
+/// failure, so a test cannot pass untested; elsewhere the test is skipped, saying so.
+fn prerequisite_missing(what: &str) {
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "{what}: CI must run this test"
+    );
+    eprintln!("{what}; skipped");
 }

@@ -393,7 +393,7 @@ impl Drop for Tmpfs {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_disk_stops_the_episode_and_the_recorder_goes_on() {
     let Some(fs) = Tmpfs::mount("size=512k") else {
-        eprintln!("needs root to mount a tmpfs; skipped");
+        prerequisite_missing("mounting a tmpfs failed (needs root)");
         return;
     };
     let (bus, recorder) = bus_and_recorder(
@@ -439,4 +439,14 @@ async fn a_full_disk_stops_the_episode_and_the_recorder_goes_on() {
     assert_eq!(ep.meta.task_id, "stack");
     assert!(ep.chunk_count > 0, "flushed chunks before the disk filled");
     drop(bus);
+}
+
+/// A prerequisite of a test is missing: under CI (`CI` set, as `.ci/run` does) that is a
+/// failure, so a test cannot pass untested; elsewhere the test is skipped, saying so.
+fn prerequisite_missing(what: &str) {
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "{what}: CI must run this test"
+    );
+    eprintln!("{what}; skipped");
 }

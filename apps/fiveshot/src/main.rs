@@ -219,14 +219,16 @@ fn main() -> Result<()> {
             let stop = fiveshot_bus::stop_on_signals()?;
             let report = fiveshot_sim::run(&bus, &sim, &stop)?;
             println!(
-                "simulated {:.2} s in {:.2} s wall (real-time factor {:.2}), {} cycles, {} frames per camera, {} targets accepted, {} rejected",
+                "simulated {:.2} s in {:.2} s wall (real-time factor {:.2}), {} cycles, {} frames per camera, {} targets accepted, {} rejected, {} stale, {} superseded",
                 report.sim_time_s,
                 report.wall_time_s,
                 report.real_time_factor(),
                 report.cycles,
                 report.frames_per_camera,
                 report.targets_accepted,
-                report.targets_rejected
+                report.targets_rejected,
+                report.targets_stale,
+                report.targets_superseded
             );
             Ok(())
         }

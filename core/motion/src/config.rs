@@ -21,6 +21,17 @@ pub struct MotionConfig {
     /// Command watchdog (s): with no fresh accepted target for this long the arm stops.
     /// Default 0.1 s, MoveIt Servo's incoming command timeout.
     pub watchdog_timeout_s: f64,
+    /// Joint deceleration limit of fault stops (rad/s^2): the watchdog and the output monitor.
+    /// Default 20.0 on every joint, with `fault_stop_jerk_rad_s3` 400.0: from a wrist joint's
+    /// 6.28 rad/s the arm is at rest 0.36 s after the stop begins (0.21 s from a base joint's
+    /// 3.14 rad/s), so within 0.5 s of the last target with the 0.1 s watchdog. A commanded
+    /// stop (an operator releasing the deadman) keeps the gentler motion limits.
+    pub fault_stop_acceleration_rad_s2: [f64; 6],
+    /// Joint jerk limit of fault stops (rad/s^3). Default 400.0: full deceleration in 0.05 s.
+    pub fault_stop_jerk_rad_s3: [f64; 6],
+    /// Oldest target a driver applies, by its header stamp on the robot's clock (s); older
+    /// ones are refused and never feed the watchdog ([`crate::TargetIntake`]). Default 0.2 s.
+    pub max_target_age_s: f64,
     /// Allowed box for the TCP in base_link.
     pub workspace: WorkspaceConfig,
     /// Floor (table) plane the TCP must stay above.
@@ -89,6 +100,9 @@ impl Default for MotionConfig {
             max_acceleration_rad_s2: [3.0; 6],
             max_jerk_rad_s3: [30.0; 6],
             watchdog_timeout_s: 0.1,
+            fault_stop_acceleration_rad_s2: [20.0; 6],
+            fault_stop_jerk_rad_s3: [400.0; 6],
+            max_target_age_s: crate::DEFAULT_MAX_TARGET_AGE_S,
             workspace: WorkspaceConfig::default(),
             floor: FloorConfig::default(),
             max_tcp_speed_m_s: 0.5,
@@ -131,6 +145,13 @@ impl MotionConfig {
             positive("max_jerk_rad_s3", j)?;
         }
         positive("watchdog_timeout_s", self.watchdog_timeout_s)?;
+        for &a in &self.fault_stop_acceleration_rad_s2 {
+            positive("fault_stop_acceleration_rad_s2", a)?;
+        }
+        for &j in &self.fault_stop_jerk_rad_s3 {
+            positive("fault_stop_jerk_rad_s3", j)?;
+        }
+        positive("max_target_age_s", self.max_target_age_s)?;
         positive("max_tcp_speed_m_s", self.max_tcp_speed_m_s)?;
         positive(
             "max_tcp_angular_speed_rad_s",

@@ -89,6 +89,9 @@ pub enum StopCause {
     SpeedScalingZero,
     /// The watchdog expired or the output monitor caught a violation.
     Violation(SafetyViolation),
+    /// The driver saw a fault of its own ([`MotionController::fault_stop`]): stale joint
+    /// states, a tracking error, a lost link.
+    DriverFault(String),
 }
 
 /// What happened.
@@ -156,6 +159,8 @@ pub struct MotionController {
     watchdog: Watchdog,
     speed_scaling: f64,
     state: MotionState,
+    /// Stopping because of a fault (fault-stop limits): targets are refused until it holds.
+    fault_stopping: bool,
     target: Target,
     /// The last output (the state every plan starts from).
     commanded: JointState,
@@ -221,6 +226,7 @@ impl MotionController {
             target: Target::None,
             commanded,
             hold_position_rad: initial_q,
+            fault_stopping: false,
             last_pose_ik: None,
             events: VecDeque::new(),
             dropped_events: 0,
@@ -245,6 +251,18 @@ impl MotionController {
         result
     }
 
+    /// Brakes with the fault-stop limits along the commanded trajectory because of a fault the
+    /// driver saw (`reason`): the target is dropped, the arm stops (a stop already under way is
+    /// re-planned with the fault-stop limits), then holds. Keep calling [`Self::update`] and
+    /// sending its setpoints until [`MotionState::Holding`].
+    pub fn fault_stop(&mut self, now_s: f64, reason: impl Into<String>) {
+        self.target = Target::None;
+        self.watchdog.disarm();
+        if self.state != MotionState::Holding {
+            self.begin_stop(now_s, StopCause::DriverFault(reason.into()));
+        }
+    }
+
     /// Sets only the gripper opening (m); the arm keeps following its target. Gripper commands
     /// do not feed the arm's watchdog.
     pub fn set_gripper(&mut self, opening_m: f64, now_s: f64) -> Result<(), SafetyViolation> {
@@ -266,6 +284,11 @@ impl MotionController {
     ) -> Result<(), SafetyViolation> {
         if let Some(opening_m) = gripper_opening_m {
             self.gripper.validate(opening_m)?;
+        }
+        // A fault stop runs to rest: resuming from its braking state would carry decelerations
+        // beyond the motion limits into the new trajectory.
+        if self.fault_stopping && command != Command::Stop {
+            return Err(SafetyViolation::FaultStopping);
         }
         let target = match command {
             Command::Stop => {
@@ -492,11 +515,6 @@ impl MotionController {
         self.otg.calculations()
     }
 
-    #[cfg(test)]
-    pub(crate) fn last_planner_input(&self) -> &ruckig::InputParameter {
-        self.otg.last_input()
-    }
-
     fn paused(&self) -> bool {
         self.speed_scaling < MIN_SPEED_SCALING
     }
@@ -539,6 +557,14 @@ impl MotionController {
             velocity_rad_s: self.desc.joints.each_ref().map(|j| j.max_velocity_rad_s),
             acceleration_rad_s2: self.cfg.max_acceleration_rad_s2,
             jerk_rad_s3: self.cfg.max_jerk_rad_s3,
+        }
+    }
+
+    fn fault_stop_limits(&self) -> Limits {
+        Limits {
+            velocity_rad_s: self.desc.joints.each_ref().map(|j| j.max_velocity_rad_s),
+            acceleration_rad_s2: self.cfg.fault_stop_acceleration_rad_s2,
+            jerk_rad_s3: self.cfg.fault_stop_jerk_rad_s3,
         }
     }
 
@@ -781,18 +807,25 @@ impl MotionController {
     }
 
     fn begin_stop(&mut self, now_s: f64, cause: StopCause) {
+        let fault = matches!(cause, StopCause::Violation(_) | StopCause::DriverFault(_));
         self.record(now_s, MotionEventKind::StopStarted(cause));
         if self.commanded.is_at_rest() {
             self.enter_hold(now_s);
             return;
         }
-        match self
-            .otg
-            .plan_trial(&self.commanded, &Goal::Stop, &self.full_limits())
-        {
+        // Faults (the watchdog, the output monitor) brake with the fault-stop limits; a
+        // commanded stop or a paused speed scaling with the motion limits.
+        let limits = if fault {
+            self.fault_stop_limits()
+        } else {
+            self.full_limits()
+        };
+        match self.otg.plan_trial(&self.commanded, &Goal::Stop, &limits) {
             Ok(_) => {
                 self.otg.adopt_trial();
                 self.state = MotionState::Stopping;
+                // A commanded stop re-planned as a fault stays one.
+                self.fault_stopping |= fault;
             }
             Err(violation) => {
                 // Cannot happen for a valid state; hold where the arm is as a last resort.
@@ -804,6 +837,7 @@ impl MotionController {
 
     fn enter_hold(&mut self, now_s: f64) {
         self.state = MotionState::Holding;
+        self.fault_stopping = false;
         self.hold_position_rad = self.commanded.position_rad;
         self.record(now_s, MotionEventKind::Holding);
     }

@@ -10,6 +10,8 @@
 //!   every target, every planned path and every output setpoint pass; a [`Watchdog`] stops the
 //!   arm when targets stop coming. Each refusal is a [`SafetyViolation`], returned and recorded
 //!   as a [`MotionEvent`] ([`MotionController::drain_events`]).
+//! - [`TargetIntake`] decides which of the targets that arrived since the last cycle a driver
+//!   applies: the newest fresh one (a STOP wins), never a stale one.
 //! - [`MotionConfig`] holds the tunables (serde, documented defaults in `config/motion.toml`).
 //!
 //! Time is injected: `set_target(.., now_s)` and `update(now_s)` take it; nothing here reads a
@@ -38,6 +40,7 @@
 mod config;
 mod controller;
 mod gripper;
+mod intake;
 mod otg;
 mod report;
 mod safety;
@@ -52,7 +55,12 @@ pub use controller::{
     Setpoint, StopCause,
 };
 pub use gripper::GripperChannel;
+pub use intake::{
+    DEFAULT_MAX_TARGET_AGE_S, DEFAULT_MAX_TARGET_LEAD_S, Intake, RULE_STALE_TARGET, StaleTarget,
+    TARGETS_PER_CYCLE, TargetIntake,
+};
 pub use otg::JointState;
+pub use report::RULE_DRIVER_FAULT;
 pub use safety::{
     Axis, FloorPlane, JointPositionLimits, JointVelocityLimits, SafetyRule, SafetyRules,
     SafetyViolation, Watchdog, WorkspaceBox, check_finite_joints, check_pose_well_formed,

@@ -1,12 +1,10 @@
 //! Jerk-limited online trajectory generation over the `ruckig` crate.
 //!
-//! The `ruckig` 0.19.4 crate is built with Ruckig's cloud client: a trajectory with
-//! intermediate waypoints is computed by an HTTP request to an outside host. This module is
-//! the only place that touches Ruckig, and it only ever asks for state-to-state trajectories:
-//! the planner is created with [`Ruckig::new_direct`] (room for zero waypoints, so Ruckig's own
-//! validation also refuses any), the one function that fills the input ([`Otg::build_input`])
-//! clears the waypoint list, and [`ensure_state_to_state`] refuses any input that has one
-//! before it reaches Ruckig.
+//! Ruckig comes from a patched copy of the `ruckig` 0.19.4 crate (`core/ruckig`, its
+//! PATCHES.md): the published crate always compiles Ruckig's cloud client, an HTTP client that
+//! computes trajectories with intermediate waypoints on an outside host. The copy builds
+//! without it and has no waypoint API at all, so this module can only ask for state-to-state
+//! trajectories (CI checks the `fiveshot` binary for the client's host name and symbols).
 //!
 //! Each new target is calculated once into a trial trajectory, checked by the caller, then
 //! adopted; every cycle samples the adopted trajectory one period further. This is what
@@ -72,21 +70,6 @@ pub(crate) enum Goal {
     Stop,
 }
 
-/// Refuses an input with intermediate waypoints: those would make Ruckig's cloud client
-/// send an HTTP request. Called on every input right before Ruckig sees it.
-pub(crate) fn ensure_state_to_state(input: &InputParameter) -> Result<(), SafetyViolation> {
-    if input.intermediate_positions.is_empty() {
-        Ok(())
-    } else {
-        Err(SafetyViolation::Planning {
-            code: WAYPOINTS_REFUSED,
-        })
-    }
-}
-
-/// Result code of [`SafetyViolation::Planning`] when an input with waypoints was refused.
-pub(crate) const WAYPOINTS_REFUSED: i32 = -1000;
-
 /// Ruckig planner plus the adopted and the trial trajectory.
 pub(crate) struct Otg {
     ruckig: Ruckig,
@@ -96,7 +79,7 @@ pub(crate) struct Otg {
     /// Time along `active` of the last output (s).
     time_s: f64,
     dt_s: f64,
-    /// Number of inputs handed to Ruckig, all checked by [`ensure_state_to_state`].
+    /// Number of inputs handed to Ruckig.
     calculations: u64,
     trial_goal: Option<(Goal, Limits)>,
     active_goal: Option<(Goal, Limits)>,
@@ -139,7 +122,6 @@ impl Otg {
     /// A planner for the cycle period `dt_s`, holding at `start`.
     pub fn new(dt_s: f64, start: &JointState) -> Result<Self, SafetyViolation> {
         let mut otg = Self {
-            // `new_direct`: no waypoint capacity, so Ruckig itself refuses waypoints too.
             ruckig: Ruckig::new_direct(DOFS, dt_s),
             input: InputParameter::new(DOFS),
             active: Trajectory::new_direct(DOFS),
@@ -169,11 +151,9 @@ impl Otg {
         Ok(otg)
     }
 
-    /// The one function that fills the Ruckig input: current state -> target state, never
-    /// intermediate waypoints.
+    /// The one function that fills the Ruckig input: current state -> target state.
     fn build_input(&mut self, from: &JointState, goal: &Goal, limits: &Limits) {
         let input = &mut self.input;
-        input.intermediate_positions.clear();
         copy_into(&mut input.current_position, &from.position_rad);
         copy_into(&mut input.current_velocity, &from.velocity_rad_s);
         copy_into(&mut input.current_acceleration, &from.acceleration_rad_s2);
@@ -212,7 +192,6 @@ impl Otg {
         limits: &Limits,
     ) -> Result<f64, SafetyViolation> {
         self.build_input(from, goal, limits);
-        ensure_state_to_state(&self.input)?;
         self.calculations += 1;
         let mut result = self.ruckig.calculate(&mut self.input, &mut self.trial);
         if !matches!(result, RuckigResult::Working | RuckigResult::Finished)
@@ -222,7 +201,6 @@ impl Otg {
             // hair's breadth from the target); unsynchronised per-joint profiles always exist.
             // The caller checks the path either way.
             self.input.synchronization = Synchronization::None;
-            ensure_state_to_state(&self.input)?;
             self.calculations += 1;
             result = self.ruckig.calculate(&mut self.input, &mut self.trial);
         }
@@ -271,12 +249,6 @@ impl Otg {
     pub fn calculations(&self) -> u64 {
         self.calculations
     }
-
-    /// The last input handed to Ruckig (tests inspect it).
-    #[cfg(test)]
-    pub fn last_input(&self) -> &InputParameter {
-        &self.input
-    }
 }
 
 #[cfg(test)]
@@ -289,36 +261,6 @@ mod tests {
             acceleration_rad_s2: [3.0; DOFS],
             jerk_rad_s3: [30.0; DOFS],
         }
-    }
-
-    #[test]
-    fn input_with_waypoints_is_refused_before_ruckig() {
-        let mut input = InputParameter::new(DOFS);
-        assert_eq!(ensure_state_to_state(&input), Ok(()));
-        input.intermediate_positions = vec![vec![0.1; DOFS]];
-        assert_eq!(
-            ensure_state_to_state(&input),
-            Err(SafetyViolation::Planning {
-                code: WAYPOINTS_REFUSED
-            })
-        );
-    }
-
-    #[test]
-    fn build_input_never_sets_waypoints() {
-        let mut otg = Otg::new(0.002, &JointState::default()).expect("otg");
-        // Even a stray waypoint left in the input is cleared by the builder.
-        otg.input.intermediate_positions = vec![vec![0.3; DOFS]];
-        let goal = Goal::Position {
-            position_rad: [0.5; DOFS],
-            velocity_rad_s: [0.0; DOFS],
-        };
-        otg.plan_trial(&JointState::default(), &goal, &limits())
-            .expect("plan");
-        assert!(otg.last_input().intermediate_positions.is_empty());
-        otg.plan_trial(&JointState::default(), &Goal::Stop, &limits())
-            .expect("plan stop");
-        assert!(otg.last_input().intermediate_positions.is_empty());
     }
 
     #[test]

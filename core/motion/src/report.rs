@@ -6,6 +6,9 @@ use fiveshot_msgs::std_msgs::Header;
 
 use crate::{MotionEvent, MotionEventKind, SafetyViolation, StopCause};
 
+/// Rule name of a [`StopCause::DriverFault`] stop on `safety/events`.
+pub const RULE_DRIVER_FAULT: &str = "driver_fault";
+
 impl SafetyViolation {
     /// A stable, machine-readable rule name (`out_of_limit`, `workspace`, `watchdog`, ...).
     pub fn rule(&self) -> &'static str {
@@ -24,6 +27,7 @@ impl SafetyViolation {
             SafetyViolation::Path { violation, .. } => violation.rule(),
             SafetyViolation::Planning { .. } => "planning",
             SafetyViolation::WatchdogExpired { .. } => "watchdog",
+            SafetyViolation::FaultStopping => "fault_stopping",
         }
     }
 
@@ -75,9 +79,9 @@ impl SafetyViolation {
             SafetyViolation::NonFinite { field } | SafetyViolation::Malformed { field, .. } => {
                 ((*field).into(), f64::NAN, f64::NAN)
             }
-            SafetyViolation::Ik(_) | SafetyViolation::Planning { .. } => {
-                (String::new(), f64::NAN, f64::NAN)
-            }
+            SafetyViolation::Ik(_)
+            | SafetyViolation::Planning { .. }
+            | SafetyViolation::FaultStopping => (String::new(), f64::NAN, f64::NAN),
         }
     }
 }
@@ -89,6 +93,17 @@ impl MotionEvent {
         let (violation, action) = match &self.kind {
             MotionEventKind::TargetRejected(v) => (v, SafetyEvent::REJECTED),
             MotionEventKind::StopStarted(StopCause::Violation(v)) => (v, SafetyEvent::STOPPED),
+            MotionEventKind::StopStarted(StopCause::DriverFault(reason)) => {
+                return Some(SafetyEvent {
+                    header: Header::at_secs(self.stamp_s, "base_link"),
+                    rule: RULE_DRIVER_FAULT.into(),
+                    message: format!("fault stop: {reason}"),
+                    action: SafetyEvent::STOPPED,
+                    value: f64::NAN,
+                    limit: f64::NAN,
+                    ..SafetyEvent::default()
+                });
+            }
             MotionEventKind::StopStarted(_)
             | MotionEventKind::Holding
             | MotionEventKind::Resumed => {

@@ -143,13 +143,20 @@ pub enum SafetyViolation {
         /// The rule it breaks.
         violation: Box<SafetyViolation>,
     },
-    /// No trajectory: Ruckig refused the input (its negative result code), or -1000 (an input
-    /// with intermediate waypoints, refused before Ruckig), or -1001 (a path too long to check).
+    /// No trajectory: Ruckig refused the input (its negative result code), or -1001 (a path too
+    /// long to check).
     #[error("trajectory generation failed (code {code})")]
     Planning {
-        /// Ruckig's result code, or -1000 / -1001 as above.
+        /// Ruckig's result code, or -1001 as above.
         code: i32,
     },
+    /// A target while the arm brakes after a fault (the watchdog, the output monitor, the
+    /// driver): a fault stop runs to rest with the fault-stop limits; targets are accepted
+    /// again once the arm holds.
+    #[error(
+        "the arm is braking to rest after a fault stop; targets are accepted again once it holds"
+    )]
+    FaultStopping,
     /// No fresh target within the watchdog timeout.
     #[error("no fresh target for {age_s:.3} s (timeout {timeout_s:.3} s)")]
     WatchdogExpired {

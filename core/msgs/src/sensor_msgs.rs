@@ -46,6 +46,12 @@ crate::ros_message!(
 pub enum ImageError {
     #[error("image encoding {0:?} is not supported (expected rgb8, bgr8, rgba8, bgra8, mono8)")]
     UnsupportedEncoding(String),
+    #[error("image {width}x{height} {encoding}: its size overflows (a corrupt or crafted message)")]
+    TooLarge {
+        width: u32,
+        height: u32,
+        encoding: String,
+    },
     #[error(
         "image {width}x{height} {encoding} needs step {expected_step} and {expected_len} bytes, got step {step} and {len} bytes"
     )]
@@ -69,7 +75,7 @@ impl Image {
             width,
             encoding: "rgb8".into(),
             is_bigendian: 0,
-            step: width * 3,
+            step: width.saturating_mul(3),
             data,
         }
     }
@@ -84,12 +90,23 @@ impl Image {
         }
     }
 
-    /// Checks that encoding, step and data length agree.
+    /// Checks that encoding, step and data length agree. Every size is external input (any
+    /// bus peer, DDS participant or file can send one), so the arithmetic is checked: a size
+    /// that overflows is an error, never a panic or a wrapped value.
     pub fn validate(&self) -> Result<(), ImageError> {
         let bpp = Self::bytes_per_pixel(&self.encoding)
             .ok_or_else(|| ImageError::UnsupportedEncoding(self.encoding.clone()))?;
-        let expected_step = self.width * bpp;
-        let expected_len = expected_step as usize * self.height as usize;
+        let too_large = || ImageError::TooLarge {
+            width: self.width,
+            height: self.height,
+            encoding: self.encoding.clone(),
+        };
+        let expected_step = self.width.checked_mul(bpp).ok_or_else(too_large)?;
+        let expected_len = usize::try_from(expected_step)
+            .ok()
+            .zip(usize::try_from(self.height).ok())
+            .and_then(|(step, rows)| step.checked_mul(rows))
+            .ok_or_else(too_large)?;
         if self.step != expected_step || self.data.len() != expected_len {
             return Err(ImageError::SizeMismatch {
                 width: self.width,

@@ -348,3 +348,32 @@ fn image_validation_names_the_mismatch() {
     img.encoding = "yuv422".into();
     assert!(img.validate().unwrap_err().to_string().contains("yuv422"));
 }
+
+/// A crafted image whose width times bytes per pixel overflows u32 (a few dozen bytes on the
+/// wire) is an error, not a panic: it decodes, then validation refuses it.
+#[test]
+fn crafted_image_sizes_are_errors_not_panics() {
+    for (width, height, encoding) in [
+        (u32::MAX, 1, "rgb8"),
+        (u32::MAX / 2, 3, "bgra8"),
+        (0x5555_5556, 1, "rgb8"),
+        (u32::MAX, u32::MAX, "mono8"),
+    ] {
+        let img = Image {
+            header: Header::default(),
+            height,
+            width,
+            encoding: encoding.into(),
+            is_bigendian: 0,
+            step: 7,
+            data: vec![1, 2, 3],
+        };
+        let bytes = encode(&img).unwrap();
+        let back: Image = decode(&bytes).unwrap();
+        let err = back.validate().unwrap_err().to_string();
+        assert!(
+            err.contains(&format!("{width}x{height} {encoding}")),
+            "{err}"
+        );
+    }
+}

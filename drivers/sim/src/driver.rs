@@ -5,8 +5,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use fiveshot_bus::{Bus, BusArgs, BusError, Camera, Publisher, control, topics};
-use fiveshot_motion::MotionEvent;
-use fiveshot_msgs::fiveshot_msgs::{GripperState, RobotStatus, SafetyEvent};
+use fiveshot_motion::{MotionEvent, TARGETS_PER_CYCLE, TargetIntake};
+use fiveshot_msgs::fiveshot_msgs::{GripperState, RobotStatus, SafetyEvent, Target};
 use fiveshot_msgs::geometry_msgs::PoseStamped;
 use fiveshot_msgs::rosgraph_msgs::Clock;
 use fiveshot_msgs::sensor_msgs::{CameraInfo, Image, JointState};
@@ -135,7 +135,12 @@ pub struct RunReport {
     pub cycles: u64,
     pub frames_per_camera: u64,
     pub targets_accepted: u64,
+    /// Refused by the motion layer or malformed.
     pub targets_rejected: u64,
+    /// Refused for their stamp (older than `max_target_age_s` on the simulated clock).
+    pub targets_stale: u64,
+    /// Not applied because a newer target (or a STOP) arrived in the same cycle.
+    pub targets_superseded: u64,
 }
 
 impl RunReport {
@@ -199,7 +204,10 @@ async fn serve(
         tf: bus.publisher(&topics::tf()).await?,
     };
     let registry = args.registry()?;
-    let targets = bus.subscriber(&topics::target()).await?;
+    // Latest wins: a backlog of targets is dropped at the queue, never executed late.
+    let targets = bus
+        .latest_subscriber(&topics::target(), TARGETS_PER_CYCLE)
+        .await?;
     let resets = bus.serve_control(control::SIM_RESET).await?;
     let object_queries = bus.serve_control(control::SIM_OBJECTS).await?;
     tracing::info!(
@@ -231,7 +239,11 @@ async fn serve(
         frames_per_camera: 0,
         targets_accepted: 0,
         targets_rejected: 0,
+        targets_stale: 0,
+        targets_superseded: 0,
     };
+    let intake = TargetIntake::new(sim.config().motion.max_target_age_s);
+    let mut stale_log = RateLimited::new(STALE_EVENT_PERIOD_S);
     let mut next_status_s = 0.0;
     let mut viewer = Viewer::open(sim, args.viewer)?;
     loop {
@@ -239,8 +251,23 @@ async fn serve(
         {
             break;
         }
-        for received in targets.drain()? {
-            match sim.apply_target(&received.msg) {
+        let batch: Vec<Target> = targets
+            .drain_at_most(TARGETS_PER_CYCLE)?
+            .into_iter()
+            .map(|r| r.msg)
+            .collect();
+        let chosen = intake.select(&batch, sim.time_s());
+        report.targets_superseded += chosen.superseded as u64;
+        if !chosen.stale.is_empty() {
+            report.targets_stale += chosen.stale.len() as u64;
+            if let Some(skipped) = stale_log.ready(sim.time_s()) {
+                let event = stale_event(sim.time_s(), &chosen.stale, skipped, &intake);
+                tracing::warn!("safety: {}", event.message);
+                out.safety.put(&event).await?;
+            }
+        }
+        for target in chosen.to_apply() {
+            match sim.apply_target(target) {
                 TargetOutcome::Accepted => report.targets_accepted += 1,
                 TargetOutcome::Refused => report.targets_rejected += 1,
                 TargetOutcome::Malformed(event) => {
@@ -320,6 +347,70 @@ async fn serve(
         report.frames_per_camera
     );
     Ok(report)
+}
+
+/// At most one stale-target safety event per this many seconds (with the count in between).
+const STALE_EVENT_PERIOD_S: f64 = 1.0;
+
+/// Says "go" at most once per period, counting the calls it swallowed in between.
+#[derive(Debug)]
+pub(crate) struct RateLimited {
+    period_s: f64,
+    last_s: f64,
+    skipped: u64,
+}
+
+impl RateLimited {
+    pub(crate) fn new(period_s: f64) -> Self {
+        Self {
+            period_s,
+            last_s: f64::NEG_INFINITY,
+            skipped: 0,
+        }
+    }
+
+    /// `Some(skipped since the last go)` when a period has passed since then.
+    pub(crate) fn ready(&mut self, now_s: f64) -> Option<u64> {
+        // Simulated time restarts at 0 on a reset: a clock that went back is a new period.
+        if now_s - self.last_s >= self.period_s || now_s < self.last_s {
+            self.last_s = now_s;
+            Some(std::mem::take(&mut self.skipped))
+        } else {
+            self.skipped += 1;
+            None
+        }
+    }
+}
+
+/// The safety event for one cycle's stale targets.
+fn stale_event(
+    now_s: f64,
+    stale: &[fiveshot_motion::StaleTarget],
+    earlier_cycles: u64,
+    intake: &TargetIntake,
+) -> SafetyEvent {
+    let worst = stale
+        .iter()
+        .max_by(|a, b| a.age_s.abs().total_cmp(&b.age_s.abs()))
+        .map_or(0.0, |s| s.age_s);
+    let source = stale.first().map_or("", |s| s.source.as_str());
+    SafetyEvent {
+        header: fiveshot_msgs::std_msgs::Header::at_secs(now_s, "base_link"),
+        rule: fiveshot_motion::RULE_STALE_TARGET.into(),
+        message: format!(
+            "{} target(s) from {source:?} refused: stamped {:.3} s {} the robot clock {now_s:.3} s \
+             (accepted: at most {:.3} s old); {earlier_cycles} earlier cycle(s) with stale targets \
+             not reported",
+            stale.len(),
+            worst.abs(),
+            if worst >= 0.0 { "before" } else { "after" },
+            intake.max_age_s,
+        ),
+        action: SafetyEvent::REJECTED,
+        value: worst,
+        limit: intake.max_age_s,
+        ..SafetyEvent::default()
+    }
 }
 
 /// How far real-time pacing may fall behind the wall clock before it slips rather than

@@ -4,7 +4,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use fiveshot_bus::{Bus, BusArgs, BusError, Camera, Publisher, Subscriber, topics};
-use fiveshot_motion::MotionState;
+use fiveshot_motion::{MotionState, TARGETS_PER_CYCLE};
 use fiveshot_msgs::builtin_interfaces::Time;
 use fiveshot_msgs::fiveshot_msgs::{GripperState, RobotStatus, SafetyEvent, Target};
 use fiveshot_msgs::geometry_msgs::{Pose, PoseStamped, Transform, TransformStamped};
@@ -62,6 +62,10 @@ pub struct RunReport {
     pub commands: u64,
     pub targets_accepted: u64,
     pub targets_rejected: u64,
+    /// Refused for their stamp (older than `max_target_age_s` on the robot's clock).
+    pub targets_stale: u64,
+    /// Not applied because a newer target (or a STOP) came in the same cycle.
+    pub targets_superseded: u64,
     /// Images relayed per camera (front, wrist).
     pub frames: [u64; 2],
 }
@@ -191,9 +195,23 @@ fn serve(
     let desc = RobotDescription::new(cfg.model);
     let mut ros = RosNode::new(cfg.domain_id, NODE_NAME)?;
     let ur = UrTopics::new(&mut ros, cfg)?;
-    let gripper = Gripper::new(&mut ros, &cfg.gripper, desc.gripper.stroke_m)?;
+    if let Ok(env) = std::env::var("RMW_IMPLEMENTATION")
+        && env != cfg.rmw.name()
+    {
+        tracing::warn!(
+            "ur3: RMW_IMPLEMENTATION is {env} here but the config says rmw = \"{}\": the gripper's set_io calls only work when `rmw` names the UR driver's middleware",
+            cfg.rmw.name()
+        );
+    }
+    let gripper = Gripper::new(
+        &mut ros,
+        &cfg.gripper,
+        desc.gripper.stroke_m,
+        cfg.rmw.service_mapping(),
+    )?;
     let outputs = runtime.block_on(StateOutputs::declare(bus))?;
-    let targets = runtime.block_on(bus.subscriber(&topics::target()))?;
+    // Latest wins: a backlog is dropped at the queue, never executed late.
+    let targets = runtime.block_on(bus.latest_subscriber(&topics::target(), TARGETS_PER_CYCLE))?;
 
     let mut cameras = Vec::new();
     for camera in Camera::ALL {
@@ -272,13 +290,15 @@ fn serve(
     let mut report = report?;
     report.frames = frames.map(|n| n.load(Ordering::Relaxed));
     tracing::info!(
-        "ur3: {} cycles ({} late), {} joint states, {} commands, {} targets accepted, {} refused",
+        "ur3: {} cycles ({} late), {} joint states, {} commands, {} targets accepted, {} refused, {} stale, {} superseded",
         report.cycles,
         report.overruns,
         report.joint_states,
         report.commands,
         report.targets_accepted,
-        report.targets_rejected
+        report.targets_rejected,
+        report.targets_stale,
+        report.targets_superseded
     );
     Ok(report)
 }
@@ -360,6 +380,7 @@ fn control_loop(
     // Set once asked to stop: the arm brakes (jerk-limited) before the bridge exits, so it never
     // ends on a moving setpoint.
     let mut stopping_since_s: Option<f64> = None;
+    let (mut publish_failures, mut last_failure_log_s) = (0u64, f64::NEG_INFINITY);
     loop {
         let now_s = clock.now_s();
         let asked_to_stop = stop.load(Ordering::Relaxed)
@@ -391,7 +412,16 @@ fn control_loop(
         }
         poll_robot(cfg, &lc.desc, ur, gripper, out, &mut side, &last, now_s);
         if stopping_since_s.is_none() {
-            received.extend(targets.drain()?.into_iter().map(|r| r.msg));
+            // Bounded intake: the latest-wins queue holds at most TARGETS_PER_CYCLE. A closed
+            // subscription ends the bridge through the braking shutdown, never by returning
+            // with the arm on a moving setpoint.
+            match targets.drain_at_most(TARGETS_PER_CYCLE) {
+                Ok(batch) => received.extend(batch.into_iter().map(|r| r.msg)),
+                Err(e) => {
+                    tracing::error!("ur3: {e}: stopping the arm and the bridge");
+                    bus_failed.store(true, Ordering::Relaxed);
+                }
+            }
         }
         let output = control.cycle(now_s, &side.inputs, &received);
         if let Some(q) = output.command_rad
@@ -400,8 +430,19 @@ fn control_loop(
                 ..Float64MultiArray::default()
             })
         {
-            // The next cycle sends a fresh command anyway; a lost one is not worth a retry.
-            tracing::warn!("ur3: {}: {e}", cfg.topics.command);
+            // A lost command is not retried; the arm brakes (fault stop) along the commanded
+            // trajectory in case the link is going. Logged at most once a second (a failing
+            // publish fails every cycle).
+            control.fault_stop(now_s, &format!("publishing {}: {e}", cfg.topics.command));
+            publish_failures += 1;
+            if now_s - last_failure_log_s >= 1.0 {
+                tracing::warn!(
+                    "ur3: {}: {e} ({publish_failures} failed publish(es) since the last report)",
+                    cfg.topics.command
+                );
+                last_failure_log_s = now_s;
+                publish_failures = 0;
+            }
         }
         if output.ready.is_ok() {
             gripper.command(now_s, output.gripper_opening_m);
@@ -451,6 +492,8 @@ fn control_loop(
     report.commands = counters.commands;
     report.targets_accepted = counters.targets_accepted;
     report.targets_rejected = counters.targets_rejected;
+    report.targets_stale = counters.targets_stale;
+    report.targets_superseded = counters.targets_superseded;
     report.joint_states = side.joint_states;
     report.joint_states_rejected = side.rejected;
     report.bus_dropped = out.dropped;
@@ -522,6 +565,7 @@ fn poll_robot(
             position_rad: arm.position_rad,
             velocity_rad_s: arm.velocity_rad_s,
             received_s: now_s,
+            stamp_s: msg.header.stamp.to_secs_f64(),
         });
         let stamp = msg.header.stamp;
         side.last_stamp = stamp;

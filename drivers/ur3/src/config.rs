@@ -35,6 +35,10 @@ pub struct BridgeConfig {
     /// ROS 2 domain (ROS_DOMAIN_ID of the UR driver and the cameras).
     #[serde(default)]
     pub domain_id: u16,
+    /// The ROS 2 middleware the UR driver runs on (its `RMW_IMPLEMENTATION`). Topics are laid
+    /// out the same on every DDS; services (the gripper's `set_io`) are not ([`Rmw`]).
+    #[serde(default)]
+    pub rmw: Rmw,
     /// The UR driver's `tf_prefix`, prepended to the joint names in `/joint_states`.
     #[serde(default)]
     pub joint_prefix: String,
@@ -78,6 +82,43 @@ fn one() -> f64 {
 }
 fn default_status_rate_hz() -> f64 {
     2.0
+}
+
+/// A ROS 2 middleware (RMW) implementation, by its `RMW_IMPLEMENTATION` name. Each lays out a
+/// service's request and reply on DDS its own way: rmw_fastrtps_cpp and rmw_connextdds carry
+/// the request id in the sample's metadata (the DDS-RPC "enhanced" mapping; rmw_connextdds
+/// with `RMW_CONNEXT_REQUEST_REPLY_MAPPING=extended`), rmw_cyclonedds_cpp puts a 16-byte header
+/// (client id, sequence number) in front of the payload. A mismatch leaves every service call
+/// undecodable on the other side.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Rmw {
+    /// eProsima Fast DDS: ROS 2's default middleware.
+    #[default]
+    RmwFastrtpsCpp,
+    /// Eclipse Cyclone DDS.
+    RmwCycloneddsCpp,
+    /// RTI Connext DDS, with `RMW_CONNEXT_REQUEST_REPLY_MAPPING=extended`.
+    RmwConnextdds,
+}
+
+impl Rmw {
+    /// The `RMW_IMPLEMENTATION` name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Rmw::RmwFastrtpsCpp => "rmw_fastrtps_cpp",
+            Rmw::RmwCycloneddsCpp => "rmw_cyclonedds_cpp",
+            Rmw::RmwConnextdds => "rmw_connextdds",
+        }
+    }
+
+    /// How ros2-client must lay out service calls to talk to this middleware.
+    pub fn service_mapping(self) -> ros2_client::dds::ServiceMapping {
+        match self {
+            Rmw::RmwFastrtpsCpp | Rmw::RmwConnextdds => ros2_client::dds::ServiceMapping::Enhanced,
+            Rmw::RmwCycloneddsCpp => ros2_client::dds::ServiceMapping::Cyclone,
+        }
+    }
 }
 
 /// Source of the bus `tcp_pose`.
@@ -238,6 +279,7 @@ impl BridgeConfig {
             model,
             controller_rate_hz: None,
             domain_id: 0,
+            rmw: Rmw::default(),
             joint_prefix: String::new(),
             joint_state_timeout_ms: default_joint_state_timeout_ms(),
             max_tracking_error_rad: default_max_tracking_error_rad(),

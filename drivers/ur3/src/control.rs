@@ -4,13 +4,16 @@
 //! It runs the same [`MotionController`] as the simulator, and adds what only the real robot
 //! needs: streaming is allowed only while the robot reports that it executes our commands
 //! (robot mode RUNNING, safety mode NORMAL, the external control program running), joint states
-//! are fresh, the speed scaling is known, and the measured joints follow the commands. Whenever
-//! one of these fails the bridge stops streaming at once (the UR driver's forward position
-//! controller keeps the last command: the arm holds) and forgets the motion state; when all hold
+//! are fresh, the speed scaling is known, and the measured joints follow the commands. When a
+//! robot-side condition fails the bridge stops streaming at once (the UR driver's forward
+//! position controller keeps the last command: the arm holds); when a bridge-side one fails
+//! (stale joint states, a tracking error) it first brakes along the commanded trajectory with
+//! the fault-stop limits, then stops. Either way it forgets the motion state; when all hold
 //! again it restarts from the measured joints, at rest, and waits for fresh targets.
 
 use fiveshot_motion::{
-    MotionConfig, MotionController, MotionState, SafetyViolation, decode_target,
+    MotionConfig, MotionController, MotionState, RULE_STALE_TARGET, SafetyViolation, TargetIntake,
+    decode_target,
 };
 use fiveshot_msgs::fiveshot_msgs::{SafetyEvent, Target};
 use fiveshot_msgs::std_msgs::Header;
@@ -36,6 +39,18 @@ pub struct Measured {
     pub velocity_rad_s: Joints,
     /// When the bridge received them, on the control clock (s).
     pub received_s: f64,
+    /// Their header stamp: the robot's clock (the UR driver's), which senders stamp targets
+    /// with (s).
+    pub stamp_s: f64,
+}
+
+impl Measured {
+    /// The robot's clock at control time `now_s`: the joint states' stamp plus the time since
+    /// they arrived. Comparing target stamps with it needs no agreement between this
+    /// machine's clock and the UR driver's.
+    pub fn robot_clock_s(&self, now_s: f64) -> f64 {
+        self.stamp_s + (now_s - self.received_s)
+    }
 }
 
 /// Everything the control cycle needs to know about the robot, as last received.
@@ -94,6 +109,17 @@ impl NotReady {
         std::mem::discriminant(self) == std::mem::discriminant(other)
     }
 
+    /// A fault on the bridge's side (the robot still executes what it is sent): the bridge
+    /// brakes along the commanded trajectory before it stops streaming. On the robot's side
+    /// (a protective stop, another mode, the program stopped) the robot is not executing our
+    /// commands anyway, and the bridge stops streaming at once.
+    fn bridge_side(&self) -> bool {
+        matches!(
+            self,
+            NotReady::JointStatesStale { .. } | NotReady::TrackingError { .. }
+        )
+    }
+
     fn event(&self, stamp_s: f64, action: u8) -> SafetyEvent {
         let (joint, value, limit) = match self {
             NotReady::JointStatesStale { age_ms, timeout_ms } => {
@@ -150,6 +176,10 @@ pub struct ControlCounters {
     pub commands: u64,
     pub targets_accepted: u64,
     pub targets_rejected: u64,
+    /// Refused for their stamp (older than `max_target_age_s` on the robot's clock).
+    pub targets_stale: u64,
+    /// Not applied because a newer target (or a STOP) came in the same cycle.
+    pub targets_superseded: u64,
 }
 
 /// The control cycle (see the module docs). Not `Send`: it owns a [`MotionController`].
@@ -163,6 +193,10 @@ pub struct Control {
     last_command: Option<Joints>,
     rearm_until_s: f64,
     last_refusal_event_s: f64,
+    last_stale_event_s: f64,
+    intake: TargetIntake,
+    /// Braking after a bridge-side fault (the reason), until the arm holds.
+    braking: Option<NotReady>,
     gripper_opening_m: f64,
     counters: ControlCounters,
 }
@@ -170,6 +204,7 @@ pub struct Control {
 impl Control {
     pub fn new(desc: RobotDescription, cfg: ControlConfig) -> Self {
         let gripper_opening_m = desc.gripper.stroke_m;
+        let intake = TargetIntake::new(cfg.motion.max_target_age_s);
         Self {
             desc,
             cfg,
@@ -178,6 +213,9 @@ impl Control {
             last_command: None,
             rearm_until_s: f64::NEG_INFINITY,
             last_refusal_event_s: f64::NEG_INFINITY,
+            last_stale_event_s: f64::NEG_INFINITY,
+            intake,
+            braking: None,
             gripper_opening_m,
             counters: ControlCounters::default(),
         }
@@ -254,14 +292,25 @@ impl Control {
         Ok(joints)
     }
 
-    /// One cycle at control time `now_s` with the targets received since the last one.
+    /// One cycle at control time `now_s` with the targets received since the last one (in
+    /// arrival order). Only the newest fresh one is applied ([`TargetIntake`]).
     pub fn cycle(&mut self, now_s: f64, inputs: &RobotInputs, targets: &[Target]) -> CycleOutput {
         self.counters.cycles += 1;
         let mut events = Vec::new();
         let measured = match self.check_ready(now_s, inputs) {
             Ok(measured) => measured,
+            Err(reason)
+                if reason.bridge_side()
+                    && self
+                        .motion
+                        .as_ref()
+                        .is_some_and(|m| m.state() != MotionState::Holding) =>
+            {
+                return self.brake(now_s, reason, targets, events);
+            }
             Err(reason) => return self.not_ready(now_s, reason, targets, events),
         };
+        self.braking = None;
         if self.motion.is_none() {
             match MotionController::new(
                 self.desc.clone(),
@@ -289,7 +338,35 @@ impl Control {
             // In range: checked above.
             let _ = motion.set_speed_scaling(scaling, now_s);
         }
-        for target in targets {
+        let chosen = self.intake.select(targets, measured.robot_clock_s(now_s));
+        self.counters.targets_superseded += chosen.superseded as u64;
+        if let Some(worst) = chosen
+            .stale
+            .iter()
+            .max_by(|a, b| a.age_s.abs().total_cmp(&b.age_s.abs()))
+        {
+            self.counters.targets_stale += chosen.stale.len() as u64;
+            if now_s - self.last_stale_event_s >= REFUSAL_EVENT_PERIOD_S {
+                self.last_stale_event_s = now_s;
+                events.push(SafetyEvent {
+                    header: Header::at_secs(self.cfg.epoch_s + now_s, "base_link"),
+                    rule: RULE_STALE_TARGET.into(),
+                    message: format!(
+                        "{} target(s) from {:?} refused: stamped {:.3} s {} the robot clock (accepted: at most {:.3} s old)",
+                        chosen.stale.len(),
+                        worst.source,
+                        worst.age_s.abs(),
+                        if worst.age_s >= 0.0 { "before" } else { "after" },
+                        self.intake.max_age_s
+                    ),
+                    action: SafetyEvent::REJECTED,
+                    value: worst.age_s,
+                    limit: self.intake.max_age_s,
+                    ..SafetyEvent::default()
+                });
+            }
+        }
+        for target in chosen.to_apply() {
             if apply_target(motion, target, now_s, &mut events, self.cfg.epoch_s) {
                 self.counters.targets_accepted += 1;
             } else {
@@ -321,6 +398,87 @@ impl Control {
         }
     }
 
+    /// A fault the bridge saw outside the cycle (a failed command publish, say): the arm
+    /// brakes with the fault-stop limits along its commanded trajectory, then holds.
+    pub fn fault_stop(&mut self, now_s: f64, reason: &str) {
+        if let Some(motion) = self.motion.as_mut() {
+            motion.fault_stop(now_s, reason);
+        }
+    }
+
+    /// One cycle of a fault stop after a bridge-side fault: the motion layer brakes along the
+    /// commanded trajectory (fault-stop limits) and its setpoints are still sent, so the arm
+    /// comes to rest instead of freezing on a moving setpoint; targets are refused. Once it
+    /// holds, the next cycle stops streaming as for any other reason.
+    fn brake(
+        &mut self,
+        now_s: f64,
+        reason: NotReady,
+        targets: &[Target],
+        mut events: Vec<SafetyEvent>,
+    ) -> CycleOutput {
+        let epoch_s = self.cfg.epoch_s;
+        let Some(motion) = self.motion.as_mut() else {
+            return self.not_ready(now_s, reason, targets, events);
+        };
+        if self.braking.is_none() {
+            tracing::warn!("ur3: {reason}: braking to a stop along the commanded trajectory");
+            let mut event = reason.event(epoch_s + now_s, SafetyEvent::STOPPED);
+            event.message = format!("{}; braking to a stop", event.message);
+            events.push(event);
+            motion.fault_stop(now_s, reason.to_string());
+            self.braking = Some(reason.clone());
+        }
+        let setpoint = motion.update(now_s);
+        for event in motion.drain_events() {
+            // The stop itself is reported above, under the bridge's own rule.
+            if matches!(
+                event.kind,
+                fiveshot_motion::MotionEventKind::StopStarted(
+                    fiveshot_motion::StopCause::DriverFault(_)
+                )
+            ) {
+                continue;
+            }
+            if let Some(mut msg) = event.to_safety_msg() {
+                msg.header = Header::at_secs(epoch_s + event.stamp_s, "base_link");
+                events.push(msg);
+            }
+        }
+        self.refuse_targets(now_s, &reason, targets, &mut events);
+        self.gripper_opening_m = setpoint.gripper_opening_m;
+        self.last_command = Some(setpoint.position_rad);
+        self.counters.commands += 1;
+        self.last_reason = Some(reason.clone());
+        CycleOutput {
+            command_rad: Some(setpoint.position_rad),
+            gripper_opening_m: self.gripper_opening_m,
+            motion_state: Some(setpoint.state),
+            ready: Err(reason),
+            events,
+        }
+    }
+
+    /// Counts refused targets, with at most one `REJECTED` event per second.
+    fn refuse_targets(
+        &mut self,
+        now_s: f64,
+        reason: &NotReady,
+        targets: &[Target],
+        events: &mut Vec<SafetyEvent>,
+    ) {
+        if targets.is_empty() {
+            return;
+        }
+        self.counters.targets_rejected += targets.len() as u64;
+        if now_s - self.last_refusal_event_s >= REFUSAL_EVENT_PERIOD_S {
+            self.last_refusal_event_s = now_s;
+            let mut event = reason.event(self.stamp(now_s), SafetyEvent::REJECTED);
+            event.message = format!("{} target(s) refused: {}", targets.len(), event.message);
+            events.push(event);
+        }
+    }
+
     fn not_ready(
         &mut self,
         now_s: f64,
@@ -328,7 +486,9 @@ impl Control {
         targets: &[Target],
         mut events: Vec<SafetyEvent>,
     ) -> CycleOutput {
-        let was_streaming = self.motion.is_some();
+        // After a fault stop the STOPPED event went out when braking began.
+        let braked = self.braking.take().is_some();
+        let was_streaming = self.motion.is_some() && !braked;
         let changed = self
             .last_reason
             .as_ref()
@@ -354,15 +514,7 @@ impl Control {
             self.rearm_until_s = now_s + TRACKING_ERROR_REARM_S;
         }
         self.last_command = None;
-        if !targets.is_empty() {
-            self.counters.targets_rejected += targets.len() as u64;
-            if now_s - self.last_refusal_event_s >= REFUSAL_EVENT_PERIOD_S {
-                self.last_refusal_event_s = now_s;
-                let mut event = reason.event(self.stamp(now_s), SafetyEvent::REJECTED);
-                event.message = format!("{} target(s) refused: {}", targets.len(), event.message);
-                events.push(event);
-            }
-        }
+        self.refuse_targets(now_s, &reason, targets, &mut events);
         self.last_reason = Some(reason.clone());
         CycleOutput {
             command_rad: None,
@@ -409,9 +561,11 @@ fn apply_target(
     result.is_ok()
 }
 
-/// A joint target message, as teleop and policies send them.
-pub fn joint_target(q: Joints, source: &str) -> Target {
+/// A joint target message stamped `stamp_s` on the robot's clock (the latest joint state's
+/// stamp), as teleop and policies send them.
+pub fn joint_target(q: Joints, source: &str, stamp_s: f64) -> Target {
     Target {
+        header: Header::at_secs(stamp_s, "base_link"),
         mode: Target::MODE_JOINTS,
         joint_positions: q.to_vec(),
         source: source.into(),
@@ -426,6 +580,7 @@ mod tests {
     use fiveshot_robot::{HOME_JOINTS, RobotModel};
 
     const RATE_HZ: f64 = 125.0;
+    const ROBOT_CLOCK_OFFSET_S: f64 = 100.0;
 
     fn control() -> Control {
         let desc = RobotDescription::new(RobotModel::Ur3);
@@ -449,6 +604,8 @@ mod tests {
                 position_rad: q,
                 velocity_rad_s: [0.0; 6],
                 received_s: now_s,
+                // The robot's clock runs 100 s ahead of the control clock.
+                stamp_s: now_s + ROBOT_CLOCK_OFFSET_S,
             }),
             speed_scaling: Some(1.0),
             robot_mode: Some(RobotMode::RUNNING),
@@ -491,10 +648,11 @@ mod tests {
         }
     }
 
-    fn moved_target(dq0: f64) -> Target {
+    /// A target stamped at control time `t` on the robot's clock.
+    fn moved_target(dq0: f64, t: f64) -> Target {
         let mut q = HOME_JOINTS;
         q[0] += dq0;
-        joint_target(q, "test")
+        joint_target(q, "test", t + ROBOT_CLOCK_OFFSET_S)
     }
 
     #[test]
@@ -505,7 +663,7 @@ mod tests {
         // Holding: nothing more is sent.
         assert_eq!(rig.step_ready(&[]).command_rad, None);
         for _ in 0..150 {
-            rig.step_ready(&[moved_target(0.2)]);
+            rig.step_ready(&[moved_target(0.2, rig.t)]);
         }
         assert!(
             (rig.q[0] - (HOME_JOINTS[0] + 0.2)).abs() < 1e-6,
@@ -514,6 +672,8 @@ mod tests {
         );
     }
 
+    /// Robot-side conditions (the robot does not execute what it is sent): streaming stops at
+    /// once. Bridge-side faults brake first (`stale_joint_states_brake_then_stop_streaming`).
     #[test]
     fn each_not_ready_condition_stops_streaming() {
         type Spoil = Box<dyn Fn(&mut RobotInputs)>;
@@ -524,26 +684,18 @@ mod tests {
                 Box::new(|i| i.safety_mode = Some(SafetyMode::PROTECTIVE_STOP)),
             ),
             ("mode", Box::new(|i| i.robot_mode = Some(RobotMode::IDLE))),
-            (
-                "stale",
-                Box::new(|i| {
-                    if let Some(j) = i.joints.as_mut() {
-                        j.received_s -= 0.2;
-                    }
-                }),
-            ),
             ("scaling", Box::new(|i| i.speed_scaling = Some(50.0))),
             ("none", Box::new(|i| i.joints = None)),
         ];
         for (name, spoil) in cases {
             let mut rig = Rig::new();
             for _ in 0..20 {
-                rig.step_ready(&[moved_target(0.3)]);
+                rig.step_ready(&[moved_target(0.3, rig.t)]);
             }
             let before = rig.commands;
             let mut inputs = ready_inputs(rig.q, rig.t);
             spoil(&mut inputs);
-            let out = rig.step(inputs, &[moved_target(0.3)]);
+            let out = rig.step(inputs, &[moved_target(0.3, rig.t)]);
             assert_eq!(out.command_rad, None, "{name}");
             assert!(out.ready.is_err(), "{name}");
             assert_eq!(rig.commands, before, "{name}");
@@ -565,7 +717,7 @@ mod tests {
     fn target_stream_dying_stops_then_stops_streaming() {
         let mut rig = Rig::new();
         for _ in 0..40 {
-            rig.step_ready(&[moved_target(1.0)]);
+            rig.step_ready(&[moved_target(1.0, rig.t)]);
         }
         // No more targets: the watchdog (0.1 s) brakes, then holds and streaming ends.
         let mut last_sent = 0;
@@ -588,28 +740,101 @@ mod tests {
         rig.step_ready(&[]);
         let mut q = HOME_JOINTS;
         q[2] = 4.0; // elbow limit is pi
-        let out = rig.step_ready(&[joint_target(q, "test")]);
+        let out = rig.step_ready(&[joint_target(q, "test", rig.t + ROBOT_CLOCK_OFFSET_S)]);
         assert!(
             out.events.iter().any(|e| e.rule == "out_of_limit"),
             "{out:?}"
         );
         let mut q = HOME_JOINTS;
         q[1] = f64::NAN;
-        let out = rig.step_ready(&[joint_target(q, "test")]);
+        let out = rig.step_ready(&[joint_target(q, "test", rig.t + ROBOT_CLOCK_OFFSET_S)]);
         assert!(out.events.iter().any(|e| e.rule == "non_finite"), "{out:?}");
         assert_eq!(rig.control.counters().targets_rejected, 2);
         assert_eq!(rig.q, HOME_JOINTS);
     }
 
+    /// Joint states go stale while the base turns fast: the bridge keeps sending the motion
+    /// layer's fault stop (jerk-limited, fault-stop limits) until the arm is at rest, instead
+    /// of freezing the forward controller on a moving setpoint; then it stops streaming.
     #[test]
-    fn tracking_error_stops_and_rearms_after_a_delay() {
+    fn stale_joint_states_brake_then_stop_streaming() {
+        let mut rig = Rig::new();
+        for _ in 0..100 {
+            rig.step_ready(&[moved_target(2.0, rig.t)]);
+        }
+        let v0 = rig
+            .control
+            .motion
+            .as_ref()
+            .unwrap()
+            .commanded()
+            .velocity_rad_s[0];
+        assert!(v0 > 1.0, "the base was moving: {v0} rad/s");
+        let mut stale = ready_inputs(rig.q, rig.t);
+        let (fault_s, q_fault) = (rig.t, rig.q);
+        let mut commands = Vec::new();
+        let mut stopped_events = 0;
+        for _ in 0..(2.0 * RATE_HZ) as usize {
+            // The joint states stopped arriving at `fault_s`; targets keep coming.
+            if let Some(j) = stale.joints.as_mut() {
+                j.received_s = fault_s - 0.06;
+            }
+            let out = rig.step(stale, &[moved_target(2.0, rig.t)]);
+            assert!(matches!(out.ready, Err(NotReady::JointStatesStale { .. })));
+            stopped_events += out
+                .events
+                .iter()
+                .filter(|e| e.rule == RULE_NOT_READY && e.action == SafetyEvent::STOPPED)
+                .count();
+            match out.command_rad {
+                Some(q) => commands.push(q),
+                None => break,
+            }
+        }
+        assert_eq!(stopped_events, 1);
+        let rest = *commands.last().expect("the bridge braked");
+        // At rest: the last step is below 0.01 rad/s; from ~2 rad/s with 20 rad/s^2, 400
+        // rad/s^3 the stop takes ~0.15 s and ~0.16 rad.
+        let last_step = (rest[0] - commands[commands.len() - 2][0]).abs();
+        assert!(
+            last_step * RATE_HZ < 0.01,
+            "still moving at {} rad/s",
+            last_step * RATE_HZ
+        );
+        let took_s = commands.len() as f64 / RATE_HZ;
+        assert!(took_s < 0.35, "braking took {took_s} s");
+        assert!(rest[0] > q_fault[0], "no braking travel: {rest:?}");
+        assert!(
+            rest[0] - q_fault[0] < 0.4,
+            "{} rad of braking",
+            rest[0] - q_fault[0]
+        );
+        for w in commands.windows(2) {
+            assert!(
+                w[1][0] >= w[0][0] - 1e-12,
+                "the base reversed while braking"
+            );
+        }
+        // Then nothing is sent until the joint states are back, and it restarts from them.
+        let out = rig.step(stale, &[]);
+        assert_eq!(out.command_rad, None);
+        let out = rig.step_ready(&[]);
+        assert_eq!(out.command_rad, Some(rig.q));
+    }
+
+    #[test]
+    fn tracking_error_brakes_then_rearms_after_a_delay() {
         let mut rig = Rig::new();
         for _ in 0..20 {
-            rig.step_ready(&[moved_target(0.3)]);
+            rig.step_ready(&[moved_target(0.3, rig.t)]);
         }
-        // Someone pushes the arm 0.5 rad.
-        rig.q[3] += 0.5;
-        let out = rig.step_ready(&[moved_target(0.3)]);
+        // Someone pushes the arm 0.5 rad, and holds it there.
+        let pushed = |rig: &Rig| {
+            let mut q = rig.q;
+            q[3] += 0.5;
+            ready_inputs(q, rig.t)
+        };
+        let out = rig.step(pushed(&rig), &[moved_target(0.3, rig.t)]);
         assert!(matches!(
             out.ready,
             Err(NotReady::TrackingError {
@@ -617,7 +842,16 @@ mod tests {
                 ..
             })
         ));
-        let out = rig.step_ready(&[]);
+        // The bridge brakes along the commanded trajectory, then stops and waits.
+        let mut braking_cycles = 0;
+        let out = loop {
+            let out = rig.step(pushed(&rig), &[]);
+            if !matches!(out.ready, Err(NotReady::TrackingError { .. })) {
+                break out;
+            }
+            braking_cycles += 1;
+            assert!(braking_cycles < 100, "never came to rest");
+        };
         assert!(
             matches!(out.ready, Err(NotReady::Rearming { .. })),
             "{:?}",
@@ -636,7 +870,7 @@ mod tests {
         for _ in 0..(2.0 * RATE_HZ) as usize {
             let mut inputs = ready_inputs(rig.q, rig.t);
             inputs.program_running = Some(false);
-            let out = rig.step(inputs, &[moved_target(0.1)]);
+            let out = rig.step(inputs, &[moved_target(0.1, rig.t)]);
             refusals += out
                 .events
                 .iter()
@@ -648,13 +882,78 @@ mod tests {
     }
 
     #[test]
+    fn a_burst_of_stale_targets_does_not_move_the_arm_or_plan() {
+        let mut rig = Rig::new();
+        rig.step_ready(&[]);
+        // 1,000 targets stamped 1 s ago (a backlog after a network stall), all in one cycle.
+        let burst: Vec<Target> = (0..1000)
+            .map(|i| moved_target(0.5, rig.t - 1.0 - f64::from(i) * 1e-3))
+            .collect();
+        let plans = |rig: &Rig| {
+            rig.control
+                .motion
+                .as_ref()
+                .map_or(0, MotionController::planner_calculations)
+        };
+        let before = plans(&rig);
+        let out = rig.step_ready(&burst);
+        assert_eq!(plans(&rig), before, "a stale target was planned");
+        let stale: Vec<_> = out
+            .events
+            .iter()
+            .filter(|e| e.rule == RULE_STALE_TARGET)
+            .collect();
+        assert_eq!(stale.len(), 1, "{:?}", out.events);
+        assert!(
+            stale[0].message.starts_with("1000 target(s)"),
+            "{}",
+            stale[0].message
+        );
+        for _ in 0..50 {
+            rig.step_ready(&burst[..10]);
+        }
+        assert_eq!(rig.q, HOME_JOINTS, "the arm moved");
+        let c = rig.control.counters();
+        assert_eq!((c.targets_accepted, c.targets_stale), (0, 1500));
+        // The stale stream never fed the watchdog: nothing to stop, the arm holds.
+        assert_eq!(rig.step_ready(&[]).motion_state, Some(MotionState::Holding));
+    }
+
+    #[test]
+    fn only_the_newest_target_is_planned_and_a_stop_wins() {
+        let mut rig = Rig::new();
+        rig.step_ready(&[]);
+        let before = rig.control.motion.as_ref().unwrap().planner_calculations();
+        let batch: Vec<Target> = (1..=100)
+            .map(|i| moved_target(0.001 * f64::from(i), rig.t))
+            .collect();
+        rig.step_ready(&batch);
+        let motion = rig.control.motion.as_ref().unwrap();
+        assert!(
+            motion.planner_calculations() - before <= 2,
+            "{} plans for one cycle",
+            motion.planner_calculations() - before
+        );
+        assert_eq!(rig.control.counters().targets_superseded, 99);
+        for _ in 0..60 {
+            rig.step_ready(&[moved_target(1.0, rig.t)]);
+        }
+        // A STOP in the middle of a batch of fresh targets wins.
+        let mut stop = joint_target(HOME_JOINTS, "test", 0.0);
+        stop.mode = Target::MODE_STOP;
+        let batch = [moved_target(0.3, rig.t), stop, moved_target(0.3, rig.t)];
+        let out = rig.step_ready(&batch);
+        assert_eq!(out.motion_state, Some(MotionState::Stopping), "{out:?}");
+    }
+
+    #[test]
     fn speed_scaling_slows_the_motion() {
         let travel = |scaling: f64| {
             let mut rig = Rig::new();
             for _ in 0..60 {
                 let mut inputs = ready_inputs(rig.q, rig.t);
                 inputs.speed_scaling = Some(scaling);
-                rig.step(inputs, &[moved_target(1.0)]);
+                rig.step(inputs, &[moved_target(1.0, rig.t)]);
             }
             rig.q[0] - HOME_JOINTS[0]
         };

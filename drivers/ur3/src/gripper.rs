@@ -59,7 +59,14 @@ impl std::fmt::Debug for Gripper {
 }
 
 impl Gripper {
-    pub fn new(ros: &mut RosNode, cfg: &GripperConfig, stroke_m: f64) -> Result<Self, RosError> {
+    /// `mapping`: how the UR driver's middleware lays out the `set_io` service
+    /// ([`crate::config::Rmw::service_mapping`]).
+    pub fn new(
+        ros: &mut RosNode,
+        cfg: &GripperConfig,
+        stroke_m: f64,
+        mapping: ServiceMapping,
+    ) -> Result<Self, RosError> {
         let output = match cfg {
             GripperConfig::None => Output::None,
             GripperConfig::Topic {
@@ -97,7 +104,7 @@ impl Gripper {
                 let client = ros
                     .node_mut()
                     .create_client::<SetIoRequest, SetIoResponse>(
-                        ServiceMapping::Enhanced,
+                        mapping,
                         &name,
                         &ServiceTypeName::new("ur_msgs", "SetIO"),
                         qos.clone(),

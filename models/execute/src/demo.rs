@@ -264,6 +264,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         aggregation: 0.01,
         record: Some(out.join("rollouts")),
         no_keys: true,
+        motion_config: None,
         tasks: fiveshot_tasks::cli::TasksArgs::default(),
     };
     let stop = Arc::new(AtomicBool::new(false));

@@ -149,15 +149,21 @@ pub fn sim_config_for(runner: &PolicyRunner) -> SimConfig {
 /// 2 mm to spare): a policy a few millimetres low at a grasp would otherwise have every target
 /// refused there (`below_floor`) and the arm stopped by the watchdog. The motion layer still
 /// checks everything else (reach, joint limits, speed, the arm's own points above the floor).
+/// A NaN coordinate stays NaN (`f64::max` would have turned a NaN z into the floor), so the
+/// motion layer refuses it and the rollout stops on it.
 pub fn keep_in_workspace(
     pose: &nalgebra::Isometry3<f64>,
     motion: &fiveshot_motion::MotionConfig,
 ) -> nalgebra::Isometry3<f64> {
     let mut p = pose.translation.vector;
     for i in 0..3 {
+        // `clamp` keeps NaN.
         p[i] = p[i].clamp(motion.workspace.min_m[i], motion.workspace.max_m[i]);
     }
-    p.z = p.z.max(motion.floor.z_m + motion.floor.margin_m + 0.002);
+    let floor_m = motion.floor.z_m + motion.floor.margin_m + 0.002;
+    if p.z < floor_m {
+        p.z = floor_m;
+    }
     nalgebra::Isometry3::from_parts(nalgebra::Translation3::from(p), pose.rotation)
 }
 
@@ -548,6 +554,22 @@ mod tests {
         assert_eq!(keep_in_gripper_range(0.04, 0.085), 0.04);
         // NaN is left for the motion layer to refuse.
         assert!(keep_in_gripper_range(f64::NAN, 0.085).is_nan());
+    }
+
+    #[test]
+    fn workspace_clamp_keeps_nan_for_the_motion_layer() {
+        let motion = fiveshot_motion::MotionConfig::default();
+        let at = |x: f64, y: f64, z: f64| {
+            keep_in_workspace(&nalgebra::Isometry3::translation(x, y, z), &motion)
+                .translation
+                .vector
+        };
+        let low = at(0.3, 0.0, -0.05);
+        assert!((low.z - 0.012).abs() < 1e-12, "{low:?}");
+        assert_eq!(at(0.9, 0.0, 0.2).x, 0.6);
+        // A NaN z used to come back as the floor: a made-up target the arm would go to.
+        assert!(at(0.3, 0.0, f64::NAN).z.is_nan());
+        assert!(at(f64::NAN, 0.0, 0.2).x.is_nan());
     }
 
     #[test]

@@ -17,7 +17,7 @@
 //! time limit or the operator stops it. `--record DIR` runs the recorder in the same process, so
 //! every rollout is saved as an ordinary episode.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -41,6 +41,41 @@ pub const STALE: Duration = Duration::from_millis(250);
 pub const MAX_WATCHDOG_STOPS: u32 = 3;
 /// Front and wrist frames closer than this pair into one observation.
 const PAIR_TOLERANCE_S: f64 = 0.02;
+
+/// A camera whose newest frame is this much older than the robot's clock (the joint-state /
+/// TCP stamps) stops the rollout; one this much ahead of it is a clock mismatch (s).
+pub const CAMERA_STALE_S: f64 = 0.5;
+
+/// Why the cameras cannot drive the policy at robot time `now_s`, `running_s` into the
+/// rollout, given each camera's newest frame stamp this rollout: none yet after
+/// [`CAMERA_STALE_S`], a stale one, or one on another clock.
+fn camera_fault(newest_s: &[Option<f64>; 2], now_s: f64, running_s: f64) -> Option<String> {
+    for (stamp_s, name) in newest_s.iter().zip(["front", "wrist"]) {
+        match stamp_s {
+            None if running_s > CAMERA_STALE_S => {
+                return Some(format!(
+                    "camera {name}: no frame {running_s:.2} s into the rollout"
+                ));
+            }
+            None => {}
+            Some(stamp_s) => {
+                let age_s = now_s - stamp_s;
+                if age_s > CAMERA_STALE_S {
+                    return Some(format!(
+                        "camera {name}: stale, newest frame {age_s:.2} s older than the joint states"
+                    ));
+                }
+                if age_s < -CAMERA_STALE_S {
+                    return Some(format!(
+                        "camera {name}: its clock is {:.2} s ahead of the joint states' (clock skew)",
+                        -age_s
+                    ));
+                }
+            }
+        }
+    }
+    None
+}
 
 /// `fiveshot execute` flags.
 #[derive(Debug, Clone, clap::Args)]
@@ -66,6 +101,13 @@ pub struct ExecuteArgs {
     /// Record every rollout as an episode into this folder.
     #[arg(long)]
     pub record: Option<PathBuf>,
+    /// The driver's motion limits, whose workspace box and floor the policy's TCP targets are
+    /// kept inside (each clamped target is counted and the first of a rollout logged): a
+    /// motion-layer file (`core/motion/config/motion.toml`) or a bridge config with a
+    /// `[motion]` table (`drivers/ur3/config/ur3.toml`). Default: the motion layer's defaults,
+    /// which the simulator runs with.
+    #[arg(long, value_name = "FILE")]
+    pub motion_config: Option<PathBuf>,
     /// Ignore the terminal: no operator keys (Enter ends the rollout, q + Enter the session).
     #[arg(long)]
     pub no_keys: bool,
@@ -81,6 +123,8 @@ pub struct BusRollout {
     pub duration_s: f64,
     pub policy_steps: usize,
     pub targets_sent: u64,
+    /// Targets moved into the driver's workspace box or above its floor before sending.
+    pub targets_clamped: u64,
     /// Targets the driver's motion layer refused.
     pub targets_rejected: u64,
     /// Times the driver's watchdog stopped the arm because targets came late (the arm holds
@@ -95,7 +139,10 @@ pub struct BusRollout {
 
 #[derive(Default)]
 struct Latest {
+    /// Frames not yet used by a policy step.
     frames: [Option<Image>; 2],
+    /// Each camera's newest frame stamp (s), kept when a step takes the frame.
+    newest_frame_s: [Option<f64>; 2],
     tcp: Option<(nalgebra::Isometry3<f64>, f64, Instant)>,
     joints: Option<[f64; 6]>,
     gripper_m: Option<f64>,
@@ -105,6 +152,8 @@ struct Session<'a> {
     bus: &'a Bus,
     runner: Arc<Mutex<PolicyRunner>>,
     args: &'a ExecuteArgs,
+    /// The driver's limits (`--motion-config`).
+    motion: fiveshot_motion::MotionConfig,
     task: Option<&'a Task>,
     keys: &'a OperatorKeys,
 }
@@ -272,7 +321,8 @@ impl Session<'_> {
             now_s: 0.0,
             running: true,
             sent: 0,
-            motion: fiveshot_motion::MotionConfig::default(),
+            clamped: 0,
+            motion: self.motion.clone(),
             stroke_m: fiveshot_robot::GripperSpec::robotiq_2f85().stroke_m,
         }));
         let sender = tokio::spawn(stream_targets(stream.clone(), targets));
@@ -305,11 +355,12 @@ impl Session<'_> {
             if self.keys.take_end_rollout() {
                 break "operator key".to_owned();
             }
-            for s in or_stop!(joints.drain(), "bus") {
-                let mut q = [0.0; 6];
-                for (slot, v) in q.iter_mut().zip(&s.msg.position) {
-                    *slot = *v;
-                }
+            // By name: a joint state without an arm joint stops the rollout, never a 0.
+            let named: Result<Vec<_>, _> = or_stop!(joints.drain(), "bus")
+                .iter()
+                .map(|s| fiveshot_robot::joints_by_name(&s.msg.name, &s.msg.position))
+                .collect();
+            if let Some(q) = or_stop!(named, "joint_states").pop() {
                 latest.joints = Some(q);
             }
             for s in or_stop!(poses.drain(), "bus") {
@@ -324,6 +375,7 @@ impl Session<'_> {
             let wrist = or_stop!(cams[1].drain(), "bus").pop();
             for (slot, img) in [front, wrist].into_iter().enumerate() {
                 if let Some(img) = img {
+                    latest.newest_frame_s[slot] = Some(img.msg.header.stamp.to_secs_f64());
                     latest.frames[slot] = Some(img.msg);
                 }
             }
@@ -378,6 +430,9 @@ impl Session<'_> {
                 started = true;
             }
             let start = *start_s.get_or_insert(tcp_s);
+            if let Some(why) = camera_fault(&latest.newest_frame_s, now_s, now_s - start) {
+                break why;
+            }
             if now_s - start >= limit_s {
                 break format!("time limit {limit_s} s");
             }
@@ -470,7 +525,10 @@ impl Session<'_> {
         // Hold: the stream ends, an explicit stop goes out, then nothing more.
         lock(&stream)?.running = false;
         let targets = sender.await.context("the target stream panicked")??;
-        let sent = lock(&stream)?.sent;
+        let (sent, clamped) = {
+            let s = lock(&stream)?;
+            (s.sent, s.clamped)
+        };
         targets
             .put(&Target {
                 header: Header::at_secs(now_s, "base_link"),
@@ -495,6 +553,7 @@ impl Session<'_> {
             duration_s,
             policy_steps: steps,
             targets_sent: sent,
+            targets_clamped: clamped,
             targets_rejected: rejected,
             watchdog_stops,
             stopped_by,
@@ -515,7 +574,9 @@ struct Stream {
     now_s: f64,
     running: bool,
     sent: u64,
-    /// The driver's limits (its defaults: a driver with other limits still enforces its own).
+    /// Targets kept inside the workspace (`keep_in_workspace` moved them).
+    clamped: u64,
+    /// The driver's limits (`--motion-config`; the driver enforces its own regardless).
     motion: fiveshot_motion::MotionConfig,
     /// The gripper's stroke (both robots carry the 2F-85).
     stroke_m: f64,
@@ -552,10 +613,30 @@ async fn stream_targets(
                 break;
             }
             let now_s = s.now_s;
-            s.agg.target_at(now_s).map(|(pose, g)| {
-                let g = keep_in_gripper_range(g, s.stroke_m);
-                Target::tcp_pose(&keep_in_workspace(&pose, &s.motion), g, now_s, "policy")
-            })
+            match s.agg.target_at(now_s) {
+                Some((pose, g)) => {
+                    let g = keep_in_gripper_range(g, s.stroke_m);
+                    let kept = keep_in_workspace(&pose, &s.motion);
+                    let (asked, sent) = (pose.translation.vector, kept.translation.vector);
+                    // NaN stays NaN (and is refused by the driver): not a clamp.
+                    if (asked - sent).iter().any(|d| d.abs() > 1e-9) {
+                        if s.clamped == 0 {
+                            tracing::warn!(
+                                "policy target ({:.3}, {:.3}, {:.3}) m is outside the driver's workspace or below its floor: sent as ({:.3}, {:.3}, {:.3}) m (further clamps are counted in the rollout summary)",
+                                asked.x,
+                                asked.y,
+                                asked.z,
+                                sent.x,
+                                sent.y,
+                                sent.z
+                            );
+                        }
+                        s.clamped += 1;
+                    }
+                    Some(Target::tcp_pose(&kept, g, now_s, "policy"))
+                }
+                None => None,
+            }
         };
         if let Some(msg) = msg {
             targets.put(&msg).await?;
@@ -564,6 +645,29 @@ async fn stream_targets(
         }
     }
     Ok(targets)
+}
+
+/// Reads the driver's motion limits from a motion-layer file or from the `[motion]` table of
+/// a bridge config; errors name the file (and the field, where the value is invalid).
+pub fn load_motion_config(path: &Path) -> anyhow::Result<fiveshot_motion::MotionConfig> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading the motion config {}", path.display()))?;
+    let doc: toml::Table =
+        toml::from_str(&text).with_context(|| format!("{}: not TOML", path.display()))?;
+    let table = match doc.get("motion") {
+        Some(toml::Value::Table(motion)) => motion.clone(),
+        Some(_) => anyhow::bail!("{}: `motion` is not a table", path.display()),
+        None => doc,
+    };
+    let mut motion: fiveshot_motion::MotionConfig = table
+        .try_into()
+        .with_context(|| format!("{}: motion config", path.display()))?;
+    // The bridge config keeps the controller rate at its top level.
+    motion.controller_rate_hz = None;
+    motion
+        .validate()
+        .with_context(|| format!("{}: motion config", path.display()))?;
+    Ok(motion)
 }
 
 /// Clears a subscriber's queue (messages from before a reset are of the old scene).
@@ -617,6 +721,10 @@ pub fn run_with_keys(
     keys: &OperatorKeys,
 ) -> anyhow::Result<Vec<BusRollout>> {
     let registry = args.tasks.registry()?;
+    let motion = match &args.motion_config {
+        Some(path) => load_motion_config(path)?,
+        None => fiveshot_motion::MotionConfig::default(),
+    };
     let runner = PolicyRunner::load(&args.policy, None, args.seed)?;
     let task_id = args
         .task
@@ -654,6 +762,7 @@ pub fn run_with_keys(
             bus: &bus,
             runner: Arc::new(Mutex::new(runner)),
             args,
+            motion: motion.clone(),
             task,
             keys,
         };
@@ -662,13 +771,15 @@ pub fn run_with_keys(
             let seed = args.seed + i;
             let r = session.rollout(i as u32, seed, stop).await?;
             println!(
-                "rollout {i} (seed {seed}): {} after {:.1} s, {} policy steps ({:.1} Hz), inference p50 {:.1} ms, {} targets",
+                "rollout {i} (seed {seed}): {} after {:.1} s, {} policy steps ({:.1} Hz), inference p50 {:.1} ms, {} targets ({} clamped into the workspace, {} refused by the driver)",
                 r.stopped_by,
                 r.duration_s,
                 r.policy_steps,
                 r.control_rate_hz,
                 r.inference_ms_p50,
-                r.targets_sent
+                r.targets_sent,
+                r.targets_clamped,
+                r.targets_rejected
             );
             let interrupted = stop.load(Ordering::Relaxed) || keys.quit();
             out.push(r);
@@ -703,6 +814,25 @@ pub fn run_with_keys(
 mod tests {
     use super::*;
 
+    /// The shipped bridge configs and the motion layer's own file all give the driver's
+    /// limits; a bad value names the file.
+    #[test]
+    fn motion_limits_load_from_a_bridge_config_or_a_motion_file() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let motion = load_motion_config(&root.join("core/motion/config/motion.toml")).unwrap();
+        assert_eq!(motion, fiveshot_motion::MotionConfig::default());
+        let ur3 = load_motion_config(&root.join("drivers/ur3/config/ur3.toml")).unwrap();
+        assert_eq!(ur3.workspace.max_m[2], 0.75);
+        let dir = tempfile::tempdir().unwrap();
+        let bad = dir.path().join("bad.toml");
+        std::fs::write(&bad, "[motion]\nwatchdog_timeout_s = -1.0\n").unwrap();
+        let err = format!("{:#}", load_motion_config(&bad).unwrap_err());
+        assert!(
+            err.contains("bad.toml") && err.contains("watchdog"),
+            "{err}"
+        );
+    }
+
     #[test]
     fn enter_ends_the_rollout_once_and_q_the_session() {
         let keys = OperatorKeys::default();
@@ -716,5 +846,19 @@ mod tests {
             keys.take_end_rollout() && keys.quit(),
             "q ends rollout and session"
         );
+    }
+
+    #[test]
+    fn a_missing_stale_or_skewed_camera_is_a_named_stop() {
+        let frame = Some;
+        assert_eq!(camera_fault(&[frame(9.97), frame(9.98)], 10.0, 3.0), None);
+        // No frames yet: fine for a moment, then a stop naming the camera.
+        assert_eq!(camera_fault(&[None, None], 10.0, 0.1), None);
+        let why = camera_fault(&[frame(9.97), None], 10.0, 1.0).unwrap();
+        assert!(why.starts_with("camera wrist: no frame"), "{why}");
+        let why = camera_fault(&[frame(9.2), frame(9.98)], 10.0, 3.0).unwrap();
+        assert!(why.starts_with("camera front: stale"), "{why}");
+        let why = camera_fault(&[frame(9.98), frame(12.0)], 10.0, 3.0).unwrap();
+        assert!(why.contains("clock skew"), "{why}");
     }
 }

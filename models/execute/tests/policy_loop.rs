@@ -172,6 +172,7 @@ fn execute_drives_the_simulator_over_the_bus_and_records() {
         aggregation: 0.01,
         record: Some(rollouts_dir.clone()),
         no_keys: true,
+        motion_config: None,
         tasks: Default::default(),
     };
     let bus = BusArgs::loopback("exec_test", None, &[port]);

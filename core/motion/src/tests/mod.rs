@@ -85,9 +85,21 @@ pub(crate) fn assert_kinematic_limits(log: &[Setpoint], mc: &MotionController, s
     let dt_s = mc.dt_s();
     let tol = 1e-6;
     for (k, s) in log.iter().enumerate() {
+        // A stop may be a fault stop, which brakes with the stronger fault-stop limits.
+        let stopping = s.state == crate::MotionState::Stopping
+            || (k > 0 && log[k - 1].state == crate::MotionState::Stopping);
         for i in 0..6 {
             let v_max = desc.joints[i].max_velocity_rad_s * scaling;
-            let a_max = cfg.max_acceleration_rad_s2[i] * scaling;
+            let a_max = if stopping {
+                cfg.fault_stop_acceleration_rad_s2[i].max(cfg.max_acceleration_rad_s2[i])
+            } else {
+                cfg.max_acceleration_rad_s2[i] * scaling
+            };
+            let j_max = if stopping {
+                cfg.fault_stop_jerk_rad_s3[i].max(cfg.max_jerk_rad_s3[i])
+            } else {
+                cfg.max_jerk_rad_s3[i]
+            };
             assert!(
                 s.velocity_rad_s[i].abs() <= v_max + tol,
                 "cycle {k} joint {i} v {s:?}"
@@ -100,14 +112,15 @@ pub(crate) fn assert_kinematic_limits(log: &[Setpoint], mc: &MotionController, s
                 let prev = &log[k - 1];
                 let jerk = (s.acceleration_rad_s2[i] - prev.acceleration_rad_s2[i]) / dt_s;
                 assert!(
-                    jerk.abs() <= cfg.max_jerk_rad_s3[i] * (1.0 + 1e-6) + tol,
+                    jerk.abs() <= j_max * (1.0 + 1e-6) + tol,
                     "cycle {k} joint {i} jerk {jerk}"
                 );
-                // Positions and velocities are consistent (no jumps).
+                // Positions and velocities are consistent (no jumps): under constant jerk `j`
+                // the trapezoid rule is off by exactly j dt^3 / 12.
                 let mean_v = 0.5 * (s.velocity_rad_s[i] + prev.velocity_rad_s[i]);
                 let dp = s.position_rad[i] - prev.position_rad[i];
                 assert!(
-                    (dp - mean_v * dt_s).abs() < 1e-3 * dt_s + 1e-9,
+                    (dp - mean_v * dt_s).abs() < 1e-3 * dt_s + j_max * dt_s.powi(3) / 12.0 + 1e-9,
                     "cycle {k} joint {i} jump"
                 );
             }

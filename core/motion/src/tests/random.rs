@@ -141,13 +141,6 @@ fn random_run(seed: u64) -> (Vec<Setpoint>, Vec<crate::MotionEvent>, usize, usiz
         }
         let s = sim.step();
         assert_inside_limits(&s, &sim.mc);
-        assert!(
-            sim.mc
-                .last_planner_input()
-                .intermediate_positions
-                .is_empty(),
-            "an intermediate waypoint reached the planner"
-        );
         events.extend(sim.mc.drain_events());
     }
     (sim.log, events, accepted, refused)

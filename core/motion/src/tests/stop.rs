@@ -119,6 +119,90 @@ fn watchdog_stops_holds_and_a_fresh_target_resumes() {
     assert_kinematic_limits(&sim.log, &sim.mc, 1.0);
 }
 
+/// A watchdog stop from full speed: a 50 Hz joint stream dies while the base turns at
+/// ~3.1 rad/s. The fault-stop limits bring the arm to rest within 0.5 s of the last target
+/// (the normal motion limits took 1.25 s and about 2 rad of base rotation).
+#[test]
+fn a_watchdog_stop_from_full_speed_is_at_rest_within_half_a_second() {
+    for model in [RobotModel::Ur3, RobotModel::Ur3e] {
+        let mut sim = Sim::new(controller_with(model, MotionConfig::default()));
+        let mut far = HOME;
+        far[0] = 6.0;
+        sim.stream(Command::Joints(far), 1.5, 0.02);
+        let moving = sim.last();
+        let v_max = sim.mc.description().joints[0].max_velocity_rad_s;
+        assert!(
+            moving.velocity_rad_s[0] > 0.95 * v_max,
+            "{model:?}: base at {} rad/s",
+            moving.velocity_rad_s[0]
+        );
+        let (last_s, q_last) = (sim.last_accepted_s, moving.position_rad[0]);
+        while sim.step().state != MotionState::Holding {
+            assert!(sim.now_s - last_s < 5.0, "never came to rest");
+        }
+        let to_rest_s = sim.now_s - last_s;
+        let travel_rad = sim.last().position_rad[0] - q_last;
+        assert!(
+            to_rest_s <= 0.5,
+            "{model:?}: at rest {to_rest_s:.3} s after the last target (travel {travel_rad:.3} rad)"
+        );
+        assert!(travel_rad < 0.75, "{model:?}: {travel_rad:.3} rad to rest");
+        assert!(
+            sim.kinds().iter().any(|k| matches!(
+                k,
+                MotionEventKind::StopStarted(StopCause::Violation(
+                    SafetyViolation::WatchdogExpired { .. }
+                ))
+            )),
+            "{model:?}: not a watchdog stop"
+        );
+        assert_kinematic_limits(&sim.log, &sim.mc, 1.0);
+    }
+}
+
+/// A fault stop runs to rest: a target that arrives while it brakes is refused (it would
+/// carry the fault-stop deceleration into a trajectory under the motion limits), one after it
+/// holds is followed again.
+#[test]
+fn targets_during_a_fault_stop_are_refused_until_it_holds() {
+    let mut sim = Sim::new(controller());
+    let mut far = HOME;
+    far[0] = 6.0;
+    sim.stream(Command::Joints(far), 1.0, 0.02);
+    while sim.step().state != MotionState::Stopping {}
+    assert_eq!(
+        sim.set(Command::Joints(far)),
+        Err(SafetyViolation::FaultStopping)
+    );
+    // A stop is still accepted (it changes nothing).
+    sim.set(Command::Stop).expect("stop during a fault stop");
+    while sim.step().state != MotionState::Holding {}
+    sim.set(Command::Joints(far))
+        .expect("followed again once holding");
+    sim.step();
+    assert_eq!(sim.last().state, MotionState::Tracking);
+    assert!(sim.kinds().contains(&MotionEventKind::TargetRejected(
+        SafetyViolation::FaultStopping
+    )));
+    assert_kinematic_limits(&sim.log, &sim.mc, 1.0);
+}
+
+/// A commanded stop (the operator's deadman) keeps the gentler motion limits.
+#[test]
+fn a_commanded_stop_brakes_with_the_motion_limits() {
+    let mut sim = Sim::new(controller());
+    let mut far = HOME;
+    far[0] = 6.0;
+    sim.stream(Command::Joints(far), 1.5, 0.02);
+    sim.set(Command::Stop).expect("stop");
+    let a_max = sim.mc.config().max_acceleration_rad_s2[0];
+    let start = sim.log.len();
+    while sim.step().state == MotionState::Stopping {}
+    for s in &sim.log[start..] {
+        assert!(s.acceleration_rad_s2[0].abs() <= a_max + 1e-6, "{s:?}");
+    }
+}
+
 #[test]
 fn stop_while_holding_is_quiet_and_sets_the_gripper() {
     let mut sim = Sim::new(controller());
