@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use fiveshot_bus::{Bus, BusArgs, Camera, Subscriber, topics};
 use fiveshot_integration::free_port;
+use fiveshot_integration::stuck_peer::StuckPeer;
 use fiveshot_msgs::Message;
 use fiveshot_msgs::sensor_msgs::{Image, JointState};
 use fiveshot_msgs::std_msgs::Header;
@@ -151,6 +152,142 @@ async fn joint_states_and_two_cameras_stream_without_loss() {
     reader.close().await.unwrap();
 }
 
+/// A peer subscribed to everything that never reads (a hung viewer, a Python script paused in
+/// a debugger) must not stall the publisher or starve the other readers: driver streams drop
+/// at a congested link instead of blocking every put (`Topic` congestion control). The
+/// healthy reader still gets every message, on time.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stuck_subscriber_does_not_stall_the_publisher_or_other_readers() {
+    let robot = "stuck_test";
+    let port = free_port();
+    let driver = BusArgs::loopback(robot, Some(port), &[])
+        .open()
+        .await
+        .unwrap();
+    let reader = BusArgs::loopback(robot, None, &[port])
+        .open()
+        .await
+        .unwrap();
+    // Holds one sample and then blocks its session's receive path, as a full Python queue does.
+    let stuck = StuckPeer::spawn(port, &format!("fiveshot/{robot}/**"));
+
+    let js_sub = reader.subscriber(&topics::joint_states()).await.unwrap();
+    let front_sub = reader
+        .subscriber(&topics::image(Camera::Front))
+        .await
+        .unwrap();
+    let js_pub = driver.publisher(&topics::joint_states()).await.unwrap();
+    let front_pub = driver
+        .publisher(&topics::image(Camera::Front))
+        .await
+        .unwrap();
+    let wrist_pub = driver
+        .publisher(&topics::image(Camera::Wrist))
+        .await
+        .unwrap();
+    assert!(
+        js_pub
+            .wait_for_subscribers(Duration::from_secs(5))
+            .await
+            .unwrap()
+            && front_pub
+                .wait_for_subscribers(Duration::from_secs(5))
+                .await
+                .unwrap()
+    );
+    // Both readers' subscriptions have reached the driver.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+
+    let arrivals = |sub: Subscriber<JointState>| async move {
+        let mut out = Vec::new();
+        while let Ok(Some(r)) = tokio::time::timeout(Duration::from_secs(10), sub.recv()).await {
+            out.push((
+                std::time::Instant::now(),
+                r.msg.header.stamp.to_nanos() as u64,
+            ));
+            if out.len() as u64 == TICKS {
+                break;
+            }
+        }
+        out
+    };
+    let js_task = tokio::spawn(arrivals(js_sub));
+    let frames = TICKS.div_ceil(FRAME_EVERY);
+    let front_task = tokio::spawn(collect(front_sub, frames, |m: &Image| {
+        m.header.stamp.to_nanos() as u64
+    }));
+
+    let started = std::time::Instant::now();
+    let mut slowest_put = Duration::ZERO;
+    let mut interval = tokio::time::interval(Duration::from_micros(1_000_000 / JOINT_RATE_HZ));
+    interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
+    for tick in 0..TICKS {
+        interval.tick().await;
+        let put_start = std::time::Instant::now();
+        let js = JointState {
+            header: Header::new(tick as i64, "base_link"),
+            position: vec![tick as f64; 6],
+            ..JointState::default()
+        };
+        js_pub.put(&js).await.unwrap();
+        if tick % FRAME_EVERY == 0 {
+            let seq = tick / FRAME_EVERY;
+            front_pub.put(&frame(seq, Camera::Front)).await.unwrap();
+            wrist_pub.put(&frame(seq, Camera::Wrist)).await.unwrap();
+        }
+        slowest_put = slowest_put.max(put_start.elapsed());
+    }
+    let took = started.elapsed();
+
+    let js = js_task.await.unwrap();
+    let front = front_task.await.unwrap();
+    // The stuck peer was connected and received (then stopped reading).
+    assert!(
+        stuck.received(),
+        "the stuck peer never received anything: the test proves nothing"
+    );
+    let worst_gap = js
+        .windows(2)
+        .map(|w| w[1].0 - w[0].0)
+        .max()
+        .unwrap_or_default();
+    println!(
+        "with a stuck peer: {TICKS} ticks published in {took:?} (slowest tick {slowest_put:?}); \
+         healthy reader: {} joint states (largest gap {worst_gap:?}), {} of {frames} frames",
+        js.len(),
+        front.len()
+    );
+    assert_eq!(
+        js.len() as u64,
+        TICKS,
+        "the healthy reader lost joint states"
+    );
+    assert!(
+        js.iter().enumerate().all(|(i, (_, seq))| *seq == i as u64),
+        "joint states out of order"
+    );
+    assert_eq!(front.len() as u64, frames, "the healthy reader lost frames");
+    assert!(
+        took < Duration::from_secs(SECONDS) + Duration::from_millis(500),
+        "the publisher stalled: {took:?} for {SECONDS} s of data (slowest tick {slowest_put:?})"
+    );
+    assert!(
+        worst_gap < Duration::from_millis(250),
+        "the healthy reader starved for {worst_gap:?}"
+    );
+    drop(stuck);
+    for bus in [reader, driver] {
+        bus.close().await.unwrap();
+    }
+}
+
+/// The entry point of [`StuckPeer`]'s process (does nothing when run as a test).
+#[test]
+#[ignore = "run by StuckPeer::spawn"]
+fn stuck_peer_process() {
+    StuckPeer::main();
+}
+
 /// A malformed payload on a typed key is reported with the key and type; the subscriber keeps
 /// delivering the next good message.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -188,11 +325,11 @@ async fn malformed_payload_names_key_and_type_and_subscription_survives() {
 }
 
 /// With no endpoints, the first session becomes the loopback hub on 7447 and the second
-/// connects to it. Runs only where 7447 is free (skips, saying so, otherwise).
+/// connects to it. Runs only where 7447 is free (elsewhere skips, saying so; fails under CI).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn default_flags_meet_on_the_loopback_hub() {
     if std::net::TcpListener::bind("127.0.0.1:7447").is_err() {
-        eprintln!("127.0.0.1:7447 is in use; skipping the default-hub test");
+        prerequisite_missing("127.0.0.1:7447 is in use (the default-hub test needs it)");
         return;
     }
     let args = BusArgs {
@@ -277,4 +414,14 @@ async fn control_requests_are_answered_refused_or_time_out() {
     assert!(err.to_string().contains("0.3 s"), "{err}");
     client.close().await.unwrap();
     server.close().await.unwrap();
+}
+
+/// A prerequisite of a test is missing: under CI (`CI` set, as `.ci/run` does) that is a
+/// failure, so a test cannot pass untested; elsewhere the test is skipped, saying so.
+fn prerequisite_missing(what: &str) {
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "{what}: CI must run this test"
+    );
+    eprintln!("{what}; skipped");
 }

@@ -1,4 +1,5 @@
-//! Helpers shared by the cross-crate tests in this folder (real zenoh sessions on loopback).
+//! Helpers shared by the cross-crate tests in this folder and the drivers' bus tests (real
+//! zenoh sessions on loopback).
 
 use std::net::TcpListener;
 
@@ -8,6 +9,130 @@ pub fn free_port() -> u16 {
         .and_then(|l| l.local_addr())
         .map(|a| a.port())
         .unwrap_or(0)
+}
+
+/// A zenoh peer in a process of its own that subscribes to a key expression and stops reading
+/// after its first sample, as a hung viewer or a Python script paused in a debugger does: its
+/// receive path blocks, so the link to it fills up. A separate process because zenoh's
+/// receive threads are shared by every session of a process: a blocked one in the test's own
+/// process would stall the sessions under test too, which no real deployment does.
+///
+/// The test binary must contain the entry point, an ignored test named
+/// [`StuckPeer::ENTRY`] that calls [`StuckPeer::main`]; [`StuckPeer::spawn`] runs this binary
+/// again with only that test.
+// A test helper: failing to start the peer fails the test; the child talks over stdout.
+#[allow(clippy::expect_used, clippy::print_stdout)]
+pub mod stuck_peer {
+    use std::io::{BufRead, BufReader};
+    use std::process::{Child, Command, Stdio};
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::time::{Duration, Instant};
+
+    const ENV: &str = "FIVESHOT_STUCK_PEER";
+
+    /// The child process; killed on drop.
+    #[derive(Debug)]
+    pub struct StuckPeer {
+        child: Child,
+        received: Arc<AtomicBool>,
+    }
+
+    impl StuckPeer {
+        /// The name of the entry-point test in the test binary.
+        pub const ENTRY: &'static str = "stuck_peer_process";
+
+        /// Starts the peer: it connects to `tcp/127.0.0.1:port`, subscribes to `key` and
+        /// blocks on its first sample. Returns once it is subscribed.
+        pub fn spawn(port: u16, key: &str) -> Self {
+            let exe = std::env::current_exe().expect("the test binary");
+            let mut child = Command::new(exe)
+                .args(["--exact", Self::ENTRY, "--ignored", "--nocapture"])
+                .env(ENV, format!("{port} {key}"))
+                .stdout(Stdio::piped())
+                .stderr(Stdio::null())
+                .spawn()
+                .expect("start the stuck peer");
+            let stdout = child.stdout.take().expect("piped stdout");
+            let (subscribed, received) = (
+                Arc::new(AtomicBool::new(false)),
+                Arc::new(AtomicBool::new(false)),
+            );
+            {
+                let (subscribed, received) = (subscribed.clone(), received.clone());
+                std::thread::spawn(move || {
+                    for line in BufReader::new(stdout).lines() {
+                        match line.as_deref() {
+                            Ok("stuck-peer: subscribed") => {
+                                subscribed.store(true, Ordering::Relaxed);
+                            }
+                            Ok("stuck-peer: received") => {
+                                received.store(true, Ordering::Relaxed);
+                            }
+                            Ok(_) => {}
+                            Err(_) => break,
+                        }
+                    }
+                });
+            }
+            let deadline = Instant::now() + Duration::from_secs(20);
+            while !subscribed.load(Ordering::Relaxed) {
+                assert!(
+                    Instant::now() < deadline,
+                    "the stuck peer did not subscribe"
+                );
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            Self { child, received }
+        }
+
+        /// Whether it got a sample (and so is blocked): proof that the test had a stuck peer.
+        pub fn received(&self) -> bool {
+            self.received.load(Ordering::Relaxed)
+        }
+
+        /// The entry point: does nothing unless [`StuckPeer::spawn`] started this process.
+        pub fn main() {
+            let Ok(spec) = std::env::var(ENV) else {
+                return;
+            };
+            let (port, key) = spec.split_once(' ').expect("PORT KEY");
+            let runtime = tokio::runtime::Runtime::new().expect("tokio");
+            runtime.block_on(async {
+                let mut config = zenoh::Config::default();
+                for (k, v) in [
+                    ("mode", "\"peer\"".to_owned()),
+                    ("scouting/multicast/enabled", "false".to_owned()),
+                    ("listen/endpoints", "[]".to_owned()),
+                    ("connect/endpoints", format!("[\"tcp/127.0.0.1:{port}\"]")),
+                ] {
+                    config.insert_json5(k, &v).expect("zenoh config");
+                }
+                let session = zenoh::open(config).await.expect("open the stuck peer");
+                let _subscriber = session
+                    .declare_subscriber(key)
+                    .callback(|_sample| {
+                        println!("stuck-peer: received");
+                        // Never returns: this session's receive path is blocked for good.
+                        loop {
+                            std::thread::sleep(Duration::from_secs(3600));
+                        }
+                    })
+                    .await
+                    .expect("subscribe");
+                println!("stuck-peer: subscribed");
+                // Until the test kills it (or a minute, should it not).
+                tokio::time::sleep(Duration::from_secs(60)).await;
+            });
+        }
+    }
+
+    impl Drop for StuckPeer {
+        fn drop(&mut self) {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
 }
 
 /// Benchmark reports: each bench owns one section of docs/BENCHMARKS.md, between

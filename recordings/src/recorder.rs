@@ -4,8 +4,10 @@
 //! Threads: one per topic receives from its zenoh subscriber, stamps the receive time (the MCAP
 //! log time) and, for cameras stored compressed, encodes the frame, so the two cameras compress
 //! in parallel; all of them feed one bounded channel read by the writer loop, which owns the
-//! episode file. The channel and the subscribers' FIFOs are bounded and the publishers block on
-//! congestion, so a slow disk back-pressures the driver instead of dropping messages.
+//! episode file. The channel and the subscribers' FIFOs are bounded; when they stay full (a disk
+//! too slow for the streams) the driver's streams drop at this recorder's link instead of
+//! stalling the driver (`Topic::congestion`), and the loss shows as gaps in the episode's sync
+//! report. Episode events are never dropped.
 
 use std::collections::{HashMap, VecDeque};
 use std::io::{BufRead, IsTerminal};

@@ -58,6 +58,11 @@ pub struct BusArgs {
     /// Turn on zenoh multicast scouting (off by default so nothing leaves loopback).
     #[arg(long)]
     pub scouting: bool,
+    /// Allow endpoints reachable from other machines without TLS and authentication (a
+    /// trusted, isolated lab network only: anyone on it could move the arm). Without it such an
+    /// endpoint is refused; docs/BUS.md has the secure configuration.
+    #[arg(long)]
+    pub insecure_network: bool,
 }
 
 impl Default for BusArgs {
@@ -69,6 +74,7 @@ impl Default for BusArgs {
             listen: Vec::new(),
             zenoh_config: None,
             scouting: false,
+            insecure_network: false,
         }
     }
 }
@@ -146,7 +152,53 @@ impl BusArgs {
         if !connect.is_empty() {
             set(&mut config, "connect/endpoints", json_list(connect))?;
         }
+        if self.zenoh_config.is_some() {
+            // A file brings zenoh's own defaults back for whatever it leaves out: multicast
+            // scouting on, and for a peer a plain TCP listener on every interface.
+            // `null` is zenoh's "mode-dependent default": on for peers and routers.
+            if !self.scouting && get_json(&config, "scouting/multicast/enabled") != "false" {
+                tracing::warn!(
+                    "bus: {}: multicast scouting is on (zenoh's default when a file leaves it out); \
+                     turned off, pass --scouting to keep it",
+                    self.config_name()
+                );
+                set(&mut config, "scouting/multicast/enabled", "false".into())?;
+            }
+            let zenoh_default = get_json(&zenoh::Config::default(), "listen/endpoints");
+            // Clients do not listen.
+            let client = get_json(&config, "mode").contains("client");
+            if !client
+                && listen.is_empty()
+                && get_json(&config, "listen/endpoints") == zenoh_default
+            {
+                tracing::info!(
+                    "bus: {} names no listen endpoints: listening on loopback, not on zenoh's \
+                     default of every interface (name them, or `[]` for none)",
+                    self.config_name()
+                );
+                set(
+                    &mut config,
+                    "listen/endpoints",
+                    json_list(&[LOOPBACK_EPHEMERAL.to_owned()]),
+                )?;
+            }
+        }
+        for (key, value) in CONGESTION_TUNING {
+            // Ours where the file leaves zenoh's default.
+            if get_json(&config, key) == get_json(&zenoh::Config::default(), key) {
+                set(&mut config, key, (*value).to_owned())?;
+            }
+        }
+        if !self.insecure_network {
+            check_exposure(&config).map_err(err)?;
+        }
         Ok(config)
+    }
+
+    fn config_name(&self) -> String {
+        self.zenoh_config
+            .as_ref()
+            .map_or_else(|| "flags".to_owned(), |p| p.display().to_string())
     }
 
     /// Opens the session. With no endpoints configured, becomes the loopback hub on
@@ -185,6 +237,96 @@ impl BusArgs {
             }
         }
     }
+}
+
+/// Send-queue settings for streams that drop at a congested link (`Topic::congestion`): a
+/// droppable sample waits up to 10 ms for a free batch (zenoh's default, 1 ms, dropped
+/// joint states on a healthy loopback reader while two 640 x 480 frames went out on a busy
+/// 2-core machine: 2 of 1,500), and the small-message queues hold 16 batches instead of 2. A
+/// link that stays full is marked congested after the first drop and later samples to it drop
+/// at once, so a stuck reader costs a publisher one wait per priority, not one per sample.
+const CONGESTION_TUNING: &[(&str, &str)] = &[
+    (
+        "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+        "10000",
+    ),
+    ("transport/link/tx/queue/size/real_time", "16"),
+    ("transport/link/tx/queue/size/interactive_high", "16"),
+    ("transport/link/tx/queue/size/interactive_low", "16"),
+    ("transport/link/tx/queue/size/data_high", "8"),
+];
+
+fn get_json(config: &zenoh::Config, key: &str) -> String {
+    config.get_json(key).unwrap_or_default()
+}
+
+/// The endpoints of `key` (listen or connect) that the session's mode uses (zenoh keeps a
+/// per-mode default: `{ router: [...], peer: [...], client: [...] }`).
+fn endpoints(config: &zenoh::Config, key: &str) -> Vec<String> {
+    let value: serde_json::Value = serde_json::from_str(&get_json(config, key)).unwrap_or_default();
+    let mode = get_json(config, "mode");
+    let mode = match mode.trim_matches('"') {
+        "" | "null" => "peer",
+        m => m,
+    };
+    let value = match value {
+        serde_json::Value::Object(mut per_mode) => per_mode
+            .remove(mode)
+            .unwrap_or(serde_json::Value::Array(Vec::new())),
+        other => other,
+    };
+    value
+        .as_array()
+        .into_iter()
+        .flatten()
+        .filter_map(|e| e.as_str().map(str::to_owned))
+        .collect()
+}
+
+/// Whether an endpoint's address is this machine only (`127.0.0.0/8`, `::1`, `localhost`).
+pub fn is_loopback_endpoint(endpoint: &str) -> bool {
+    let address = endpoint.split_once('/').map_or(endpoint, |(_, a)| a);
+    let address = address.split(['?', '#']).next().unwrap_or(address);
+    let host = match address.rsplit_once(':') {
+        Some((host, _port)) => host,
+        None => address,
+    };
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    host == "localhost"
+        || host
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback())
+}
+
+/// Refuses a configuration that exposes the bus beyond this machine without TLS and
+/// authentication: any other machine on the network could then publish targets.
+fn check_exposure(config: &zenoh::Config) -> Result<(), String> {
+    let authenticated = !get_json(config, "transport/auth/usrpwd/user")
+        .trim_matches('"')
+        .is_empty()
+        && get_json(config, "transport/auth/usrpwd/user") != "null";
+    for key in ["listen/endpoints", "connect/endpoints"] {
+        for endpoint in endpoints(config, key) {
+            if is_loopback_endpoint(&endpoint) || endpoint.starts_with("unixsock-stream/") {
+                continue;
+            }
+            let encrypted = endpoint.starts_with("tls/") || endpoint.starts_with("quic/");
+            if !encrypted || !authenticated {
+                return Err(format!(
+                    "{key}: {endpoint} is reachable from other machines {}: use tls/ endpoints \
+                     with user/password authentication and an access-control list (docs/BUS.md, \
+                     \"the secure configuration\"), or pass --insecure-network on a trusted, \
+                     isolated lab network",
+                    if encrypted {
+                        "without authentication"
+                    } else {
+                        "without TLS and authentication"
+                    }
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 fn json_string(s: &str) -> String {
@@ -228,6 +370,74 @@ mod tests {
         assert_eq!(json["mode"], "client");
         assert_eq!(json["scouting"]["multicast"]["enabled"], true);
         assert_eq!(json["connect"]["endpoints"][0], "tcp/127.0.0.1:9000");
+    }
+
+    #[test]
+    fn plain_endpoints_off_loopback_are_refused() {
+        for endpoint in [
+            "tcp/0.0.0.0:7447",
+            "tcp/[::]:7447",
+            "tcp/10.0.0.5:7447",
+            "tls/robot-pc.lab:7447",
+        ] {
+            let args = BusArgs {
+                connect: vec![endpoint.into()],
+                ..BusArgs::default()
+            };
+            let err = args
+                .zenoh_config_with(&[], &args.connect)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                err.contains(endpoint) && err.contains("--insecure-network"),
+                "{err}"
+            );
+            let allowed = BusArgs {
+                insecure_network: true,
+                ..args
+            };
+            allowed
+                .zenoh_config_with(&[], &allowed.connect)
+                .expect("allowed with --insecure-network");
+        }
+        for endpoint in ["tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tcp/localhost:7447"] {
+            BusArgs::default()
+                .zenoh_config_with(&[endpoint.into()], &[])
+                .unwrap_or_else(|e| panic!("{endpoint}: {e}"));
+        }
+    }
+
+    #[test]
+    fn a_config_file_does_not_bring_zenoh_defaults_back() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("minimal.json5");
+        std::fs::write(&file, "{ mode: \"peer\" }").unwrap();
+        let args = BusArgs {
+            zenoh_config: Some(file.clone()),
+            ..BusArgs::default()
+        };
+        let config = args.zenoh_config_with(&[], &[]).unwrap();
+        let json = serde_json::to_value(&config).unwrap();
+        // Not zenoh's multicast scouting and `tcp/[::]:0`: off, and loopback.
+        assert_eq!(json["scouting"]["multicast"]["enabled"], false);
+        assert!(
+            endpoints(&config, "listen/endpoints")
+                .iter()
+                .all(|e| is_loopback_endpoint(e)),
+            "{:?}",
+            endpoints(&config, "listen/endpoints")
+        );
+        // A file that listens on every interface in plain TCP is refused.
+        std::fs::write(
+            &file,
+            "{ mode: \"peer\", listen: { endpoints: [\"tcp/0.0.0.0:7447\"] } }",
+        )
+        .unwrap();
+        let err = args.zenoh_config_with(&[], &[]).unwrap_err().to_string();
+        assert!(
+            err.contains("tcp/0.0.0.0:7447") && err.contains("minimal.json5"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -111,6 +111,17 @@ impl Bus {
         Subscriber::declare(&self.session, self.key(topic), topic.queue_depth()).await
     }
 
+    /// A latest-wins subscriber to `topic` (a driver's command intake): at most `capacity`
+    /// samples wait, a newer one drops the oldest, and the network never waits for it.
+    /// Recorders and other readers that must see every message use [`Bus::subscriber`].
+    pub async fn latest_subscriber<M: fiveshot_msgs::Message>(
+        &self,
+        topic: &Topic<M>,
+        capacity: usize,
+    ) -> Result<Subscriber<M>, BusError> {
+        Subscriber::declare_latest(&self.session, self.key(topic), capacity).await
+    }
+
     /// Closes the session, flushing what is queued.
     pub async fn close(self) -> Result<(), BusError> {
         self.session.close().await.map_err(|e| BusError::Zenoh {

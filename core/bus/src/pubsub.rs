@@ -5,8 +5,8 @@ use std::time::Duration;
 
 use fiveshot_msgs::Message;
 use zenoh::Wait;
-use zenoh::handlers::{FifoChannel, FifoChannelHandler};
-use zenoh::qos::{CongestionControl, Reliability};
+use zenoh::handlers::{FifoChannel, FifoChannelHandler, RingChannel, RingChannelHandler};
+use zenoh::qos::Reliability;
 use zenoh::sample::Sample;
 
 use crate::{BusError, Topic};
@@ -25,13 +25,13 @@ impl<M: Message> Publisher<M> {
         key: String,
         topic: &Topic<M>,
     ) -> Result<Self, BusError> {
-        // Reliable and blocking on congestion: recorders must see every message, and on
-        // loopback a blocked put means a reader is seriously behind. Readers that only want the
-        // latest value (live viewers) bound their own queues.
+        // Reliable (ordered, retransmitted); on congestion the topic's choice: streams drop
+        // at a link that stays full (a stuck reader loses samples, nobody else waits), episode
+        // markers wait.
         let inner = session
             .declare_publisher(key.clone())
             .reliability(Reliability::Reliable)
-            .congestion_control(CongestionControl::Block)
+            .congestion_control(topic.congestion())
             .priority(topic.priority())
             .express(topic.express())
             .await
@@ -114,13 +114,47 @@ pub struct Received<M> {
     pub cdr: Vec<u8>,
 }
 
-/// Receives `M` from one key expression (or a wildcard) through a bounded FIFO queue.
+/// Receives `M` from one key expression (or a wildcard) through a bounded queue: a FIFO that
+/// back-pressures the publisher when full (recorders: every message counts), or a latest-wins
+/// ring that drops its oldest sample instead ([`Subscriber::declare_latest`]: a driver's
+/// command intake, where a backlog is worth nothing and must never delay the control loop).
 #[derive(Debug)]
 pub struct Subscriber<M> {
     key: String,
-    inner: zenoh::pubsub::Subscriber<FifoChannelHandler<Sample>>,
+    inner: Queue,
     decode_errors: std::sync::atomic::AtomicU64,
     _message: PhantomData<fn() -> M>,
+}
+
+#[derive(Debug)]
+enum Queue {
+    Fifo(zenoh::pubsub::Subscriber<FifoChannelHandler<Sample>>),
+    Ring(zenoh::pubsub::Subscriber<RingChannelHandler<Sample>>),
+}
+
+impl Queue {
+    fn try_recv(&self) -> Result<Option<Sample>, ()> {
+        match self {
+            Queue::Fifo(s) => s.try_recv().map_err(|_| ()),
+            Queue::Ring(s) => s.try_recv().map_err(|_| ()),
+        }
+    }
+
+    async fn recv_async(&self) -> Result<Sample, ()> {
+        match self {
+            Queue::Fifo(s) => s.recv_async().await.map_err(|_| ()),
+            Queue::Ring(s) => s.recv_async().await.map_err(|_| ()),
+        }
+    }
+
+    fn recv_deadline(&self, deadline: std::time::Instant) -> Result<Option<Sample>, ()> {
+        match self {
+            Queue::Fifo(s) => s.recv_deadline(deadline).map_err(|_| ()),
+            Queue::Ring(s) => s
+                .recv_timeout(deadline.saturating_duration_since(std::time::Instant::now()))
+                .map_err(|_| ()),
+        }
+    }
 }
 
 impl<M: Message> Subscriber<M> {
@@ -137,12 +171,34 @@ impl<M: Message> Subscriber<M> {
                 key: key.clone(),
                 reason: e.to_string(),
             })?;
-        Ok(Self {
+        Ok(Self::with_queue(key, Queue::Fifo(inner)))
+    }
+
+    /// A latest-wins subscription: at most `capacity` samples wait; a new one beyond that
+    /// drops the oldest, so the network never waits for this reader.
+    pub(crate) async fn declare_latest(
+        session: &zenoh::Session,
+        key: String,
+        capacity: usize,
+    ) -> Result<Self, BusError> {
+        let inner = session
+            .declare_subscriber(key.clone())
+            .with(RingChannel::new(capacity.max(1)))
+            .await
+            .map_err(|e| BusError::Zenoh {
+                key: key.clone(),
+                reason: e.to_string(),
+            })?;
+        Ok(Self::with_queue(key, Queue::Ring(inner)))
+    }
+
+    fn with_queue(key: String, inner: Queue) -> Self {
+        Self {
             key,
             inner,
             decode_errors: std::sync::atomic::AtomicU64::new(0),
             _message: PhantomData,
-        })
+        }
     }
 
     /// The key expression subscribed to.
@@ -150,9 +206,13 @@ impl<M: Message> Subscriber<M> {
         &self.key
     }
 
-    /// Samples received and waiting in the queue (a recorder drains to 0 before closing).
+    /// Samples received and waiting in the queue (a recorder drains to 0 before closing); a
+    /// latest-wins queue does not tell and says 0.
     pub fn queued(&self) -> usize {
-        self.inner.len()
+        match &self.inner {
+            Queue::Fifo(s) => s.len(),
+            Queue::Ring(_) => 0,
+        }
     }
 
     /// Payloads that did not decode so far (each was logged and skipped).
@@ -180,7 +240,7 @@ impl<M: Message> Subscriber<M> {
             .inner
             .recv_async()
             .await
-            .map_err(|_| BusError::Closed {
+            .map_err(|()| BusError::Closed {
                 key: self.key.clone(),
             })?;
         Ok(Self::decode_sample(&sample))
@@ -205,7 +265,7 @@ impl<M: Message> Subscriber<M> {
             let sample = self
                 .inner
                 .recv_deadline(deadline)
-                .map_err(|_| BusError::Closed {
+                .map_err(|()| BusError::Closed {
                     key: self.key.clone(),
                 })?;
             match sample {
@@ -218,23 +278,35 @@ impl<M: Message> Subscriber<M> {
         }
     }
 
-    /// Everything queued now, without waiting (control loops drain targets once per cycle).
+    /// Everything queued now, without waiting.
     pub fn drain(&self) -> Result<Vec<Received<M>>, BusError> {
+        self.drain_at_most(usize::MAX)
+    }
+
+    /// At most `max` queued messages, oldest first, without waiting: a control loop's bounded
+    /// intake per cycle (what is left waits for the next cycle, or, in a latest-wins queue,
+    /// is overwritten by newer samples).
+    pub fn drain_at_most(&self, max: usize) -> Result<Vec<Received<M>>, BusError> {
         let mut out = Vec::new();
-        loop {
+        let mut taken = 0;
+        while taken < max {
             match self.inner.try_recv() {
-                Ok(Some(sample)) => match Self::decode_sample(&sample) {
-                    Ok(received) => out.push(received),
-                    Err(err) => self.note_decode_error(&err),
-                },
-                Ok(None) => return Ok(out),
-                Err(_) => {
+                Ok(Some(sample)) => {
+                    taken += 1;
+                    match Self::decode_sample(&sample) {
+                        Ok(received) => out.push(received),
+                        Err(err) => self.note_decode_error(&err),
+                    }
+                }
+                Ok(None) => break,
+                Err(()) => {
                     return Err(BusError::Closed {
                         key: self.key.clone(),
                     });
                 }
             }
         }
+        Ok(out)
     }
 
     fn note_decode_error(&self, err: &BusError) {

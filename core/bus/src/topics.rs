@@ -14,7 +14,7 @@ use fiveshot_msgs::geometry_msgs::PoseStamped;
 use fiveshot_msgs::rosgraph_msgs::Clock;
 use fiveshot_msgs::sensor_msgs::{CameraInfo, CompressedImage, Image, JointState};
 use fiveshot_msgs::tf2_msgs::TfMessage;
-use zenoh::qos::Priority;
+use zenoh::qos::{CongestionControl, Priority};
 
 /// Prefix of every fiveshot key expression.
 pub const ROOT: &str = "fiveshot";
@@ -52,6 +52,7 @@ pub struct Topic<M> {
     priority: Priority,
     express: bool,
     queue_depth: usize,
+    congestion: CongestionControl,
     _message: PhantomData<fn() -> M>,
 }
 
@@ -71,6 +72,7 @@ impl<M> Clone for Topic<M> {
             priority: self.priority,
             express: self.express,
             queue_depth: self.queue_depth,
+            congestion: self.congestion,
             _message: PhantomData,
         }
     }
@@ -78,20 +80,36 @@ impl<M> Clone for Topic<M> {
 
 impl<M: Message> Topic<M> {
     fn new(suffix: impl Into<String>, class: Class) -> Self {
-        let (priority, express, queue_depth) = match class {
-            // Commands: highest priority, never batched.
-            Class::Command => (Priority::RealTime, true, 1024),
+        // Congestion: a stream is dropped at a link whose queue stays full (a reader that
+        // stopped reading), so no reader can stall the publisher (a driver's control loop)
+        // or the other readers; on a healthy link nothing is dropped. Only episode markers
+        // block: losing one would cut an episode, and apps, not control loops, send them.
+        let (priority, express, queue_depth, congestion) = match class {
+            // Commands: highest priority, never batched; latest wins at the driver.
+            Class::Command => (Priority::RealTime, true, 1024, CongestionControl::Drop),
+            Class::Marker => (Priority::RealTime, true, 1024, CongestionControl::Block),
             // Small, high-rate state: not batched, deep queue (500 Hz joint states).
-            Class::State => (Priority::InteractiveHigh, true, 4096),
+            Class::State => (
+                Priority::InteractiveHigh,
+                true,
+                4096,
+                CongestionControl::Drop,
+            ),
             // Images: ~1 MB each; a short queue bounds a slow reader's memory to ~64 MB.
-            Class::Bulk => (Priority::DataHigh, false, 64),
-            Class::Event => (Priority::InteractiveLow, true, 1024),
+            Class::Bulk => (Priority::DataHigh, false, 64, CongestionControl::Drop),
+            Class::Event => (
+                Priority::InteractiveLow,
+                true,
+                1024,
+                CongestionControl::Drop,
+            ),
         };
         Self {
             suffix: suffix.into(),
             priority,
             express,
             queue_depth,
+            congestion,
             _message: PhantomData,
         }
     }
@@ -125,6 +143,12 @@ impl<M: Message> Topic<M> {
         self.express
     }
 
+    /// What a put does when a link's queue is full: drop for that link (streams, commands,
+    /// driver events) or wait (episode markers).
+    pub fn congestion(&self) -> CongestionControl {
+        self.congestion
+    }
+
     /// Messages a subscriber buffers before it back-pressures the publisher.
     pub fn queue_depth(&self) -> usize {
         self.queue_depth
@@ -134,6 +158,8 @@ impl<M: Message> Topic<M> {
 #[derive(Clone, Copy)]
 enum Class {
     Command,
+    /// Episode boundaries: never dropped.
+    Marker,
     State,
     Bulk,
     Event,
@@ -181,7 +207,7 @@ pub fn target() -> Topic<Target> {
 
 /// `episode/events`: fiveshot_msgs/EpisodeEvent (recording controls).
 pub fn episode_events() -> Topic<EpisodeEvent> {
-    Topic::new("episode/events", Class::Command)
+    Topic::new("episode/events", Class::Marker)
 }
 
 /// `clock`: rosgraph_msgs/Clock, the driver's time (simulation time in the simulator).

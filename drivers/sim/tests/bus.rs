@@ -7,8 +7,10 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
-use fiveshot_bus::{BusArgs, Camera, control, topics};
+use fiveshot_bus::{BusArgs, Camera, Subscriber, control, topics};
+use fiveshot_integration::stuck_peer::StuckPeer;
 use fiveshot_msgs::fiveshot_msgs::Target;
+use fiveshot_msgs::sensor_msgs::JointState;
 use fiveshot_msgs::std_msgs::Header;
 use fiveshot_robot::{HOME_JOINTS, JOINT_NAMES, RobotModel};
 use fiveshot_sim::scene::Quality;
@@ -22,15 +24,26 @@ fn free_port() -> u16 {
         .port()
 }
 
-fn joint_target(names: Vec<String>, q: &[f64]) -> Target {
+/// A joint target stamped `stamp` (ns on the robot's clock, as senders stamp with the latest
+/// joint state's stamp).
+fn joint_target(names: Vec<String>, q: &[f64], stamp: i64) -> Target {
     Target {
-        header: Header::new(0, "base_link"),
+        header: Header::new(stamp, "base_link"),
         mode: Target::MODE_JOINTS,
         joint_names: names,
         joint_positions: q.to_vec(),
         source: "test".into(),
         ..Target::default()
     }
+}
+
+/// The newest joint state queued on `sub` (or `last` if none came).
+fn newest(sub: &Subscriber<JointState>, last: JointState) -> JointState {
+    sub.drain()
+        .unwrap()
+        .into_iter()
+        .last()
+        .map_or(last, |r| r.msg)
 }
 
 #[test]
@@ -113,8 +126,13 @@ fn sim_serves_the_bus_like_the_real_robot() {
         // A target naming a joint the robot does not have: refused with a clear message.
         let mut names: Vec<String> = JOINT_NAMES.map(String::from).to_vec();
         names[5] = "wrist_4_joint".into();
+        let latest = newest(&joints, js);
         targets
-            .put(&joint_target(names, &HOME_JOINTS))
+            .put(&joint_target(
+                names,
+                &HOME_JOINTS,
+                latest.header.stamp.to_nanos(),
+            ))
             .await
             .unwrap();
         let event = tokio::time::timeout(within(5), safety.recv())
@@ -125,18 +143,54 @@ fn sim_serves_the_bus_like_the_real_robot() {
         assert_eq!(event.rule, "malformed_target");
         assert!(event.message.contains("wrist_4_joint"), "{}", event.message);
 
-        // Then a good target, streamed at 50 Hz: the arm goes there.
+        // A burst of 1,000 targets stamped a second before the robot's clock (a backlog after
+        // a network stall): none moves the arm, and the refusal says why.
+        let latest = newest(&joints, latest);
+        let start = latest.position.clone();
+        let mut away = HOME_JOINTS;
+        away[0] -= 0.3;
+        let old_stamp = latest.header.stamp.to_nanos() - 1_000_000_000;
+        for _ in 0..1000 {
+            targets
+                .put(&joint_target(Vec::new(), &away, old_stamp))
+                .await
+                .unwrap();
+        }
+        let event = tokio::time::timeout(within(5), safety.recv())
+            .await
+            .expect("stale-target event")
+            .unwrap()
+            .msg;
+        assert_eq!(event.rule, "stale_target", "{event:?}");
+        assert!(event.message.contains("refused"), "{}", event.message);
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let after_burst = newest(&joints, latest);
+        for (a, b) in after_burst.position.iter().zip(&start) {
+            assert!(
+                (a - b).abs() < 1e-3,
+                "the arm moved: {start:?} -> {:?}",
+                after_burst.position
+            );
+        }
+
+        // Then a good target, streamed at 50 Hz and stamped as a sender does: the arm goes there.
         let mut goal = HOME_JOINTS;
         goal[0] += 0.3;
+        let mut latest = after_burst;
         for _ in 0..75 {
-            targets.put(&joint_target(Vec::new(), &goal)).await.unwrap();
+            latest = newest(&joints, latest);
+            targets
+                .put(&joint_target(
+                    Vec::new(),
+                    &goal,
+                    latest.header.stamp.to_nanos(),
+                ))
+                .await
+                .unwrap();
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
-        let mut last = None;
-        for r in joints.drain().unwrap() {
-            last = Some(r.msg);
-        }
-        let last = last.expect("joint states keep coming");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let last = newest(&joints, latest);
         assert!(
             (last.position[0] - goal[0]).abs() < 0.01,
             "shoulder at {} not {}",
@@ -246,7 +300,7 @@ fn sim_serves_the_bus_like_the_real_robot() {
     });
     let report = driver.join().unwrap().unwrap();
     assert!(
-        report.targets_rejected >= 1 && report.targets_accepted >= 50,
+        report.targets_rejected >= 1 && report.targets_accepted >= 50 && report.targets_stale >= 1,
         "{report:?}"
     );
     let rtf = report.real_time_factor();
@@ -320,4 +374,83 @@ fn the_expert_solves_tasks_through_the_bus() {
         assert!(e.targets_sent > 50, "{e:?}");
     }
     assert_eq!(report.targets_rejected, 0, "{report:?}");
+}
+
+/// A peer subscribed to everything that never reads (a hung viewer) must not stall the
+/// simulator or starve a healthy reader: the driver's streams drop at the stuck link
+/// (docs/BUS.md, "congestion"). Cameras at 160 x 120 fill the stuck link's buffers within a
+/// second or two.
+#[test]
+fn a_stuck_subscriber_does_not_stall_the_simulator() {
+    let robot = "sim_stuck";
+    let port = free_port();
+    let driver_bus = BusArgs::loopback(robot, Some(port), &[]);
+    let args = SimArgs {
+        model: RobotModel::Ur3,
+        fast: false,
+        speed: 1.0,
+        width: 160,
+        height: 120,
+        fps: 30.0,
+        quality: Quality::Fast,
+        no_cameras: false,
+        duration_s: Some(7.0),
+        mjcf: None,
+        task: None,
+        seed: 0,
+        viewer: false,
+        tasks_dir: None,
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let driver = std::thread::spawn(move || run(&driver_bus, &args, &stop));
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let stuck = StuckPeer::spawn(port, &format!("fiveshot/{robot}/**"));
+    let arrivals = rt.block_on(async {
+        let bus = BusArgs::loopback(robot, None, &[port])
+            .open()
+            .await
+            .unwrap();
+        let joints = bus.subscriber(&topics::joint_states()).await.unwrap();
+        let mut arrivals = Vec::new();
+        while let Ok(Some(_)) = tokio::time::timeout(Duration::from_secs(3), joints.recv()).await {
+            arrivals.push(std::time::Instant::now());
+        }
+        bus.close().await.unwrap();
+        arrivals
+    });
+    let stuck_received = stuck.received();
+    drop(stuck);
+    let report = driver.join().unwrap().unwrap();
+    assert!(
+        stuck_received,
+        "the stuck peer never received anything: the test proves nothing"
+    );
+    let worst_gap = arrivals
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .max()
+        .unwrap_or_default();
+    let rtf = report.real_time_factor();
+    println!(
+        "with a stuck peer: real-time factor {rtf:.2}, {} joint states on a healthy reader, largest gap {worst_gap:?}",
+        arrivals.len()
+    );
+    assert!(
+        worst_gap < Duration::from_secs(1),
+        "the healthy reader starved for {worst_gap:?}"
+    );
+    assert!(rtf > 0.6, "the simulator slowed to {rtf:.2}x real time");
+    // 125 Hz for ~6 s after the reader joined.
+    assert!(arrivals.len() > 500, "{} joint states", arrivals.len());
+}
+
+/// The entry point of [`StuckPeer`]'s process (does nothing when run as a test).
+#[test]
+#[ignore = "run by StuckPeer::spawn"]
+fn stuck_peer_process() {
+    StuckPeer::main();
 }

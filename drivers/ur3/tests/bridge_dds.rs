@@ -9,7 +9,14 @@
 //! The fake UR driver is a ros2-client node: it publishes `/joint_states` (sorted by name, as
 //! joint_state_broadcaster does), speed scaling, latched robot mode / safety mode / program
 //! running, two cameras' images and camera info, and integrates the position commands it
-//! receives on `/forward_position_controller/commands` into its joints.
+//! receives on `/forward_position_controller/commands` into its joints; it serves the UR
+//! driver's `set_io` service (the tool output a Robotiq is wired to) with ROS 2's default
+//! service mapping.
+//!
+//! A second fake UR driver runs on Eclipse Cyclone DDS (`fake_ur_cyclonedds.py`, PyPI
+//! `cyclonedds`, installed by `.ci/setup`): the same topics and the `set_io` service the way
+//! rmw_cyclonedds_cpp lays it out, so the bridge is also tested against a DDS that is not its
+//! own.
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stdout)]
 
@@ -20,17 +27,21 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use fiveshot_bus::{Bus, BusArgs, Camera, Publisher, Subscriber, topics};
-use fiveshot_msgs::fiveshot_msgs::{RobotStatus, SafetyEvent, Target};
+use fiveshot_integration::stuck_peer::StuckPeer;
+use fiveshot_msgs::fiveshot_msgs::{GripperState, RobotStatus, SafetyEvent, Target};
 use fiveshot_msgs::sensor_msgs::{CameraInfo, Image, JointState};
 use fiveshot_msgs::std_msgs::{Bool, Float64, Float64MultiArray, Header};
 use fiveshot_robot::{HOME_JOINTS, JOINT_NAMES, Joints, RobotDescription, RobotModel};
+use fiveshot_ur3::config::Rmw;
 use fiveshot_ur3::control::joint_target;
 use fiveshot_ur3::ros::{
     RosNode, command_qos, latched_qos, robot_mode_type, safety_mode_type, stream_qos,
 };
-use fiveshot_ur3::ur_msgs::{RobotMode, SafetyMode};
-use fiveshot_ur3::{BridgeConfig, RunReport};
+use fiveshot_ur3::ur_msgs::{RobotMode, SafetyMode, SetIoRequest, SetIoResponse};
+use fiveshot_ur3::{BridgeConfig, GripperConfig, RunReport};
+use ros2_client::dds::ServiceMapping;
 use ros2_client::qos::History;
+use ros2_client::{Name, ServiceTypeName};
 
 const IN_NETNS: &str = "FIVESHOT_UR3_TEST_IN_NETNS";
 
@@ -91,6 +102,8 @@ struct FakeControls {
     program_running: bool,
     publish_joint_states: bool,
     speed_scaling: f64,
+    /// Camera frames' width and height.
+    image_size: (u32, u32),
 }
 
 /// What the fake driver saw.
@@ -103,6 +116,8 @@ struct FakeLog {
     /// Largest |command - limit| excess seen (rad); 0 when every command was inside.
     worst_limit_excess_rad: f64,
     bad_commands: u64,
+    /// `set_io` calls: (fun, pin, state).
+    set_io: Vec<(i8, i8, f32)>,
 }
 
 struct FakeUr {
@@ -124,6 +139,7 @@ impl FakeUr {
             program_running: true,
             publish_joint_states: true,
             speed_scaling: 1.0,
+            image_size: (64, 48),
         }));
         let log = Arc::new(Mutex::new(FakeLog {
             q: q0,
@@ -199,6 +215,17 @@ fn fake_driver(controls: &Mutex<FakeControls>, log: &Mutex<FakeLog>, stop: &Atom
             command_qos().history(History::KeepLast { depth: 8 }),
         )
         .unwrap();
+    let set_io_qos = command_qos().history(History::KeepLast { depth: 4 });
+    let set_io = ros
+        .node_mut()
+        .create_server::<SetIoRequest, SetIoResponse>(
+            ServiceMapping::Enhanced,
+            &Name::parse("/io_and_status_controller/set_io").unwrap(),
+            &ServiceTypeName::new("ur_msgs", "SetIO"),
+            set_io_qos.clone(),
+            set_io_qos,
+        )
+        .unwrap();
     let cameras: Vec<_> = Camera::ALL
         .iter()
         .map(|c| {
@@ -254,6 +281,15 @@ fn fake_driver(controls: &Mutex<FakeControls>, log: &Mutex<FakeLog>, stop: &Atom
             l.last_command = Some(q);
             cmd = Some(q);
         }
+        while let Ok(Some((id, request))) = set_io.receive_request() {
+            log.lock()
+                .unwrap()
+                .set_io
+                .push((request.fun, request.pin, request.state));
+            set_io
+                .send_response(id, SetIoResponse { success: true })
+                .unwrap();
+        }
         let q = {
             let mut l = log.lock().unwrap();
             // Integrate the command: a servo with a speed bound.
@@ -287,7 +323,7 @@ fn fake_driver(controls: &Mutex<FakeControls>, log: &Mutex<FakeLog>, stop: &Atom
         if tick.is_multiple_of(16) {
             for (image, info) in &cameras {
                 let header = Header::new(stamp_ns, "camera_color_optical_frame");
-                let (w, h) = (64, 48);
+                let (w, h) = c.image_size;
                 image
                     .publish(Image {
                         header: header.clone(),
@@ -355,9 +391,12 @@ struct Seen {
     /// Joint states with their arrival time, since the last `take_joints`.
     joints: Vec<(Instant, JointState)>,
     latest_joints: Option<JointState>,
+    /// Stamp of the newest joint state (s): targets are stamped with it, as senders do.
+    robot_clock_s: f64,
     images: [Option<Image>; 2],
     infos: [u64; 2],
     status: Option<RobotStatus>,
+    gripper: Option<GripperState>,
     events: Vec<SafetyEvent>,
 }
 
@@ -375,6 +414,7 @@ struct Subscriptions {
     joint_states: Subscriber<JointState>,
     status: Subscriber<RobotStatus>,
     safety: Subscriber<SafetyEvent>,
+    gripper: Subscriber<GripperState>,
     images: Vec<Subscriber<Image>>,
     infos: Vec<Subscriber<CameraInfo>>,
 }
@@ -385,12 +425,16 @@ impl Subscriptions {
         let mut seen = seen.lock().unwrap();
         for r in self.joint_states.drain().unwrap() {
             seen.latest_joints = Some(r.msg.clone());
+            seen.robot_clock_s = r.msg.header.stamp.to_secs_f64();
             if seen.joints.len() < 100_000 {
                 seen.joints.push((now, r.msg));
             }
         }
         if let Some(r) = self.status.drain().unwrap().pop() {
             seen.status = Some(r.msg);
+        }
+        if let Some(r) = self.gripper.drain().unwrap().pop() {
+            seen.gripper = Some(r.msg);
         }
         seen.events
             .extend(self.safety.drain().unwrap().into_iter().map(|r| r.msg));
@@ -426,6 +470,7 @@ impl Client {
                     joint_states: bus.subscriber(&topics::joint_states()).await.unwrap(),
                     status: bus.subscriber(&topics::status()).await.unwrap(),
                     safety: bus.subscriber(&topics::safety_events()).await.unwrap(),
+                    gripper: bus.subscriber(&topics::gripper_state()).await.unwrap(),
                     images,
                     infos,
                 },
@@ -489,7 +534,40 @@ impl Client {
     }
 
     fn send(&self, q: Joints) {
-        self.target.put_blocking(&joint_target(q, "test")).unwrap();
+        let stamp_s = self.seen().robot_clock_s;
+        self.target
+            .put_blocking(&joint_target(q, "test", stamp_s))
+            .unwrap();
+    }
+
+    /// Streams `q` with a gripper command at 100 Hz for `duration`.
+    fn stream_gripper(&self, q: Joints, opening_m: f64, duration: Duration) {
+        let end = Instant::now() + duration;
+        while Instant::now() < end {
+            let mut target = joint_target(q, "test", self.seen().robot_clock_s);
+            target.has_gripper = true;
+            target.gripper_opening_m = opening_m;
+            self.target.put_blocking(&target).unwrap();
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// The bus gripper state's measured opening, once it equals `opening_m` (up to 2 s).
+    fn wait_gripper(&self, opening_m: f64) -> Result<(), Option<GripperState>> {
+        let deadline = Instant::now() + Duration::from_secs(2);
+        loop {
+            let seen = self.seen().gripper.clone();
+            if seen
+                .as_ref()
+                .is_some_and(|g| (g.opening_m - opening_m).abs() < 1e-9)
+            {
+                return Ok(());
+            }
+            if Instant::now() > deadline {
+                return Err(seen);
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
     }
 
     /// Streams `q` at 100 Hz for `duration`.
@@ -526,13 +604,26 @@ fn test_config() -> BridgeConfig {
     BridgeConfig::for_model(RobotModel::Ur3e)
 }
 
+/// The Robotiq on the tool output, as the shipped `ur3.toml` has it.
+fn tool_io_gripper() -> GripperConfig {
+    GripperConfig::ToolIo {
+        service: "/io_and_status_controller/set_io".into(),
+        pin: 16,
+        high_closes: true,
+    }
+}
+
 /// Bus target -> DDS command -> fake driver -> joint states -> bus, with cameras relayed.
 #[test]
 fn round_trip_through_a_fake_ur_driver() {
     in_netns("round_trip_through_a_fake_ur_driver", || {
         let fake = FakeUr::start(HOME_JOINTS);
         let port = free_port();
-        let bridge = BridgeProcess::start(test_config(), port);
+        let cfg = BridgeConfig {
+            gripper: tool_io_gripper(),
+            ..test_config()
+        };
+        let bridge = BridgeProcess::start(cfg, port);
         let client = Client::connect(port);
         let status = client.wait_ready(Duration::from_secs(10));
         assert_eq!(
@@ -598,6 +689,19 @@ fn round_trip_through_a_fake_ur_driver() {
                 seen.infos[i]
             );
         }
+        // The gripper closes and opens through set_io on tool output 16 (high closes), and the
+        // bus reports the state the robot confirmed.
+        client.stream_gripper(q_goal, 0.0, Duration::from_millis(300));
+        client.wait_gripper(0.0).expect("gripper closed on the bus");
+        client.stream_gripper(q_goal, 0.085, Duration::from_millis(300));
+        client.wait_gripper(0.085).expect("gripper open on the bus");
+        let calls = fake.log().set_io;
+        // At start the bridge sends the open state it assumes, then each change.
+        assert_eq!(
+            calls,
+            [(1, 16, 0.0), (1, 16, 1.0), (1, 16, 0.0)],
+            "set_io calls (fun, pin, state)"
+        );
         // Shut down mid-move: the bridge brakes before it exits, the last commands are at rest.
         let mut q_far = q_goal;
         q_far[0] += 1.0;
@@ -825,4 +929,247 @@ fn dds_type_names_are_the_standard_ones() {
         let report = bridge.finish();
         assert_eq!(report.commands, 0);
     });
+}
+
+/// A fake UR driver on Eclipse Cyclone DDS (Python), the UR driver's middleware being
+/// rmw_cyclonedds_cpp: the bridge discovers it, relays its joint states and cameras, streams
+/// position commands to it, honours its gates, and drives the gripper through its `set_io`
+/// service with the Cyclone request header (which `rmw = "rmw_fastrtps_cpp"` cannot decode).
+#[test]
+fn round_trip_through_a_cyclone_dds_ur_driver() {
+    in_netns("round_trip_through_a_cyclone_dds_ur_driver", || {
+        let Some(mut fake) = CycloneFake::start() else {
+            return;
+        };
+        let port = free_port();
+        let cfg = BridgeConfig {
+            rmw: Rmw::RmwCycloneddsCpp,
+            gripper: tool_io_gripper(),
+            ..test_config()
+        };
+        let _bridge = BridgeProcess::start(cfg, port);
+        let client = Client::connect(port);
+        let status = client.wait_ready(Duration::from_secs(20));
+        assert_eq!(status.safety_mode, "NORMAL");
+        let js = client.latest_joints().expect("joint states on the bus");
+        assert_eq!(js.name, JOINT_NAMES.map(String::from).to_vec());
+        assert!(max_diff(&js.position, &HOME_JOINTS) < 1e-9, "{js:?}");
+        // Joint states at the fake's 500 Hz on the bus.
+        client.take_joints();
+        std::thread::sleep(Duration::from_secs(1));
+        let rate = client.take_joints().len();
+        assert!(rate > 400, "{rate} joint states on the bus in 1 s");
+
+        // Position commands out: the fake integrates them.
+        let mut goal = HOME_JOINTS;
+        goal[0] += 0.3;
+        client.stream(goal, Duration::from_millis(1000));
+        let (commands, bad, q) = fake.report();
+        assert!(commands > 50, "{commands} commands");
+        assert_eq!(bad, 0);
+        assert!(max_diff(&q, &goal) < 1e-3, "{q:?}");
+        let js = client.latest_joints().unwrap();
+        assert!(max_diff(&js.position, &goal) < 1e-3, "{js:?}");
+
+        // The gates: the program stops, streaming stops; it runs again, streaming resumes.
+        fake.send("program 0");
+        client.stream(goal, Duration::from_millis(300));
+        let (stopped_at, _, _) = fake.report();
+        client.stream(goal, Duration::from_millis(300));
+        assert_eq!(
+            fake.report().0,
+            stopped_at,
+            "still streaming with the program stopped"
+        );
+        assert!(
+            client
+                .events()
+                .iter()
+                .any(|e| e.rule == "robot_not_ready" && e.action == SafetyEvent::STOPPED)
+        );
+        fake.send("program 1");
+        client.stream(goal, Duration::from_millis(300));
+        assert!(fake.report().0 > stopped_at, "did not resume");
+
+        // The gripper through set_io with rmw_cyclonedds_cpp's request header.
+        client.stream_gripper(goal, 0.0, Duration::from_millis(300));
+        client.wait_gripper(0.0).expect("gripper closed on the bus");
+        client.stream_gripper(goal, 0.085, Duration::from_millis(300));
+        client.wait_gripper(0.085).expect("gripper open on the bus");
+        // At start the bridge sends the open state it assumes, then each change.
+        assert_eq!(fake.set_io_calls(), ["1 16 0.0", "1 16 1.0", "1 16 0.0"]);
+        for (i, seen) in client.seen().infos.iter().enumerate() {
+            assert!(*seen > 10, "camera {i}: {seen} camera_info");
+        }
+    });
+}
+
+/// `fake_ur_cyclonedds.py` in the Python environment `.ci/setup` makes, driven over its stdin.
+struct CycloneFake {
+    child: std::process::Child,
+    stdin: std::process::ChildStdin,
+    lines: std::sync::mpsc::Receiver<String>,
+    set_io: Vec<String>,
+}
+
+impl CycloneFake {
+    /// `None` (a skip, a failure under CI) when the Python environment lacks `cyclonedds`.
+    fn start() -> Option<Self> {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let python = root.join(".deps/py/bin/python3");
+        let has_cyclone = Command::new(&python)
+            .args(["-c", "import cyclonedds"])
+            .status()
+            .is_ok_and(|s| s.success());
+        if !has_cyclone {
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "{} cannot import cyclonedds (run .ci/setup): CI must run this test",
+                python.display()
+            );
+            eprintln!("no cyclonedds in {}; skipped", python.display());
+            return None;
+        }
+        let script =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fake_ur_cyclonedds.py");
+        let mut child = Command::new(&python)
+            .arg(script)
+            .args(HOME_JOINTS.map(|q| q.to_string()))
+            .stdin(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let stdin = child.stdin.take().unwrap();
+        let stdout = child.stdout.take().unwrap();
+        let (tx, lines) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            use std::io::BufRead;
+            for line in std::io::BufReader::new(stdout).lines() {
+                let Ok(line) = line else { break };
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        let mut fake = Self {
+            child,
+            stdin,
+            lines,
+            set_io: Vec::new(),
+        };
+        let first = fake.next_line(Duration::from_secs(20));
+        assert_eq!(first, "ready", "the Cyclone fake did not start");
+        Some(fake)
+    }
+
+    fn send(&mut self, command: &str) {
+        use std::io::Write;
+        writeln!(self.stdin, "{command}").unwrap();
+        self.stdin.flush().unwrap();
+    }
+
+    /// The next line that is not a `set_io` call (those are kept for `set_io_calls`).
+    fn next_line(&mut self, timeout: Duration) -> String {
+        loop {
+            let line = self
+                .lines
+                .recv_timeout(timeout)
+                .expect("the Cyclone fake stopped answering");
+            match line.strip_prefix("set_io ") {
+                Some(call) => self.set_io.push(call.to_owned()),
+                None => return line,
+            }
+        }
+    }
+
+    /// Commands received, malformed commands, and the fake's joints.
+    fn report(&mut self) -> (u64, u64, Joints) {
+        self.send("report");
+        let line = self.next_line(Duration::from_secs(5));
+        let words: Vec<&str> = line.split_whitespace().collect();
+        assert_eq!(words.first(), Some(&"report"), "{line}");
+        let mut q = [0.0; 6];
+        for (q, w) in q.iter_mut().zip(&words[3..]) {
+            *q = w.parse().unwrap();
+        }
+        (words[1].parse().unwrap(), words[2].parse().unwrap(), q)
+    }
+
+    /// The `set_io` calls so far, as `FUN PIN STATE`.
+    fn set_io_calls(&mut self) -> Vec<String> {
+        let _ = self.report();
+        self.set_io.clone()
+    }
+}
+
+impl Drop for CycloneFake {
+    fn drop(&mut self) {
+        use std::io::Write;
+        // Not `send`: a fake that died must not turn a failed test into an abort.
+        let _ = writeln!(self.stdin, "quit").and_then(|()| self.stdin.flush());
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while Instant::now() < deadline {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = self.child.kill();
+    }
+}
+
+/// A bus peer subscribed to everything that never reads (a hung viewer) must not stall the
+/// bridge's bus thread: with 320 x 240 frames its link fills within a second, the driver's
+/// streams drop there, and a healthy client keeps getting 500 Hz joint states while the fake
+/// driver keeps getting commands. Nothing is dropped between the control thread and the bus.
+#[test]
+fn a_stuck_viewer_does_not_stall_the_bridge() {
+    in_netns("a_stuck_viewer_does_not_stall_the_bridge", || {
+        let fake = FakeUr::start(HOME_JOINTS);
+        fake.set(|c| c.image_size = (320, 240));
+        let port = free_port();
+        let bridge = BridgeProcess::start(test_config(), port);
+        let stuck = StuckPeer::spawn(port, "fiveshot/ur3/**");
+        let client = Client::connect(port);
+        client.wait_ready(Duration::from_secs(10));
+        let mut goal = HOME_JOINTS;
+        goal[0] += 0.5;
+        client.take_joints();
+        let commands_before = fake.log().commands;
+        let started = Instant::now();
+        client.stream(goal, Duration::from_secs(4));
+        let ended = Instant::now();
+        let joints = client.take_joints();
+        let commands = fake.log().commands - commands_before;
+        let report = bridge.finish();
+        assert!(
+            stuck.received(),
+            "the stuck peer never received anything: the test proves nothing"
+        );
+        // Including the stretches before the first and after the last joint state.
+        let mut times = vec![started];
+        times.extend(joints.iter().map(|(at, _)| *at));
+        times.push(ended);
+        let worst_gap = times.windows(2).map(|w| w[1] - w[0]).max().unwrap();
+        println!(
+            "with a stuck peer: {} joint states in 4 s on a healthy client (largest gap {worst_gap:?}), {commands} commands, {} state messages dropped before the bus",
+            joints.len(),
+            report.bus_dropped
+        );
+        assert_eq!(report.bus_dropped, 0, "{report:?}");
+        assert!(
+            worst_gap < Duration::from_millis(250),
+            "the healthy client starved for {worst_gap:?}"
+        );
+        assert!(joints.len() > 1600, "{} joint states in 4 s", joints.len());
+        assert!(commands > 100, "{commands} commands in 4 s");
+        assert!(max_diff(&fake.log().q, &goal) < 1e-3);
+    });
+}
+
+/// The entry point of [`StuckPeer`]'s process (does nothing when run as a test).
+#[test]
+#[ignore = "run by StuckPeer::spawn"]
+fn stuck_peer_process() {
+    StuckPeer::main();
 }

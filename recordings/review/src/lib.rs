@@ -64,6 +64,12 @@ pub struct ReviewArgs {
     /// process finds it).
     #[arg(long, value_name = "ENDPOINT", requires = "live")]
     pub bus_connect: Vec<String>,
+    /// `--live`: a zenoh config file for the bus (the secure setup's `viewer.json5`, say).
+    #[arg(long, value_name = "FILE", requires = "live")]
+    pub bus_config: Option<PathBuf>,
+    /// `--live`: allow a plain, unauthenticated endpoint off loopback (docs/BUS.md).
+    #[arg(long, requires = "live")]
+    pub insecure_network: bool,
     /// `--live`: the robot model to show (ur3, ur3e).
     #[arg(long, default_value = "ur3", requires = "live")]
     pub robot_model: String,

@@ -52,6 +52,8 @@ pub fn live(robot: &str, args: &ReviewArgs, stop: &AtomicBool) -> Result<Logged,
     let bus_args = BusArgs {
         robot: robot.to_owned(),
         connect: args.bus_connect.clone(),
+        zenoh_config: args.bus_config.clone(),
+        insecure_network: args.insecure_network,
         ..BusArgs::default()
     };
     let bus = runtime.block_on(bus_args.open()).map_err(bus_err)?;

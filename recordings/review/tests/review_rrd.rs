@@ -207,6 +207,8 @@ fn args(inputs: Vec<PathBuf>, save: PathBuf) -> ReviewArgs {
         connect: None,
         live: None,
         bus_connect: Vec::new(),
+        bus_config: None,
+        insecure_network: false,
         robot_model: "ur3".into(),
         memory_limit: "2GB".into(),
         duration_s: None,
