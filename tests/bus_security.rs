@@ -14,7 +14,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use fiveshot_bus::{Bus, BusArgs, Subscriber, control, topics};
 use fiveshot_integration::free_port;
-use fiveshot_msgs::fiveshot_msgs::Target;
+use fiveshot_msgs::fiveshot_msgs::{EpisodeEvent, Target};
 use fiveshot_msgs::sensor_msgs::JointState;
 use fiveshot_msgs::std_msgs::Header;
 use fiveshot_robot::RobotModel;
@@ -323,6 +323,37 @@ fn the_secure_simulator_moves_only_for_control_apps_on_exact_keys() {
             .request(control::SIM_RESET, reset.into_bytes(), Duration::from_secs(5))
             .await
             .expect("teleop may reset the scene");
+        // Episode controls: teleop's reach a viewer (a recorder) through the robot's node; a
+        // viewer's reach nobody.
+        let viewer_events = viewer.subscriber(&topics::episode_events()).await.unwrap();
+        let teleop_events = teleop.subscriber(&topics::episode_events()).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let event = |operator: &str| EpisodeEvent {
+            kind: EpisodeEvent::START,
+            operator_name: operator.into(),
+            ..EpisodeEvent::default()
+        };
+        let from_viewer = viewer.publisher(&topics::episode_events()).await.unwrap();
+        from_viewer.put(&event("viewer")).await.unwrap();
+        let from_teleop = teleop.publisher(&topics::episode_events()).await.unwrap();
+        from_teleop.put(&event("teleop")).await.unwrap();
+        // (A session also hears its own publications: the viewer's own event is skipped.)
+        tokio::time::timeout(Duration::from_secs(5), async {
+            while viewer_events.recv().await.unwrap().msg.operator_name != "teleop" {}
+        })
+        .await
+        .expect("teleop's episode event reaches the viewer");
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let heard: Vec<String> = teleop_events
+            .drain()
+            .unwrap()
+            .into_iter()
+            .map(|r| r.msg.operator_name)
+            .collect();
+        assert!(
+            !heard.iter().any(|o| o == "viewer"),
+            "a viewer's episode event got through: {heard:?}"
+        );
         viewer.close().await.unwrap();
         teleop.close().await.unwrap();
     });
