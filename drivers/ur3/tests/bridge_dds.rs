@@ -689,8 +689,9 @@ fn round_trip_through_a_fake_ur_driver() {
                 seen.infos[i]
             );
         }
-        // The gripper closes and opens through set_io on tool output 16 (high closes), and the
-        // bus reports the state the robot confirmed.
+        // The gripper closes and opens through set_io on tool output 16 (high closes): the
+        // fake driver's log of decoded calls is the proof (the bus state falls back to the
+        // commanded opening until the robot confirms one).
         client.stream_gripper(q_goal, 0.0, Duration::from_millis(300));
         client.wait_gripper(0.0).expect("gripper closed on the bus");
         client.stream_gripper(q_goal, 0.085, Duration::from_millis(300));
