@@ -1,4 +1,5 @@
-//! BooST in candle (paper: `../shared/reference/boost-paper.tex`, Sec. III-IV).
+//! BooST in candle (paper: "BooST: Bridging Semantics and Motions for Efficient Skill
+//! Transfer", Sec. III-IV).
 //!
 //! - [`stage1`]: the cross-modal VQ-VAE skill encoder (task-aware cross-attention over frozen
 //!   backbone tokens, temporal transformer, action encoder, shared residual VQ with the rotation

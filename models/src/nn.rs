@@ -1,7 +1,7 @@
 //! Small transformer building blocks with a backward pass everywhere.
 //!
 //! candle's fused `LayerNorm`, `RmsNorm` and `softmax_last_dim` have no backward: trained weights
-//! behind them silently get no gradient (`../shared/reference/candle-notes.md`). Everything here
+//! behind them silently get no gradient (candle's fused CPU kernels define no backward). Everything here
 //! uses the composed ops instead (`layer_norm_slow`, `ops::softmax`), and the gradient tests in
 //! `tests/gradients.rs` check that every variable of every model receives a non-zero gradient.
 //!
