@@ -5,7 +5,7 @@
 
 use std::time::Duration;
 
-use fiveshot_bus::{Bus, BusArgs, Camera, Subscriber, topics};
+use fiveshot_bus::{Bus, BusArgs, Camera, Publisher, Subscriber, topics};
 use fiveshot_integration::free_port;
 use fiveshot_integration::stuck_peer::StuckPeer;
 use fiveshot_msgs::Message;
@@ -48,8 +48,9 @@ async fn collect<M: Message>(
     out
 }
 
-/// Two sessions on a fresh loopback port: the first listens, the second connects to it.
-async fn two_sessions(robot: &str) -> (Bus, Bus) {
+/// Two sessions on a fresh loopback port (returned): the first listens, the second connects
+/// to it.
+async fn two_sessions(robot: &str) -> (Bus, Bus, u16) {
     let port = free_port();
     let listening = BusArgs::loopback(robot, Some(port), &[])
         .open()
@@ -59,12 +60,45 @@ async fn two_sessions(robot: &str) -> (Bus, Bus) {
         .open()
         .await
         .unwrap();
-    (listening, connecting)
+    (listening, connecting, port)
+}
+
+/// Publishes [`TICKS`] joint states at [`JOINT_RATE_HZ`] (stamp and `position[0] * 1e3` = the
+/// tick) and a frame per camera every [`FRAME_EVERY`] ticks (stamp = the frame's sequence
+/// number); returns the slowest tick's puts.
+async fn publish_streams(
+    js_pub: &Publisher<JointState>,
+    front_pub: &Publisher<Image>,
+    wrist_pub: &Publisher<Image>,
+) -> Duration {
+    let mut slowest = Duration::ZERO;
+    let mut interval = tokio::time::interval(Duration::from_micros(1_000_000 / JOINT_RATE_HZ));
+    interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
+    let names: Vec<String> = (1..=6).map(|i| format!("joint_{i}")).collect();
+    for tick in 0..TICKS {
+        interval.tick().await;
+        let put_start = std::time::Instant::now();
+        let js = JointState {
+            header: Header::new(tick as i64, "base_link"),
+            name: names.clone(),
+            position: vec![tick as f64 * 1e-3; 6],
+            velocity: vec![1e-3; 6],
+            effort: vec![0.0; 6],
+        };
+        js_pub.put(&js).await.unwrap();
+        if tick % FRAME_EVERY == 0 {
+            let seq = tick / FRAME_EVERY;
+            front_pub.put(&frame(seq, Camera::Front)).await.unwrap();
+            wrist_pub.put(&frame(seq, Camera::Wrist)).await.unwrap();
+        }
+        slowest = slowest.max(put_start.elapsed());
+    }
+    slowest
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn joint_states_and_two_cameras_stream_without_loss() {
-    let (driver, reader) = two_sessions("stream_test").await;
+    let (driver, reader, _) = two_sessions("stream_test").await;
 
     let js_sub = reader.subscriber(&topics::joint_states()).await.unwrap();
     let front_sub = reader
@@ -108,26 +142,7 @@ async fn joint_states_and_two_cameras_stream_without_loss() {
     let front_task = tokio::spawn(collect(front_sub, frames, seq_of_img));
     let wrist_task = tokio::spawn(collect(wrist_sub, frames, seq_of_img));
 
-    let mut interval = tokio::time::interval(Duration::from_micros(1_000_000 / JOINT_RATE_HZ));
-    interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
-    let names: Vec<String> = (1..=6).map(|i| format!("joint_{i}")).collect();
-    for tick in 0..TICKS {
-        interval.tick().await;
-        let q = tick as f64 * 1e-3;
-        let js = JointState {
-            header: Header::new(tick as i64, "base_link"),
-            name: names.clone(),
-            position: vec![q; 6],
-            velocity: vec![1e-3; 6],
-            effort: vec![0.0; 6],
-        };
-        js_pub.put(&js).await.unwrap();
-        if tick % FRAME_EVERY == 0 {
-            let seq = tick / FRAME_EVERY;
-            front_pub.put(&frame(seq, Camera::Front)).await.unwrap();
-            wrist_pub.put(&frame(seq, Camera::Wrist)).await.unwrap();
-        }
-    }
+    publish_streams(&js_pub, &front_pub, &wrist_pub).await;
 
     let js = js_task.await.unwrap();
     assert_eq!(js.len() as u64, TICKS, "joint states lost");
@@ -159,15 +174,7 @@ async fn joint_states_and_two_cameras_stream_without_loss() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stuck_subscriber_does_not_stall_the_publisher_or_other_readers() {
     let robot = "stuck_test";
-    let port = free_port();
-    let driver = BusArgs::loopback(robot, Some(port), &[])
-        .open()
-        .await
-        .unwrap();
-    let reader = BusArgs::loopback(robot, None, &[port])
-        .open()
-        .await
-        .unwrap();
+    let (driver, reader, port) = two_sessions(robot).await;
     // Holds one sample and then blocks its session's receive path, as a full Python queue does.
     let stuck = StuckPeer::spawn(port, &format!("fiveshot/{robot}/**"));
 
@@ -218,25 +225,7 @@ async fn a_stuck_subscriber_does_not_stall_the_publisher_or_other_readers() {
     }));
 
     let started = std::time::Instant::now();
-    let mut slowest_put = Duration::ZERO;
-    let mut interval = tokio::time::interval(Duration::from_micros(1_000_000 / JOINT_RATE_HZ));
-    interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
-    for tick in 0..TICKS {
-        interval.tick().await;
-        let put_start = std::time::Instant::now();
-        let js = JointState {
-            header: Header::new(tick as i64, "base_link"),
-            position: vec![tick as f64; 6],
-            ..JointState::default()
-        };
-        js_pub.put(&js).await.unwrap();
-        if tick % FRAME_EVERY == 0 {
-            let seq = tick / FRAME_EVERY;
-            front_pub.put(&frame(seq, Camera::Front)).await.unwrap();
-            wrist_pub.put(&frame(seq, Camera::Wrist)).await.unwrap();
-        }
-        slowest_put = slowest_put.max(put_start.elapsed());
-    }
+    let slowest_put = publish_streams(&js_pub, &front_pub, &wrist_pub).await;
     let took = started.elapsed();
 
     let js = js_task.await.unwrap();
@@ -292,7 +281,7 @@ fn stuck_peer_process() {
 /// delivering the next good message.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn malformed_payload_names_key_and_type_and_subscription_survives() {
-    let (a, b) = two_sessions("bad_input").await;
+    let (a, b, _) = two_sessions("bad_input").await;
     let sub = b.subscriber(&topics::joint_states()).await.unwrap();
     let publ = a.publisher(&topics::joint_states()).await.unwrap();
     assert!(
@@ -361,7 +350,7 @@ async fn default_flags_meet_on_the_loopback_hub() {
 /// answers it with an error reply of its own, which once read as a refusal "Timeout").
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn control_requests_are_answered_refused_or_time_out() {
-    let (server, client) = two_sessions("control_test").await;
+    let (server, client, _) = two_sessions("control_test").await;
     let control = server.serve_control("sim/reset").await.unwrap();
     let answering = tokio::spawn(async move {
         let mut answered = 0;

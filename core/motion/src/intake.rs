@@ -19,7 +19,8 @@
 //! simulation time in `fiveshot sim`; on the UR3 bridge, the stamp of the latest joint state
 //! from the UR driver plus the time since it arrived (docs/UR3.md, "Command intake").
 
-use fiveshot_msgs::fiveshot_msgs::Target;
+use fiveshot_msgs::fiveshot_msgs::{SafetyEvent, Target};
+use fiveshot_msgs::std_msgs::Header;
 
 /// Rule name of the `safety/events` report of a stale target.
 pub const RULE_STALE_TARGET: &str = "stale_target";
@@ -129,6 +130,72 @@ impl TargetIntake {
             gripper,
             superseded: fresh.len() - applied,
             stale,
+        }
+    }
+}
+
+impl TargetIntake {
+    /// The `safety/events` report of one cycle's refused `stale` targets (not empty), at robot
+    /// time `robot_now_s`, stamped `stamp_s` on the driver's event clock; `earlier_cycles`
+    /// counts the cycles with stale targets since the last report ([`RateLimited`]).
+    pub fn stale_event(
+        &self,
+        stamp_s: f64,
+        robot_now_s: f64,
+        stale: &[StaleTarget],
+        earlier_cycles: u64,
+    ) -> SafetyEvent {
+        let (source, worst) = stale
+            .iter()
+            .max_by(|a, b| a.age_s.abs().total_cmp(&b.age_s.abs()))
+            .map_or(("", 0.0), |s| (s.source.as_str(), s.age_s));
+        SafetyEvent {
+            header: Header::at_secs(stamp_s, "base_link"),
+            rule: RULE_STALE_TARGET.into(),
+            message: format!(
+                "{} target(s) from {source:?} refused: stamped {:.3} s {} the robot clock \
+                 {robot_now_s:.3} s (accepted: at most {:.3} s old); {earlier_cycles} earlier \
+                 cycle(s) with stale targets not reported",
+                stale.len(),
+                worst.abs(),
+                if worst >= 0.0 { "before" } else { "after" },
+                self.max_age_s,
+            ),
+            action: SafetyEvent::REJECTED,
+            value: worst,
+            limit: self.max_age_s,
+            ..SafetyEvent::default()
+        }
+    }
+}
+
+/// Says "go" at most once per period, counting the calls it swallowed in between: how the
+/// drivers rate-limit repeated safety events and logs.
+#[derive(Debug)]
+pub struct RateLimited {
+    period_s: f64,
+    last_s: f64,
+    skipped: u64,
+}
+
+impl RateLimited {
+    pub fn new(period_s: f64) -> Self {
+        Self {
+            period_s,
+            last_s: f64::NEG_INFINITY,
+            skipped: 0,
+        }
+    }
+
+    /// `Some(skipped since the last go)` when a period has passed since then.
+    pub fn ready(&mut self, now_s: f64) -> Option<u64> {
+        // Simulated time restarts at 0 on a reset: a clock that went back is a new period.
+        if now_s - self.last_s >= self.period_s || now_s < self.last_s {
+            self.last_s = now_s;
+            Some(std::mem::take(&mut self.skipped))
+        } else {
+            self.skipped += 1;
+            None
         }
     }
 }

@@ -56,8 +56,8 @@ pub use controller::{
 };
 pub use gripper::GripperChannel;
 pub use intake::{
-    DEFAULT_MAX_TARGET_AGE_S, DEFAULT_MAX_TARGET_LEAD_S, Intake, RULE_STALE_TARGET, StaleTarget,
-    TARGETS_PER_CYCLE, TargetIntake,
+    DEFAULT_MAX_TARGET_AGE_S, DEFAULT_MAX_TARGET_LEAD_S, Intake, RULE_STALE_TARGET, RateLimited,
+    StaleTarget, TARGETS_PER_CYCLE, TargetIntake,
 };
 pub use otg::JointState;
 pub use report::RULE_DRIVER_FAULT;

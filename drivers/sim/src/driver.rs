@@ -5,7 +5,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use fiveshot_bus::{Bus, BusArgs, BusError, Camera, Publisher, control, topics};
-use fiveshot_motion::{MotionEvent, TARGETS_PER_CYCLE, TargetIntake};
+use fiveshot_motion::{MotionEvent, RateLimited, TARGETS_PER_CYCLE, TargetIntake};
 use fiveshot_msgs::fiveshot_msgs::{GripperState, RobotStatus, SafetyEvent, Target};
 use fiveshot_msgs::geometry_msgs::PoseStamped;
 use fiveshot_msgs::rosgraph_msgs::Clock;
@@ -261,7 +261,7 @@ async fn serve(
         if !chosen.stale.is_empty() {
             report.targets_stale += chosen.stale.len() as u64;
             if let Some(skipped) = stale_log.ready(sim.time_s()) {
-                let event = stale_event(sim.time_s(), &chosen.stale, skipped, &intake);
+                let event = intake.stale_event(sim.time_s(), sim.time_s(), &chosen.stale, skipped);
                 tracing::warn!("safety: {}", event.message);
                 out.safety.put(&event).await?;
             }
@@ -351,67 +351,6 @@ async fn serve(
 
 /// At most one stale-target safety event per this many seconds (with the count in between).
 const STALE_EVENT_PERIOD_S: f64 = 1.0;
-
-/// Says "go" at most once per period, counting the calls it swallowed in between.
-#[derive(Debug)]
-pub(crate) struct RateLimited {
-    period_s: f64,
-    last_s: f64,
-    skipped: u64,
-}
-
-impl RateLimited {
-    pub(crate) fn new(period_s: f64) -> Self {
-        Self {
-            period_s,
-            last_s: f64::NEG_INFINITY,
-            skipped: 0,
-        }
-    }
-
-    /// `Some(skipped since the last go)` when a period has passed since then.
-    pub(crate) fn ready(&mut self, now_s: f64) -> Option<u64> {
-        // Simulated time restarts at 0 on a reset: a clock that went back is a new period.
-        if now_s - self.last_s >= self.period_s || now_s < self.last_s {
-            self.last_s = now_s;
-            Some(std::mem::take(&mut self.skipped))
-        } else {
-            self.skipped += 1;
-            None
-        }
-    }
-}
-
-/// The safety event for one cycle's stale targets.
-fn stale_event(
-    now_s: f64,
-    stale: &[fiveshot_motion::StaleTarget],
-    earlier_cycles: u64,
-    intake: &TargetIntake,
-) -> SafetyEvent {
-    let worst = stale
-        .iter()
-        .max_by(|a, b| a.age_s.abs().total_cmp(&b.age_s.abs()))
-        .map_or(0.0, |s| s.age_s);
-    let source = stale.first().map_or("", |s| s.source.as_str());
-    SafetyEvent {
-        header: fiveshot_msgs::std_msgs::Header::at_secs(now_s, "base_link"),
-        rule: fiveshot_motion::RULE_STALE_TARGET.into(),
-        message: format!(
-            "{} target(s) from {source:?} refused: stamped {:.3} s {} the robot clock {now_s:.3} s \
-             (accepted: at most {:.3} s old); {earlier_cycles} earlier cycle(s) with stale targets \
-             not reported",
-            stale.len(),
-            worst.abs(),
-            if worst >= 0.0 { "before" } else { "after" },
-            intake.max_age_s,
-        ),
-        action: SafetyEvent::REJECTED,
-        value: worst,
-        limit: intake.max_age_s,
-        ..SafetyEvent::default()
-    }
-}
 
 /// How far real-time pacing may fall behind the wall clock before it slips rather than
 /// catching up: less than a quarter of the motion layer's 100 ms watchdog.

@@ -24,6 +24,26 @@ fn free_port() -> u16 {
         .port()
 }
 
+/// `fiveshot sim` on the UR3 in real time for `duration_s`, 64 x 48 cameras at 30 Hz.
+fn real_time_sim(duration_s: f64) -> SimArgs {
+    SimArgs {
+        model: RobotModel::Ur3,
+        fast: false,
+        speed: 1.0,
+        width: 64,
+        height: 48,
+        fps: 30.0,
+        quality: Quality::Fast,
+        no_cameras: false,
+        duration_s: Some(duration_s),
+        mjcf: None,
+        task: None,
+        seed: 0,
+        viewer: false,
+        tasks_dir: None,
+    }
+}
+
 /// A joint target stamped `stamp` (ns on the robot's clock, as senders stamp with the latest
 /// joint state's stamp).
 fn joint_target(names: Vec<String>, q: &[f64], stamp: i64) -> Target {
@@ -50,22 +70,7 @@ fn newest(sub: &Subscriber<JointState>, last: JointState) -> JointState {
 fn sim_serves_the_bus_like_the_real_robot() {
     let port = free_port();
     let driver_bus = BusArgs::loopback("sim_test", Some(port), &[]);
-    let args = SimArgs {
-        model: RobotModel::Ur3,
-        fast: false,
-        speed: 1.0,
-        width: 64,
-        height: 48,
-        fps: 30.0,
-        quality: Quality::Fast,
-        no_cameras: false,
-        duration_s: Some(6.0),
-        mjcf: None,
-        task: None,
-        seed: 0,
-        viewer: false,
-        tasks_dir: None,
-    };
+    let args = real_time_sim(6.0);
     let stop = Arc::new(AtomicBool::new(false));
     let driver = std::thread::spawn(move || run(&driver_bus, &args, &stop));
 
@@ -318,20 +323,9 @@ fn the_expert_solves_tasks_through_the_bus() {
     let port = free_port();
     let driver_bus = BusArgs::loopback("expert_test", Some(port), &[]);
     let args = SimArgs {
-        model: RobotModel::Ur3,
-        fast: false,
         speed: 3.0,
-        width: 64,
-        height: 48,
-        fps: 30.0,
-        quality: Quality::Fast,
         no_cameras: true,
-        duration_s: Some(60.0),
-        mjcf: None,
-        task: None,
-        seed: 0,
-        viewer: false,
-        tasks_dir: None,
+        ..real_time_sim(60.0)
     };
     let stop = Arc::new(AtomicBool::new(false));
     let driver_stop = Arc::clone(&stop);
@@ -386,20 +380,9 @@ fn a_stuck_subscriber_does_not_stall_the_simulator() {
     let port = free_port();
     let driver_bus = BusArgs::loopback(robot, Some(port), &[]);
     let args = SimArgs {
-        model: RobotModel::Ur3,
-        fast: false,
-        speed: 1.0,
         width: 160,
         height: 120,
-        fps: 30.0,
-        quality: Quality::Fast,
-        no_cameras: false,
-        duration_s: Some(7.0),
-        mjcf: None,
-        task: None,
-        seed: 0,
-        viewer: false,
-        tasks_dir: None,
+        ..real_time_sim(7.0)
     };
     let stop = Arc::new(AtomicBool::new(false));
     let driver = std::thread::spawn(move || run(&driver_bus, &args, &stop));

@@ -4,7 +4,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use fiveshot_bus::{Bus, BusArgs, BusError, Camera, Publisher, Subscriber, topics};
-use fiveshot_motion::{MotionState, TARGETS_PER_CYCLE};
+use fiveshot_motion::{MotionState, RateLimited, TARGETS_PER_CYCLE};
 use fiveshot_msgs::builtin_interfaces::Time;
 use fiveshot_msgs::fiveshot_msgs::{GripperState, RobotStatus, SafetyEvent, Target};
 use fiveshot_msgs::geometry_msgs::{Pose, PoseStamped, Transform, TransformStamped};
@@ -380,7 +380,7 @@ fn control_loop(
     // Set once asked to stop: the arm brakes (jerk-limited) before the bridge exits, so it never
     // ends on a moving setpoint.
     let mut stopping_since_s: Option<f64> = None;
-    let (mut publish_failures, mut last_failure_log_s) = (0u64, f64::NEG_INFINITY);
+    let mut failure_log = RateLimited::new(1.0);
     loop {
         let now_s = clock.now_s();
         let asked_to_stop = stop.load(Ordering::Relaxed)
@@ -434,14 +434,12 @@ fn control_loop(
             // trajectory in case the link is going. Logged at most once a second (a failing
             // publish fails every cycle).
             control.fault_stop(now_s, &format!("publishing {}: {e}", cfg.topics.command));
-            publish_failures += 1;
-            if now_s - last_failure_log_s >= 1.0 {
+            if let Some(skipped) = failure_log.ready(now_s) {
                 tracing::warn!(
-                    "ur3: {}: {e} ({publish_failures} failed publish(es) since the last report)",
-                    cfg.topics.command
+                    "ur3: {}: {e} ({} failed publish(es) since the last report)",
+                    cfg.topics.command,
+                    skipped + 1
                 );
-                last_failure_log_s = now_s;
-                publish_failures = 0;
             }
         }
         if output.ready.is_ok() {

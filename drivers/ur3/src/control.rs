@@ -12,7 +12,7 @@
 //! again it restarts from the measured joints, at rest, and waits for fresh targets.
 
 use fiveshot_motion::{
-    MotionConfig, MotionController, MotionState, RULE_STALE_TARGET, SafetyViolation, TargetIntake,
+    MotionConfig, MotionController, MotionState, RateLimited, SafetyViolation, TargetIntake,
     decode_target,
 };
 use fiveshot_msgs::fiveshot_msgs::{SafetyEvent, Target};
@@ -193,7 +193,8 @@ pub struct Control {
     last_command: Option<Joints>,
     rearm_until_s: f64,
     last_refusal_event_s: f64,
-    last_stale_event_s: f64,
+    /// One stale-target event per [`REFUSAL_EVENT_PERIOD_S`].
+    stale_log: RateLimited,
     intake: TargetIntake,
     /// Braking after a bridge-side fault (the reason), until the arm holds.
     braking: Option<NotReady>,
@@ -213,7 +214,7 @@ impl Control {
             last_command: None,
             rearm_until_s: f64::NEG_INFINITY,
             last_refusal_event_s: f64::NEG_INFINITY,
-            last_stale_event_s: f64::NEG_INFINITY,
+            stale_log: RateLimited::new(REFUSAL_EVENT_PERIOD_S),
             intake,
             braking: None,
             gripper_opening_m,
@@ -340,30 +341,15 @@ impl Control {
         }
         let chosen = self.intake.select(targets, measured.robot_clock_s(now_s));
         self.counters.targets_superseded += chosen.superseded as u64;
-        if let Some(worst) = chosen
-            .stale
-            .iter()
-            .max_by(|a, b| a.age_s.abs().total_cmp(&b.age_s.abs()))
-        {
+        if !chosen.stale.is_empty() {
             self.counters.targets_stale += chosen.stale.len() as u64;
-            if now_s - self.last_stale_event_s >= REFUSAL_EVENT_PERIOD_S {
-                self.last_stale_event_s = now_s;
-                events.push(SafetyEvent {
-                    header: Header::at_secs(self.cfg.epoch_s + now_s, "base_link"),
-                    rule: RULE_STALE_TARGET.into(),
-                    message: format!(
-                        "{} target(s) from {:?} refused: stamped {:.3} s {} the robot clock (accepted: at most {:.3} s old)",
-                        chosen.stale.len(),
-                        worst.source,
-                        worst.age_s.abs(),
-                        if worst.age_s >= 0.0 { "before" } else { "after" },
-                        self.intake.max_age_s
-                    ),
-                    action: SafetyEvent::REJECTED,
-                    value: worst.age_s,
-                    limit: self.intake.max_age_s,
-                    ..SafetyEvent::default()
-                });
+            if let Some(skipped) = self.stale_log.ready(now_s) {
+                events.push(self.intake.stale_event(
+                    self.cfg.epoch_s + now_s,
+                    measured.robot_clock_s(now_s),
+                    &chosen.stale,
+                    skipped,
+                ));
             }
         }
         for target in chosen.to_apply() {
@@ -577,6 +563,7 @@ pub fn joint_target(q: Joints, source: &str, stamp_s: f64) -> Target {
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
+    use fiveshot_motion::RULE_STALE_TARGET;
     use fiveshot_robot::{HOME_JOINTS, RobotModel};
 
     const RATE_HZ: f64 = 125.0;
