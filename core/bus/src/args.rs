@@ -152,6 +152,7 @@ impl BusArgs {
         if !connect.is_empty() {
             set(&mut config, "connect/endpoints", json_list(connect))?;
         }
+        let defaults = zenoh::Config::default();
         if self.zenoh_config.is_some() {
             // A file brings zenoh's own defaults back for whatever it leaves out: multicast
             // scouting on, and for a peer a plain TCP listener on every interface.
@@ -164,7 +165,7 @@ impl BusArgs {
                 );
                 set(&mut config, "scouting/multicast/enabled", "false".into())?;
             }
-            let zenoh_default = get_json(&zenoh::Config::default(), "listen/endpoints");
+            let zenoh_default = get_json(&defaults, "listen/endpoints");
             // Clients do not listen.
             let client = get_json(&config, "mode").contains("client");
             if !client
@@ -185,7 +186,7 @@ impl BusArgs {
         }
         for (key, value) in CONGESTION_TUNING {
             // Ours where the file leaves zenoh's default.
-            if get_json(&config, key) == get_json(&zenoh::Config::default(), key) {
+            if get_json(&config, key) == get_json(&defaults, key) {
                 set(&mut config, key, (*value).to_owned())?;
             }
         }
@@ -301,10 +302,8 @@ pub fn is_loopback_endpoint(endpoint: &str) -> bool {
 /// Refuses a configuration that exposes the bus beyond this machine without TLS and
 /// authentication: any other machine on the network could then publish targets.
 fn check_exposure(config: &zenoh::Config) -> Result<(), String> {
-    let authenticated = !get_json(config, "transport/auth/usrpwd/user")
-        .trim_matches('"')
-        .is_empty()
-        && get_json(config, "transport/auth/usrpwd/user") != "null";
+    let user = get_json(config, "transport/auth/usrpwd/user");
+    let authenticated = !matches!(user.trim_matches('"'), "" | "null");
     for key in ["listen/endpoints", "connect/endpoints"] {
         for endpoint in endpoints(config, key) {
             if is_loopback_endpoint(&endpoint) || endpoint.starts_with("unixsock-stream/") {
