@@ -622,13 +622,13 @@ async fn stream_targets(
                     if (asked - sent).iter().any(|d| d.abs() > 1e-9) {
                         if s.clamped == 0 {
                             tracing::warn!(
-                                "policy target ({:.3}, {:.3}, {:.3}) m is outside the driver's workspace or below its floor: sent as ({:.3}, {:.3}, {:.3}) m (further clamps are counted in the rollout summary)",
-                                asked.x,
-                                asked.y,
-                                asked.z,
-                                sent.x,
-                                sent.y,
-                                sent.z
+                                "policy target ({:.2}, {:.2}, {:.2}) mm is outside the driver's workspace or below its floor: sent as ({:.2}, {:.2}, {:.2}) mm (further clamps are counted in the rollout summary)",
+                                asked.x * 1e3,
+                                asked.y * 1e3,
+                                asked.z * 1e3,
+                                sent.x * 1e3,
+                                sent.y * 1e3,
+                                sent.z * 1e3
                             );
                         }
                         s.clamped += 1;
