@@ -80,6 +80,9 @@ enum Command {
     Corpus(fiveshot_corpus::CorpusArgs),
     /// Stage I: train the BooST skill encoder on a corpus (frozen backbones, cached features).
     Pretrain(fiveshot_adapt::pretrain::PretrainArgs),
+    /// Offline evidence on held-out expert episodes: Stage I decoder R^2 per action axis,
+    /// codebook use and skill consistency, or an adapted policy's R^2 and prior accuracy.
+    Probe(fiveshot_adapt::probe::ProbeArgs),
     /// Stage II: adapt a BooST policy (skill prior + policy) from a few demonstrations.
     Adapt(fiveshot_adapt::adapt::AdaptArgs),
     /// Run an adapted policy on a robot on the bus (the simulator or the real UR3), through the
@@ -267,6 +270,7 @@ fn main() -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&summary)?);
             Ok(())
         }
+        Command::Probe(args) => fiveshot_adapt::probe::run(&args),
         Command::Execute { bus, execute } => {
             let stop = fiveshot_bus::stop_on_signals()?;
             let rollouts = fiveshot_execute::execute::run(&bus, &execute, &stop)?;

@@ -25,6 +25,14 @@ pub trait EpisodeObserver {
         outcome: &TargetOutcome,
     ) -> Result<(), Self::Error>;
 
+    /// What the simulator executes instead of `target` (the expert's), or None for the
+    /// target itself; [`Self::target`] still gets the expert's. A corpus injects DART noise
+    /// here: the arm is pushed off the expert's path and the record keeps the expert's
+    /// corrective label.
+    fn executed(&mut self, _now_s: f64, _target: &Target) -> Option<Target> {
+        None
+    }
+
     /// One controller cycle has run: `sim.state()` is the state after it.
     fn cycle(
         &mut self,
@@ -178,7 +186,8 @@ pub fn run_observed<O: EpisodeObserver>(
                 }
             };
             let target = command.to_target(now_s, "expert");
-            let outcome = sim.apply_target(&target);
+            let executed = observer.executed(now_s, &target);
+            let outcome = sim.apply_target(executed.as_ref().unwrap_or(&target));
             if outcome != TargetOutcome::Accepted {
                 refused += 1;
             }

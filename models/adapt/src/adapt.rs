@@ -14,7 +14,9 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use candle_core::Device;
-use fiveshot_backbones::{BackboneKind, PixelInput, ScratchCnn, ScratchCnnConfig, VisionBackbone};
+use fiveshot_backbones::{
+    BackboneKind, EfficientNetTap, PixelInput, ScratchCnn, ScratchCnnConfig, VisionBackbone,
+};
 use fiveshot_models::norm::Normalizer;
 use fiveshot_models::stage1::SkillEncoder;
 use fiveshot_models::stage2::{SkillSource, Stage2Config, Stage2Step, Stage2Trainer, codebooks};
@@ -23,7 +25,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::actions::{ACTION_DIM, PROPRIO_DIM};
+use crate::actions::{ACTION_DIM, ActionFrame, PROPRIO_DIM};
 use crate::data::Stage2Sampler;
 use crate::features::Augment;
 
@@ -116,6 +118,12 @@ pub struct PolicyInfo {
     pub format_version: u32,
     pub backbone: BackboneKind,
     pub backbone_input_size: usize,
+    /// The EfficientNet feature map the tokens come from (policies from before: the head).
+    #[serde(default)]
+    pub backbone_tap: EfficientNetTap,
+    /// The axes of the predicted position offsets (policies from before: the base's).
+    #[serde(default)]
+    pub action_frame: ActionFrame,
     pub instruction: String,
     pub instruction_embedding: Vec<f32>,
     pub task_id: String,
@@ -236,12 +244,15 @@ pub fn stage1_decoder(
     ))
 }
 
-/// File of a Stage I checkpoint naming the frozen backbone pair it was pretrained on
-/// ([`SkillBackbone`] as JSON; `fiveshot pretrain` writes it). A checkpoint without one was
-/// pretrained on the embedded `efficientnet-minilm`.
+/// File of a Stage I checkpoint naming the frozen backbone pair it was pretrained on and the
+/// inputs it saw ([`SkillBackbone`] as JSON; `fiveshot pretrain` writes it). A checkpoint
+/// without one was pretrained on the embedded `efficientnet-minilm` at 96 px (head tokens,
+/// base-frame actions).
 pub const SKILL_BACKBONE_FILE: &str = "backbone.json";
 
-/// The frozen backbone pair of a Stage I checkpoint: `adapt` encodes demonstrations with it.
+/// The frozen backbone pair of a Stage I checkpoint and how its inputs were made: `adapt`
+/// encodes demonstrations and writes actions the same way. Fields added after the first
+/// version default to what checkpoints before them used.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SkillBackbone {
@@ -249,9 +260,33 @@ pub struct SkillBackbone {
     /// The Hugging Face CLIP folder (absolute) for `clip`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clip_dir: Option<PathBuf>,
+    /// Square input side of the vision backbone (px). For CLIP its own config decides.
+    #[serde(default = "default_input_size")]
+    pub input_size: usize,
+    /// Which EfficientNet feature map gives the tokens (`efficientnet-minilm` only).
+    #[serde(default)]
+    pub tap: EfficientNetTap,
+    /// The axes of the action steps' position offsets.
+    #[serde(default)]
+    pub action_frame: ActionFrame,
+}
+
+fn default_input_size() -> usize {
+    fiveshot_backbones::DEFAULT_INPUT_SIZE
 }
 
 impl SkillBackbone {
+    /// The embedded default as checkpoints before `backbone.json` used it.
+    pub fn embedded() -> Self {
+        Self {
+            backbone: BackboneKind::EfficientnetMinilm,
+            clip_dir: None,
+            input_size: default_input_size(),
+            tap: EfficientNetTap::Head,
+            action_frame: ActionFrame::Base,
+        }
+    }
+
     /// `<skills>/backbone.json`, or the embedded default when there is none.
     pub fn read(skills: &Path) -> anyhow::Result<Self> {
         let path = skills.join(SKILL_BACKBONE_FILE);
@@ -259,10 +294,7 @@ impl SkillBackbone {
             Ok(text) => {
                 serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
             }
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Self {
-                backbone: BackboneKind::EfficientnetMinilm,
-                clip_dir: None,
-            }),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Self::embedded()),
             Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
         }
     }
@@ -393,12 +425,8 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     // With the scratch CNN the frozen backbone's tokens of the plain frames only label skills
     // (so behaviour cloning on it encodes none); the policy trains on the frames themselves
     // (and their views), kept in memory.
-    let frozen = crate::load::Frozen::load(
-        frozen_kind.backbone,
-        frozen_kind.clip_dir.as_deref(),
-        &device,
-    )
-    .with_context(|| format!("the frozen backbone of {}", skills.display()))?;
+    let frozen = crate::load::Frozen::load(&frozen_kind, &device)
+        .with_context(|| format!("the frozen backbone of {}", skills.display()))?;
     let frozen_corpus = if scratch.is_some() && encoder.is_none() {
         None
     } else {
@@ -407,9 +435,10 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         } else {
             augment
         };
-        Some(crate::load::encode(
-            &dataset, &cache, views, &frozen, &device,
-        )?)
+        let mut c = crate::load::encode(&dataset, &cache, views, &frozen, &device)?;
+        // The skills' action frame, so the labels, the decoder and the policy speak alike.
+        c.express_actions(frozen_kind.action_frame);
+        Some(c)
     };
     let (vision, text) = (frozen.vision(), frozen.text());
     let pixel_corpus = match &scratch {
@@ -422,7 +451,11 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
             },
             text,
             &device,
-        )?),
+        )
+        .map(|mut c| {
+            c.express_actions(frozen_kind.action_frame);
+            c
+        })?),
         None => None,
     };
     let Some(corpus) = frozen_corpus.as_ref().or(pixel_corpus.as_ref()) else {
@@ -585,6 +618,8 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
             frozen.kind()
         },
         backbone_input_size: obs_side,
+        backbone_tap: frozen_kind.tap,
+        action_frame: frozen_kind.action_frame,
         instruction,
         instruction_embedding: embedding,
         task_id: corpus.episodes[0].task_id.clone(),

@@ -49,6 +49,14 @@ impl Corpus {
         self.episodes[e].vision.get(k)?.flatten(0, 1)
     }
 
+    /// Rewrites every episode's action chunks, encoded in the base frame, in `frame` (once:
+    /// the corpus does not remember which frame its chunks are in).
+    pub fn express_actions(&mut self, frame: crate::actions::ActionFrame) {
+        for e in &mut self.episodes {
+            crate::features::express_actions(&mut e.actions, &e.tcp, frame);
+        }
+    }
+
     /// Normalisation statistics of every action step and proprio vector, each standard deviation
     /// at least [`MIN_STD`].
     pub fn fit_normalizers(&self) -> std::result::Result<(Normalizer, Normalizer), String> {
@@ -139,6 +147,11 @@ impl<'a> Stage1Sampler<'a> {
 
     pub fn is_empty(&self) -> bool {
         self.index.is_empty()
+    }
+
+    /// Sample `i`'s (episode, step) in the corpus.
+    pub fn sample(&self, i: usize) -> (usize, usize) {
+        self.index[i]
     }
 
     /// The samples `picks` (indices into this sampler) as one batch.
@@ -266,6 +279,11 @@ impl<'a> Stage2Sampler<'a> {
         }
         self.task = Some(all);
         Ok(self)
+    }
+
+    /// Sample `i`'s (episode, step) in the corpus.
+    pub fn sample(&self, i: usize) -> (usize, usize) {
+        self.index[i]
     }
 
     pub fn len(&self) -> usize {

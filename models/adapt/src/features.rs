@@ -21,7 +21,9 @@ use fiveshot_recordings::dataset::Episode;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::actions::{ACTION_DIM, PROPRIO_DIM, encode_action, pose_from_array, proprio};
+use crate::actions::{
+    ACTION_DIM, ActionFrame, PROPRIO_DIM, encode_action, pose_from_array, proprio,
+};
 
 /// Augmented views cached beside the plain one.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -64,6 +66,8 @@ pub struct EpisodeFeatures {
     /// Per sample.
     pub proprio: Vec<[f64; PROPRIO_DIM]>,
     /// Per sample: `horizon` relative action steps and whether each is inside the episode.
+    /// Encoding writes them in the base frame; [`crate::data::Corpus::express_actions`]
+    /// rewrites them in the tool frame.
     pub actions: Vec<Vec<[f64; ACTION_DIM]>>,
     pub action_valid: Vec<Vec<bool>>,
     /// Per sample: the TCP pose (x y z qx qy qz qw), to turn predictions back into targets.
@@ -219,11 +223,32 @@ struct State {
     tcp: Vec<[f64; 7]>,
 }
 
-/// Every sample's action chunk, relative to the TCP at the sample (as training sees it), and
-/// which of its steps lie inside the episode.
-pub fn action_chunks(episode: &Episode) -> (Vec<Vec<[f64; ACTION_DIM]>>, Vec<Vec<bool>>) {
-    let st = state(episode);
+/// Every sample's action chunk, relative to the TCP at the sample (as training sees it, in
+/// `frame`), and which of its steps lie inside the episode.
+pub fn action_chunks(
+    episode: &Episode,
+    frame: ActionFrame,
+) -> (Vec<Vec<[f64; ACTION_DIM]>>, Vec<Vec<bool>>) {
+    let mut st = state(episode);
+    express_actions(&mut st.actions, &st.tcp, frame);
     (st.actions, st.action_valid)
+}
+
+/// Rewrites base-frame chunks (one per sample, each relative to that sample's TCP) in `frame`.
+pub fn express_actions(
+    actions: &mut [Vec<[f64; ACTION_DIM]>],
+    tcp: &[[f64; 7]],
+    frame: ActionFrame,
+) {
+    if frame == ActionFrame::Base {
+        return;
+    }
+    for (chunk, tcp) in actions.iter_mut().zip(tcp) {
+        let tcp = pose_from_array(tcp);
+        for a in chunk.iter_mut() {
+            *a = frame.from_base(&tcp, a);
+        }
+    }
 }
 
 fn state(episode: &Episode) -> State {

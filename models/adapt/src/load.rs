@@ -12,6 +12,7 @@ use fiveshot_backbones::{
 use fiveshot_recordings::dataset::{Dataset, DatasetConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::adapt::SkillBackbone;
 use crate::data::Corpus;
 use crate::features::{Augment, episode_features};
 
@@ -50,20 +51,19 @@ impl std::fmt::Debug for Frozen {
 }
 
 impl Frozen {
-    /// `kind` (`clip` needs `clip_dir`); the embedded weights are looked up as
-    /// [`DefaultWeights::find`] does.
-    pub fn load(
-        kind: BackboneKind,
-        clip_dir: Option<&Path>,
-        device: &Device,
-    ) -> anyhow::Result<Self> {
-        match kind {
+    /// The pair `record` names (`clip` needs its `clip_dir`), EfficientNet at its input size
+    /// and tap; the embedded weights are looked up as [`DefaultWeights::find`] does.
+    pub fn load(record: &SkillBackbone, device: &Device) -> anyhow::Result<Self> {
+        match record.backbone {
             BackboneKind::EfficientnetMinilm => {
                 let (vision, text) = DefaultWeights::find(None)?.load(device)?;
+                let vision = vision
+                    .with_input_size(record.input_size)?
+                    .with_tap(record.tap);
                 Ok(Self::Default(vision, text))
             }
             BackboneKind::Clip => {
-                let Some(dir) = clip_dir else {
+                let Some(dir) = record.clip_dir.as_deref() else {
                     bail!("the clip backbone needs --clip-dir DIR (a Hugging Face CLIP folder)");
                 };
                 Ok(Self::Clip(Clip::load(dir, device)?))

@@ -12,13 +12,13 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use candle_core::Device;
-use fiveshot_backbones::BackboneKind;
+use fiveshot_backbones::{BackboneKind, EfficientNetTap};
 use fiveshot_models::stage1::{Stage1Config, Stage1Step, Stage1Trainer};
 use fiveshot_models::train::OptimConfig;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::actions::ACTION_DIM;
+use crate::actions::{ACTION_DIM, ActionFrame};
 use crate::data::Stage1Sampler;
 
 /// `fiveshot pretrain` flags.
@@ -38,6 +38,16 @@ pub struct PretrainArgs {
     /// `--backbone clip`.
     #[arg(long)]
     pub clip_dir: Option<PathBuf>,
+    /// EfficientNet input side (px, a multiple of 32). Frames are resized to it.
+    #[arg(long, default_value_t = fiveshot_backbones::DEFAULT_INPUT_SIZE)]
+    pub image_size: usize,
+    /// EfficientNet feature map of the tokens: `head` (stride 32, 1280 channels) or
+    /// `stride16` (the last stride-16 stage, 112 channels, 4x the tokens).
+    #[arg(long, default_value_t = EfficientNetTap::Head)]
+    pub tap: EfficientNetTap,
+    /// Axes of the action steps' position offsets: `base` (the robot's) or `tool` (the TCP's).
+    #[arg(long, default_value_t = ActionFrame::Base)]
+    pub action_frame: ActionFrame,
     #[arg(long, default_value_t = 4000)]
     pub steps: usize,
     #[arg(long, default_value_t = 64)]
@@ -81,7 +91,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
     let chunks: Vec<_> = dataset
         .episodes
         .iter()
-        .map(crate::features::action_chunks)
+        .map(|e| crate::features::action_chunks(e, args.action_frame))
         .collect();
     let action_norm = crate::data::fit_action_normalizer(
         chunks.iter().map(|(c, v)| (c.as_slice(), v.as_slice())),
@@ -105,25 +115,28 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
             last: None,
         });
     }
-    let frozen = crate::load::Frozen::load(args.backbone, args.clip_dir.as_deref(), &device)?;
     let record = crate::adapt::SkillBackbone {
         backbone: args.backbone,
         clip_dir: args
             .clip_dir
             .as_ref()
             .map(|d| std::path::absolute(d).unwrap_or_else(|_| d.clone())),
+        input_size: args.image_size,
+        tap: args.tap,
+        action_frame: args.action_frame,
     };
-    if args.resume {
+    if args.resume && args.out.join(crate::adapt::SKILL_BACKBONE_FILE).exists() {
         let before = crate::adapt::SkillBackbone::read(&args.out)?;
-        if before.backbone != record.backbone {
+        if before != record {
             bail!(
-                "--resume: {} was pretrained on {}, not {}",
+                "--resume: {} was pretrained with {}, not {} (backbone, input size, tap, action frame)",
                 args.out.display(),
-                before.backbone,
-                record.backbone
+                serde_json::to_string(&before)?,
+                serde_json::to_string(&record)?
             );
         }
     }
+    let frozen = crate::load::Frozen::load(&record, &device)?;
     record.write(&args.out)?;
     let corpus = crate::load::encode(
         &dataset,
@@ -132,6 +145,8 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
         &frozen,
         &device,
     )?;
+    let mut corpus = corpus;
+    corpus.express_actions(args.action_frame);
     let (vision, text) = (frozen.vision(), frozen.text());
     let mut config = Stage1Config::new(
         vision.token_dim(),
@@ -173,7 +188,8 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
     let mut last = None;
     while trainer.steps_done() < args.steps {
         let step = trainer.step(&sampler.batch(args.batch, &mut rng, &device)?)?;
-        if step.step % 10 == 0 {
+        // Both pathways every 10 steps: the visuo-linguistic step and the action step after.
+        if step.step % 10 <= 1 {
             writeln!(log, "{}", serde_json::to_string(&step)?)?;
             let used: Vec<String> = step
                 .codebook

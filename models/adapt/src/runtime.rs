@@ -49,7 +49,8 @@ pub struct Chunk {
     pub stamp_s: f64,
     /// Time between steps, s; step `j` (0-based) is the target for `stamp_s + (j + 1) * dt_s`.
     pub dt_s: f64,
-    /// The steps in robot units, relative to the TCP at `stamp_s` (docs/MODELS.md).
+    /// The steps in robot units, relative to the TCP at `stamp_s`, position offsets in the
+    /// base frame whatever frame the policy predicts in (docs/MODELS.md).
     pub actions: Vec<[f64; ACTION_DIM]>,
     /// The same steps as absolute TCP targets and gripper openings.
     pub targets: Vec<(Isometry3<f64>, f64)>,
@@ -237,8 +238,7 @@ impl PolicyRunner {
                     "the policy predicted a non-finite action (step {j}, value {i}) at {stamp_s:.3} s"
                 );
             }
-            let mut step = [0.0; ACTION_DIM];
-            step.copy_from_slice(&a[..ACTION_DIM]);
+            let step = self.info.action_frame.to_base(&obs.tcp, &a);
             targets.push(decode_action(&obs.tcp, &step));
             actions.push(step);
         }
@@ -269,7 +269,8 @@ fn load_vision(
             let weights = DefaultWeights::find(models_dir)?;
             Ok(Box::new(
                 EfficientNetLite0::load(&weights.efficientnet, device)?
-                    .with_input_size(info.backbone_input_size)?,
+                    .with_input_size(info.backbone_input_size)?
+                    .with_tap(info.backbone_tap),
             ))
         }
         BackboneKind::Scratch => {

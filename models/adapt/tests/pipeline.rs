@@ -197,6 +197,9 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         out: skills.clone(),
         backbone: Default::default(),
         clip_dir: None,
+        image_size: fiveshot_backbones::DEFAULT_INPUT_SIZE,
+        tap: Default::default(),
+        action_frame: Default::default(),
         steps: 6,
         batch: 8,
         lr: 3e-4,
@@ -392,7 +395,7 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     pre.backbone = fiveshot_backbones::BackboneKind::EfficientnetMinilm;
     pre.clip_dir = None;
     let err = format!("{:#}", fiveshot_adapt::pretrain::run(&pre).unwrap_err());
-    assert!(err.contains("pretrained on clip"), "{err}");
+    assert!(err.contains("\"backbone\":\"clip\""), "{err}");
 
     adapt.skills = Some(pre.out.clone());
     adapt.out = dir.path().join("boost-clip");
@@ -415,4 +418,55 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     let mut runner = fiveshot_adapt::runtime::PolicyRunner::load(&adapt.out, None, 0).unwrap();
     let chunk = step_on_grey_frames(&mut runner, 64);
     assert!(chunk.actions.iter().flatten().all(|v| v.is_finite()));
+
+    // Finer tokens and tool-frame actions: pretrain records both, adapt takes them from the
+    // skills, and the runtime encodes and decodes the same way.
+    pre.backbone = fiveshot_backbones::BackboneKind::EfficientnetMinilm;
+    pre.resume = false;
+    pre.out = dir.path().join("skills-s16-tool");
+    pre.image_size = 64;
+    pre.tap = fiveshot_backbones::EfficientNetTap::Stride16;
+    pre.action_frame = fiveshot_adapt::actions::ActionFrame::Tool;
+    fiveshot_adapt::pretrain::run(&pre).unwrap();
+    let record = fiveshot_adapt::adapt::SkillBackbone::read(&pre.out).unwrap();
+    assert_eq!(
+        (record.input_size, record.tap, record.action_frame),
+        (
+            64,
+            fiveshot_backbones::EfficientNetTap::Stride16,
+            fiveshot_adapt::actions::ActionFrame::Tool
+        )
+    );
+    let encoder = SkillEncoder::load(&pre.out, &Device::Cpu).unwrap();
+    // 4 x 4 tokens of 112 channels per camera at 64 px.
+    assert_eq!(
+        (encoder.config().vision_tokens, encoder.config().vision_dim),
+        (32, 112)
+    );
+    // Resuming with another frame is refused.
+    pre.resume = true;
+    pre.action_frame = fiveshot_adapt::actions::ActionFrame::Base;
+    let err = format!("{:#}", fiveshot_adapt::pretrain::run(&pre).unwrap_err());
+    assert!(err.contains("\"action_frame\":\"tool\""), "{err}");
+    adapt.skills = Some(pre.out.clone());
+    adapt.out = dir.path().join("boost-s16-tool");
+    fiveshot_adapt::adapt::run(&adapt).unwrap();
+    let info = PolicyInfo::load(&adapt.out).unwrap();
+    assert_eq!(
+        (info.backbone_input_size, info.backbone_tap, info.action_frame),
+        (
+            64,
+            fiveshot_backbones::EfficientNetTap::Stride16,
+            fiveshot_adapt::actions::ActionFrame::Tool
+        )
+    );
+    let mut runner = fiveshot_adapt::runtime::PolicyRunner::load(&adapt.out, None, 0).unwrap();
+    let chunk = step_on_grey_frames(&mut runner, 64);
+    assert!(chunk.actions.iter().flatten().all(|v| v.is_finite()));
+    // The chunk's targets are its (base-frame) steps applied at the TCP.
+    let tcp = nalgebra::Isometry3::translation(0.3, 0.0, 0.2);
+    for (a, (target, _)) in chunk.actions.iter().zip(&chunk.targets) {
+        let (expected, _) = fiveshot_adapt::actions::decode_action(&tcp, a);
+        assert!((expected.translation.vector - target.translation.vector).norm() < 1e-9);
+    }
 }

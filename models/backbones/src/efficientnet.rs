@@ -24,6 +24,68 @@ const BN_EPS: f64 = 1e-3;
 pub const EFFICIENTNET_TOKEN_DIM: usize = 1280;
 /// Total stride of the network: an `S x S` input gives `(S/32)^2` tokens.
 pub const EFFICIENTNET_STRIDE: usize = 32;
+/// Channels of the last stride-16 stage (`r3_k5_s1_e6_o112`): the token width of
+/// [`EfficientNetTap::Stride16`].
+pub const EFFICIENTNET_STRIDE16_DIM: usize = 112;
+/// Blocks up to and including the last stride-16 stage (1 + 2 + 2 + 3 + 3).
+const STRIDE16_BLOCKS: usize = 11;
+
+/// Which feature map becomes the tokens.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EfficientNetTap {
+    /// The head conv (stride 32, 1280 channels): the map the ImageNet classifier pools, the
+    /// most semantic one; 3 x 3 tokens at 96 px.
+    #[default]
+    Head,
+    /// The end of the last stride-16 stage (112 channels), before stages 6-7 and the head:
+    /// four times the tokens of the head at the same input size (8 x 8 at 128 px), each
+    /// covering a quarter of the area. The later stages are skipped, not run.
+    Stride16,
+}
+
+impl EfficientNetTap {
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            Self::Head => "head",
+            Self::Stride16 => "stride16",
+        }
+    }
+
+    /// Pixels per token side.
+    pub const fn stride(self) -> usize {
+        match self {
+            Self::Head => EFFICIENTNET_STRIDE,
+            Self::Stride16 => 16,
+        }
+    }
+
+    /// Channels per token.
+    pub const fn dim(self) -> usize {
+        match self {
+            Self::Head => EFFICIENTNET_TOKEN_DIM,
+            Self::Stride16 => EFFICIENTNET_STRIDE16_DIM,
+        }
+    }
+}
+
+impl std::str::FromStr for EfficientNetTap {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "head" => Ok(Self::Head),
+            "stride16" => Ok(Self::Stride16),
+            _ => Err(format!("unknown EfficientNet tap `{s}` (head, stride16)")),
+        }
+    }
+}
+
+impl std::fmt::Display for EfficientNetTap {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
 
 /// Stage table of EfficientNet-Lite0: (repeats, kernel, stride, expand ratio, in, out).
 const STAGES: [(usize, usize, usize, usize, usize, usize); 7] = [
@@ -118,6 +180,7 @@ pub struct EfficientNetLite0 {
     fc_weight_t: Tensor,
     fc_bias: Tensor,
     input_size: usize,
+    tap: EfficientNetTap,
     device: Device,
 }
 
@@ -190,6 +253,7 @@ impl EfficientNetLite0 {
             fc_weight_t: fc_weight.t()?.contiguous()?,
             fc_bias,
             input_size,
+            tap: EfficientNetTap::Head,
             device: weights.device().clone(),
         })
     }
@@ -199,6 +263,16 @@ impl EfficientNetLite0 {
         check_input_size(input_size, Path::new("EfficientNetLite0::with_input_size"))?;
         self.input_size = input_size;
         Ok(self)
+    }
+
+    /// The same network with its tokens taken from `tap`; weights are shared.
+    pub fn with_tap(mut self, tap: EfficientNetTap) -> Self {
+        self.tap = tap;
+        self
+    }
+
+    pub fn tap(&self) -> EfficientNetTap {
+        self.tap
     }
 
     /// The device the weights live on.
@@ -214,6 +288,12 @@ impl EfficientNetLite0 {
 
     /// Feature map `[B, H/32, W/32, 1280]` of unnormalised RGB images `[B, 3, H, W]` in 0..1.
     pub fn features_nhwc(&self, images: &Tensor) -> candle_core::Result<Tensor> {
+        self.tapped_nhwc(images, EfficientNetTap::Head)
+    }
+
+    /// Feature map at `tap`: `[B, H/s, W/s, C]` (s and C from the tap). Blocks past the tap
+    /// are not run.
+    pub fn tapped_nhwc(&self, images: &Tensor, tap: EfficientNetTap) -> candle_core::Result<Tensor> {
         let (_, c, h, w) = images.dims4()?;
         if c != 3 {
             candle_core::bail!(
@@ -232,10 +312,17 @@ impl EfficientNetLite0 {
             .broadcast_add(&self.stem_bias.reshape((1, (), 1, 1))?)?
             .clamp(0f32, 6f32)?;
         let mut x = x.permute((0, 2, 3, 1))?.contiguous()?;
-        for block in &self.blocks {
+        let blocks = match tap {
+            EfficientNetTap::Head => self.blocks.len(),
+            EfficientNetTap::Stride16 => STRIDE16_BLOCKS,
+        };
+        for block in &self.blocks[..blocks] {
             x = block.forward(&x)?;
         }
-        self.head.forward(&x)
+        match tap {
+            EfficientNetTap::Head => self.head.forward(&x),
+            EfficientNetTap::Stride16 => Ok(x),
+        }
     }
 
     /// ImageNet logits `[B, 1000]` (global average of the tokens, then the classifier): used to
@@ -263,7 +350,10 @@ fn check_input_size(input_size: usize, path: &Path) -> Result<()> {
 
 impl VisionBackbone for EfficientNetLite0 {
     fn name(&self) -> &str {
-        "efficientnet-lite0"
+        match self.tap {
+            EfficientNetTap::Head => "efficientnet-lite0",
+            EfficientNetTap::Stride16 => "efficientnet-lite0-s16",
+        }
     }
 
     fn input_size(&self) -> usize {
@@ -271,11 +361,11 @@ impl VisionBackbone for EfficientNetLite0 {
     }
 
     fn token_dim(&self) -> usize {
-        EFFICIENTNET_TOKEN_DIM
+        self.tap.dim()
     }
 
     fn num_tokens(&self) -> usize {
-        (self.input_size / EFFICIENTNET_STRIDE).pow(2)
+        (self.input_size / self.tap.stride()).pow(2)
     }
 
     fn encode(&self, images: &Tensor) -> candle_core::Result<Tensor> {
@@ -286,7 +376,7 @@ impl VisionBackbone for EfficientNetLite0 {
                 s = self.input_size
             );
         }
-        let f = self.features_nhwc(images)?;
+        let f = self.tapped_nhwc(images, self.tap)?;
         f.flatten(1, 2)
     }
 }

@@ -38,7 +38,7 @@ use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
 pub use clip::{Clip, ClipConfig};
-pub use efficientnet::EfficientNetLite0;
+pub use efficientnet::{EfficientNetLite0, EfficientNetTap};
 pub use error::{Error, Result};
 pub use minilm::MiniLm;
 pub use preprocess::{Fit, RgbFrame, frames_to_tensor};

@@ -53,6 +53,8 @@ pub struct ManifestEpisode {
     /// Wall seconds this run spent on it (absent for existing ones).
     pub wall_s: Option<f64>,
     pub failure: Option<String>,
+    /// The DART offset's standard deviation the episode drew, m (absent for existing ones).
+    pub dart_sigma_m: Option<f64>,
 }
 
 /// Totals of one run.
@@ -91,6 +93,7 @@ pub struct ManifestSettings {
     pub image_format: String,
     pub keep_failures: bool,
     pub jobs: usize,
+    pub variation: crate::Variation,
 }
 
 /// `manifest.json`: what this run planned, found, made and discarded.
@@ -136,6 +139,7 @@ pub fn generate(config: &CorpusConfig, stop: &AtomicBool) -> Result<Manifest, Co
             sim_s: None,
             wall_s: None,
             failure: None,
+            dart_sigma_m: None,
         })
         .collect();
     let todo = resume(out, &jobs, &mut entries)?;
@@ -269,6 +273,7 @@ fn settings_of(config: &CorpusConfig) -> ManifestSettings {
         image_format: config.episode.image_format.name().to_owned(),
         keep_failures: config.episode.keep_failures,
         jobs: config.jobs,
+        variation: config.episode.variation.variation.clone(),
     }
 }
 
@@ -293,6 +298,7 @@ fn fill_entry(entry: &mut ManifestEpisode, report: &EpisodeReport) {
     entry.sim_s = Some(report.sim_s);
     entry.wall_s = Some(report.wall_s);
     entry.failure.clone_from(&report.failure);
+    entry.dart_sigma_m = Some(report.dart_sigma_m);
 }
 
 fn episode_line(r: &EpisodeReport) -> String {

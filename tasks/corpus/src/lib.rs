@@ -17,6 +17,7 @@ mod error;
 pub mod generate;
 pub mod plan;
 pub mod record;
+pub mod vary;
 
 use std::path::PathBuf;
 
@@ -29,6 +30,7 @@ pub use error::CorpusError;
 pub use generate::{CorpusConfig, MANIFEST, Manifest, RunTotals, generate};
 pub use plan::{CORPUS_SEED_BASE, Job, SplitChoice, plan, select_tasks};
 pub use record::{EpisodeReport, EpisodeSettings, record_episode};
+pub use vary::{Variation, VariationPool};
 
 /// Flags of `fiveshot corpus`.
 #[derive(Clone, Debug, clap::Args)]
@@ -46,7 +48,7 @@ pub struct CorpusArgs {
     #[arg(long)]
     pub tasks_dir: Option<PathBuf>,
     /// Episodes per task: seeds 1,000,000 + seed offset + 0..N (docs/CORPUS.md).
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = DEFAULT_EPISODES_PER_TASK)]
     pub episodes_per_task: u32,
     /// First episode index; seeds are 1,000,000 + this + i. Grow a corpus with a new offset.
     #[arg(long, default_value_t = 0)]
@@ -76,7 +78,21 @@ pub struct CorpusArgs {
     /// Keep failed expert episodes (labelled failure) instead of discarding them.
     #[arg(long)]
     pub keep_failures: bool,
+    /// No variation beyond each task's file and seed: no added or recoloured distractors, the
+    /// file's instructions only, the home start pose, no DART noise (corpora before 0.2).
+    #[arg(long)]
+    pub plain: bool,
+    /// DART noise: the executed targets' horizontal offset has a standard deviation drawn
+    /// per episode in 0..this (m); the recorded targets stay the expert's. 0 turns it off.
+    #[arg(long, default_value_t = Variation::DEFAULT.dart_noise_m)]
+    pub dart_noise_m: f64,
+    /// Each joint of the start pose is offset uniformly by up to this (rad). 0: home pose.
+    #[arg(long, default_value_t = Variation::DEFAULT.start_jitter_rad)]
+    pub start_jitter_rad: f64,
 }
+
+/// Episodes per task of the default corpus (22 pretraining tasks: 4,400 episodes).
+pub const DEFAULT_EPISODES_PER_TASK: u32 = 200;
 
 impl CorpusArgs {
     /// Defaults for everything but the folder.
@@ -96,7 +112,34 @@ impl CorpusArgs {
             jpeg_quality: 90,
             zstd_level: 1,
             keep_failures: false,
+            plain: false,
+            dart_noise_m: Variation::DEFAULT.dart_noise_m,
+            start_jitter_rad: Variation::DEFAULT.start_jitter_rad,
         }
+    }
+
+    /// The variation these flags ask for.
+    pub fn variation(&self) -> Result<Variation, CorpusError> {
+        if self.plain {
+            return Ok(Variation::NONE);
+        }
+        if !(self.dart_noise_m.is_finite() && (0.0..=0.05).contains(&self.dart_noise_m)) {
+            return Err(CorpusError::Config(format!(
+                "--dart-noise-m {} is outside 0..=0.05",
+                self.dart_noise_m
+            )));
+        }
+        if !(self.start_jitter_rad.is_finite() && (0.0..=0.5).contains(&self.start_jitter_rad)) {
+            return Err(CorpusError::Config(format!(
+                "--start-jitter-rad {} is outside 0..=0.5",
+                self.start_jitter_rad
+            )));
+        }
+        Ok(Variation {
+            dart_noise_m: self.dart_noise_m,
+            start_jitter_rad: self.start_jitter_rad,
+            ..Variation::DEFAULT
+        })
     }
 
     /// The run these flags describe; errors name the bad flag, task id or task file.
@@ -106,6 +149,17 @@ impl CorpusArgs {
             registry.load_dir(dir)?;
         }
         let tasks = select_tasks(&registry, self.split, &self.tasks)?;
+        // No corpus sentence may be an evaluation task's, paraphrased or not.
+        let forbidden = registry
+            .split(fiveshot_tasks::Split::Eval)
+            .into_iter()
+            .flat_map(|t| t.file.instructions.iter().cloned())
+            .collect();
+        let variation = VariationPool::new(
+            self.variation()?,
+            &tasks.iter().collect::<Vec<_>>(),
+            forbidden,
+        );
         if !(8..=2048).contains(&self.image_size) {
             return Err(CorpusError::Config(format!(
                 "--image-size {} is outside 8..=2048",
@@ -158,6 +212,7 @@ impl CorpusArgs {
                 zstd_level: self.zstd_level,
                 keep_failures: self.keep_failures,
                 robot: self.model.name().to_owned(),
+                variation,
             },
         })
     }

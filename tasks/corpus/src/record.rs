@@ -36,6 +36,7 @@ use fiveshot_tasks::{Expert, Task};
 
 use crate::CorpusError;
 use crate::plan::Job;
+use crate::vary::{DartNoise, VariationPool};
 
 /// `operator` of corpus episodes, and the note of their END event (as the expert device's).
 pub const OPERATOR: &str = "expert";
@@ -52,6 +53,8 @@ pub struct EpisodeSettings {
     pub keep_failures: bool,
     /// The bus robot name written into the metadata (`robot`), as the recorder would.
     pub robot: String,
+    /// Per-episode variation (distractors, paraphrases, start pose, DART noise).
+    pub variation: VariationPool,
 }
 
 /// What became of one episode.
@@ -71,6 +74,8 @@ pub struct EpisodeReport {
     pub bytes: u64,
     /// Why the expert failed, if it did.
     pub failure: Option<String>,
+    /// The DART offset's standard deviation this episode drew, m (0: none).
+    pub dart_sigma_m: f64,
 }
 
 /// Simulates and records `job` of `task`. `stop` aborts it (the part file is deleted).
@@ -98,9 +103,13 @@ fn record(
     stop: &AtomicBool,
 ) -> Result<EpisodeReport, CorpusError> {
     let wall_start = Instant::now();
-    let layout = task.layout(job.seed)?;
+    let varied = settings
+        .variation
+        .episode(task, job.seed, settings.sim.initial_joints)?;
+    let layout = varied.layout;
     let mut sim = Sim::new(SimConfig {
         objects: layout.objects.clone(),
+        initial_joints: varied.initial_joints,
         ..settings.sim.clone()
     })?;
     let model = sim.config().model;
@@ -131,6 +140,13 @@ fn record(
     };
     let writer = EpisodeWriter::create(&job.path, meta, &[Attachment::urdf(model)], options)?;
     let mut rec = Recorder::new(writer, start_ns, settings, stop, wall_start);
+    if varied.dart_sigma_m > 0.0 {
+        rec.dart = Some(DartNoise::new(
+            varied.dart_sigma_m,
+            settings.variation.variation.dart_tau_s,
+            varied.dart_seed,
+        ));
+    }
     let event = |kind: u8, stamp_s: f64, note: &str| EpisodeEvent {
         header: Header::at_secs(stamp_s, "base_link"),
         kind,
@@ -191,6 +207,7 @@ fn record(
         messages: 0,
         bytes: 0,
         failure: failure.clone(),
+        dart_sigma_m: varied.dart_sigma_m,
     };
     if !outcome.success && !settings.keep_failures {
         rec.writer.discard()?;
@@ -284,6 +301,8 @@ struct Recorder<'a> {
     stop: &'a AtomicBool,
     wall_start: Instant,
     cdr: Vec<u8>,
+    /// Offsets what the simulator executes; the record keeps the expert's targets.
+    dart: Option<DartNoise>,
 }
 
 impl<'a> Recorder<'a> {
@@ -305,6 +324,7 @@ impl<'a> Recorder<'a> {
             stop,
             wall_start,
             cdr: Vec::new(),
+            dart: None,
         }
     }
 
@@ -363,6 +383,18 @@ impl<'a> Recorder<'a> {
 
 impl EpisodeObserver for Recorder<'_> {
     type Error = CorpusError;
+
+    fn executed(&mut self, now_s: f64, target: &Target) -> Option<Target> {
+        let dart = self.dart.as_mut()?;
+        let [dx, dy] = dart.offset_at(now_s);
+        if target.mode != Target::MODE_TCP_POSE {
+            return None;
+        }
+        let mut t = target.clone();
+        t.tcp_pose.position.x += dx;
+        t.tcp_pose.position.y += dy;
+        Some(t)
+    }
 
     fn target(
         &mut self,

@@ -67,11 +67,12 @@ fn corpus_episodes_verify_load_as_samples_and_resume() {
         assert_eq!(ep.meta.seed, seed);
         assert_eq!(
             ep.meta.instruction,
-            registry
-                .task(task)
+            config
+                .episode
+                .variation
+                .episode(registry.task(task).unwrap(), seed, fiveshot_robot::HOME_JOINTS)
                 .unwrap()
-                .layout(seed)
-                .unwrap()
+                .layout
                 .instruction
         );
         assert_eq!(
@@ -314,4 +315,136 @@ fn bad_input_is_refused_naming_the_task_folder_or_file() {
         matches!(err, CorpusError::Clash { .. }) && err.to_string().contains("_0000.mcap"),
         "{err}"
     );
+}
+
+#[test]
+fn variation_is_seeded_names_no_evaluation_sentence_and_swaps_colour_roles() {
+    use fiveshot_corpus::vary::{EXTRA_DISTRACTOR, paraphrases};
+    use fiveshot_tasks::{Color, PALETTE, Split};
+
+    let dir = tempfile::tempdir().unwrap();
+    let config = CorpusArgs::new(dir.path()).config().unwrap();
+    let pool = &config.episode.variation;
+    let registry = Registry::embedded().unwrap();
+    let eval: BTreeSet<String> = registry
+        .split(Split::Eval)
+        .into_iter()
+        .flat_map(|t| t.file.instructions.clone())
+        .collect();
+    let colour_of = |rgba: [f64; 4]| {
+        PALETTE
+            .iter()
+            .find(|(_, c)| *c == rgba)
+            .map(|(n, _)| (*n).to_string())
+    };
+    let home = fiveshot_robot::HOME_JOINTS;
+    let (mut as_target, mut as_distractor) = (BTreeSet::new(), BTreeSet::new());
+    let mut sentences = BTreeSet::new();
+    for task in &config.tasks {
+        assert!(paraphrases(task).len() >= 5, "{}", task.id());
+        let named: BTreeSet<String> = task
+            .file
+            .objects
+            .iter()
+            .filter(|o| !o.distractor)
+            .filter_map(|o| match &o.color {
+                Color::Name(n) => Some(n.clone()),
+                Color::Rgba(_) => None,
+            })
+            .collect();
+        // Bowls are never named by colour.
+        as_target.extend(
+            task.file
+                .objects
+                .iter()
+                .zip(&task.kinds)
+                .filter(|(o, k)| !o.distractor && !matches!(k, fiveshot_tasks::ObjectKind::Bowl { .. }))
+                .filter_map(|(o, _)| match &o.color {
+                    Color::Name(n) => Some(n.clone()),
+                    Color::Rgba(_) => None,
+                }),
+        );
+        for seed in CORPUS_SEED_BASE..CORPUS_SEED_BASE + 30 {
+            let v = pool.episode(task, seed, home).unwrap();
+            assert_eq!(v, pool.episode(task, seed, home).unwrap(), "seeded");
+            assert!(!eval.contains(&v.layout.instruction), "{:?}", v.layout.instruction);
+            sentences.insert(v.layout.instruction.clone());
+            for (q, h) in v.initial_joints.iter().zip(home) {
+                assert!((q - h).abs() <= 0.15 + 1e-12);
+            }
+            assert!((0.0..=0.01).contains(&v.dart_sigma_m));
+            // The task's own objects keep their places; distractors never take a named colour.
+            let plain = task.layout(seed).unwrap();
+            for (a, b) in plain.objects.iter().zip(&v.layout.objects) {
+                assert_eq!(a.position_m, b.position_m);
+            }
+            let distractors = task
+                .file
+                .objects
+                .iter()
+                .zip(&v.layout.objects)
+                .filter(|(o, _)| o.distractor)
+                .map(|(_, s)| s)
+                .chain(v.layout.objects.iter().filter(|s| s.name == EXTRA_DISTRACTOR));
+            for d in distractors {
+                let c = colour_of(d.rgba).unwrap();
+                assert!(!named.contains(&c), "{}: distractor in {c}", task.id());
+                as_distractor.insert(c);
+            }
+        }
+    }
+    // Every colour an instruction names is a distractor elsewhere, and the other way round.
+    assert_eq!(as_target, as_distractor);
+    assert!(as_target.len() >= 6, "{as_target:?}");
+    // Several sentences per task on average.
+    assert!(sentences.len() > 4 * config.tasks.len(), "{}", sentences.len());
+    // --plain is the task files alone.
+    let plain = CorpusArgs {
+        plain: true,
+        ..CorpusArgs::new(dir.path())
+    }
+    .config()
+    .unwrap();
+    let task = &plain.tasks[0];
+    let v = plain
+        .episode
+        .variation
+        .episode(task, CORPUS_SEED_BASE, home)
+        .unwrap();
+    assert_eq!(v.layout, task.layout(CORPUS_SEED_BASE).unwrap());
+    assert_eq!((v.initial_joints, v.dart_sigma_m), (home, 0.0));
+}
+
+#[test]
+fn dart_noise_moves_the_arm_off_the_plain_path() {
+    let stop = AtomicBool::new(false);
+    let run = |dart: f64| {
+        let dir = tempfile::tempdir().unwrap();
+        let config = CorpusArgs {
+            image_size: 16,
+            jobs: Some(1),
+            dart_noise_m: dart,
+            ..args(dir.path(), &PRESS[..1])
+        }
+        .config()
+        .unwrap();
+        let manifest = generate(&config, &stop).unwrap();
+        assert_eq!(manifest.totals.generated, 1, "{:?}", manifest.episodes);
+        (
+            manifest.episodes[0].dart_sigma_m.unwrap(),
+            joint_states(&episode_files(dir.path())[0]),
+        )
+    };
+    let (sigma0, clean) = run(0.0);
+    let (sigma, noisy) = run(0.01);
+    assert_eq!(sigma0, 0.0);
+    assert!(sigma > 0.0);
+    // Same seed, same start pose and scene: only the executed targets differ.
+    assert_eq!(clean[0], noisy[0]);
+    let apart = clean
+        .iter()
+        .zip(&noisy)
+        .map(|(a, b)| (a.position[0] - b.position[0]).abs())
+        .fold(0.0, f64::max);
+    assert!(apart > 0.005, "the base joint moved at most {apart} rad apart");
 }
