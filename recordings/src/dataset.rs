@@ -118,6 +118,18 @@ impl Dataset {
     /// Loads every episode of `paths` (files or folders of episodes). Interrupted `.part` files
     /// are left out: recover them first.
     pub fn load(paths: &[PathBuf], cfg: &DatasetConfig) -> Result<Self, RecordingError> {
+        let files = Self::files(paths)?;
+        let mut episodes = Vec::new();
+        for (i, f) in files.iter().enumerate() {
+            episodes.push(load_episode(f, i, cfg)?);
+        }
+        Ok(Self { episodes })
+    }
+
+    /// The episode files [`Self::load`] would load, in its order: files as given, folders'
+    /// episodes, interrupted `.part` files left out. With [`load_episode`], a caller can load
+    /// one episode at a time (a corpus larger than memory).
+    pub fn files(paths: &[PathBuf]) -> Result<Vec<PathBuf>, RecordingError> {
         let mut files = Vec::new();
         for p in paths {
             if p.is_dir() {
@@ -130,11 +142,7 @@ impl Dataset {
                 files.push(p.clone());
             }
         }
-        let mut episodes = Vec::new();
-        for (i, f) in files.iter().enumerate() {
-            episodes.push(load_episode(f, i, cfg)?);
-        }
-        Ok(Self { episodes })
+        Ok(files)
     }
 
     /// Every sample of every episode, in order.

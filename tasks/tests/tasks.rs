@@ -256,3 +256,55 @@ fn scene_objects_as_json_refuse_unknown_fields() {
         .to_string();
     assert!(err.contains("yaw"), "{err}");
 }
+
+/// The objects an expert handles: (role, object name).
+fn handled(task: &Task) -> Vec<(&'static str, String)> {
+    use fiveshot_tasks::ExpertSpec;
+    match &task.file.expert {
+        ExpertSpec::PickPlace { object, target } => {
+            vec![("object", object.clone()), ("target", target.clone())]
+        }
+        ExpertSpec::Push { object, zone } => vec![("object", object.clone()), ("target", zone.clone())],
+        ExpertSpec::Press { button } => vec![("object", button.clone())],
+        ExpertSpec::PickLift { object, .. } => vec![("object", object.clone())],
+    }
+}
+
+fn skill(task: &Task) -> String {
+    serde_json::to_value(&task.file.expert).unwrap()["skill"]
+        .as_str()
+        .unwrap()
+        .to_owned()
+}
+
+#[test]
+fn pretraining_layouts_cover_every_evaluation_layout() {
+    // For each evaluation task, some pretraining task of the same skill places its object (and
+    // its target) over ranges that contain the evaluation task's: Stage I sees every position
+    // an evaluation scene can put them in.
+    let registry = Registry::embedded().unwrap();
+    let range = |task: &Task, name: &str| {
+        let o = task.file.objects.iter().find(|o| o.name == name).unwrap();
+        (o.x_m, o.y_m)
+    };
+    let contains = |outer: ([f64; 2], [f64; 2]), inner: ([f64; 2], [f64; 2])| {
+        outer.0[0] <= inner.0[0]
+            && outer.0[1] >= inner.0[1]
+            && outer.1[0] <= inner.1[0]
+            && outer.1[1] >= inner.1[1]
+    };
+    for e in registry.split(Split::Eval) {
+        for (role, name) in handled(e) {
+            let covered = registry
+                .split(Split::Pretrain)
+                .into_iter()
+                .filter(|p| skill(p) == skill(e))
+                .any(|p| {
+                    handled(p)
+                        .iter()
+                        .any(|(r, n)| *r == role && contains(range(p, n), range(e, &name)))
+                });
+            assert!(covered, "{}: no pretraining task covers its {role} {name}", e.id());
+        }
+    }
+}

@@ -16,10 +16,10 @@ use fiveshot_adapt::actions::{ACTION_DIM, PROPRIO_DIM};
 use fiveshot_adapt::data::task_tokens;
 use fiveshot_adapt::runtime::encode_cameras;
 use fiveshot_backbones::{
-    DefaultWeights, EfficientNetLite0, RgbFrame, TextEncoder, VisionBackbone,
+    DefaultWeights, EfficientNetLite0, EfficientNetTap, RgbFrame, TextEncoder, VisionBackbone,
 };
 use fiveshot_integration::report;
-use fiveshot_models::stage1::SkillEncoder;
+use fiveshot_models::stage1::{SkillEncoder, Stage1Config, Stage1Trainer};
 use fiveshot_models::stage2::{Observation, Stage2, Stage2Config, Stage2Trainer};
 use fiveshot_models::train::OptimConfig;
 use rand::SeedableRng;
@@ -115,24 +115,33 @@ impl<'a> Step<'a> {
     }
 }
 
-/// One variant of a step: (name, per-camera threads, prior every n steps).
-type Variant = (&'static str, bool, usize);
+/// One variant of a step: (name, per-camera threads, prior every n steps, finer tokens: 128 px
+/// stride-16 EfficientNet tokens, 8 x 8 x 112 per camera, with a Stage I encoder and a policy
+/// of that shape).
+type Variant = (&'static str, bool, usize, bool);
 
 /// Variants run with candle splitting every op over all cores (`RAYON_NUM_THREADS` unset).
 const ALL_CORES: [Variant; 3] = [
-    ("before: B=2, ops on all cores", false, 1),
-    ("per-camera threads, ops on all cores", true, 1),
-    ("B=2, ops on all cores, prior once per chunk", false, 10),
+    ("before: B=2, ops on all cores", false, 1, false),
+    ("per-camera threads, ops on all cores", true, 1, false),
+    ("B=2, ops on all cores, prior once per chunk", false, 10, false),
 ];
 /// Variants run with one thread per op (`RAYON_NUM_THREADS=1`, as `fiveshot execute`, `eval`
 /// and `demo` run).
-const ONE_THREAD: [Variant; 3] = [
-    ("B=2, one thread per op", false, 1),
-    ("**now: per-camera threads, one thread per op**", true, 1),
+const ONE_THREAD: [Variant; 4] = [
+    ("B=2, one thread per op", false, 1, false),
+    ("**now: per-camera threads, one thread per op**", true, 1, false),
     (
         "per-camera threads, one thread per op, prior once per chunk",
         true,
         10,
+        false,
+    ),
+    (
+        "per-camera threads, one thread per op, 128 px stride-16 tokens",
+        true,
+        1,
+        true,
     ),
 ];
 const PIPELINED: [(&str, usize); 2] = [
@@ -223,6 +232,8 @@ fn main() -> anyhow::Result<()> {
     }
     let runtime = order.iter().position(|n| n.starts_with("**now")).unwrap();
     let runtime_hz = 1e3 / p50s[runtime];
+    let fine = order.iter().position(|n| n.contains("stride-16")).unwrap();
+    let fine_hz = 1e3 / p50s[fine];
     let best_hz = p50s.iter().map(|p| 1e3 / p).fold(0.0, f64::max);
     let mut pipelined = Vec::new();
     let mut pipe_hz: f64 = 0.0;
@@ -243,12 +254,13 @@ fn main() -> anyhow::Result<()> {
         let vision = DefaultWeights::find(None)?.load(&Device::Cpu)?.0;
         let body = format!(
             "## Policy step, end to end (CPU)\n\n`cargo bench --profile dev -p fiveshot-adapt --bench policy_step` on {}.\n\
-             Two 128x128 frames -> {size} px -> EfficientNet-Lite0 ({tokens} tokens x {dim}) -> shipped Stage I task tokens (4 x 128) -> history 2 -> skill prior -> policy chunk (default BooST Stage II shape: 4 pooling queries per camera, random weights), batch 1, {n} steps per row.\n\n\
+             Two 128x128 frames -> {size} px -> EfficientNet-Lite0 ({tokens} tokens x {dim}) -> shipped Stage I task tokens (4 x 128) -> history 2 -> skill prior -> policy chunk (default BooST Stage II shape: 4 pooling queries per camera, random weights), batch 1, {n} steps per row. \
+             The stride-16 row: the same step on 128 px stride-16 tokens (64 x 112 per camera), with a Stage I encoder (random weights) and a policy of that shape.\n\n\
              Each setting of candle's threads runs in its own child process ({rounds} each, alternating, {runs} steps per variant each); within one, the variants take one step each in turn, so the machine's noise falls on all of them alike.\n\n\
              | variant | p50 ms | p90 ms | Hz at p50 | of which backbone, p50 ms | speed vs the first row |\n|---|---|---|---|---|---|\n{}\n\n\
              Goal >= 60 Hz with both cameras, per step, as `fiveshot execute`, `eval` and `demo` run it (`PolicyRunner`, the bold row: \
              per-camera threads, one thread per op, the prior every step): {} ({runtime_hz:.0} Hz; best row {best_hz:.0} Hz; \
-             pipelined, below, {pipe_hz:.0} Hz). The first row is how the runtime ran before. \
+             pipelined, below, {pipe_hz:.0} Hz); with 128 px stride-16 tokens {fine_hz:.0} Hz ({}). The first row is how the runtime ran before. \
              The backbone column is both cameras' resize and EfficientNet-Lite0 alone; the rest of a step is the Stage I task tokens, the prior and the policy. \
              Ops on all cores: candle splits each op (`gemm` with `Parallelism::Rayon`, \
              element-wise maps) over both cores; one thread per op: `RAYON_NUM_THREADS=1`, which candle reads at every op. \
@@ -262,6 +274,7 @@ fn main() -> anyhow::Result<()> {
             report::machine(),
             rows.join("\n"),
             if runtime_hz >= 60.0 { "met" } else { "missed" },
+            if fine_hz >= 60.0 { "met" } else { "missed" },
             pipelined.join("\n"),
             n = runs * rounds,
             size = vision.input_size(),
@@ -273,12 +286,15 @@ fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Runs one group's variants (and, for `one-thread`, the pipelined rows) for `runs` steps each.
-fn measure(group: &str, runs: usize) -> anyhow::Result<Samples> {
-    let weights = DefaultWeights::find(None)?;
+/// A policy of the default BooST shape (random weights) on `vision`'s tokens, with `skills`'
+/// task tokens and codebook, saved in `dir` and loaded for inference.
+fn policy_for(
+    vision: &EfficientNetLite0,
+    skills: &SkillEncoder,
+    text_dim: usize,
+    dir: &std::path::Path,
+) -> anyhow::Result<Stage2> {
     let dev = Device::Cpu;
-    let (vision, text) = weights.load(&dev)?;
-    let skills = SkillEncoder::load(&fiveshot_adapt::adapt::shipped_skills(), &dev)?;
     let s1 = skills.config();
     let config = Stage2Config {
         task_tokens: s1.queries,
@@ -286,7 +302,7 @@ fn measure(group: &str, runs: usize) -> anyhow::Result<Samples> {
         ..Stage2Config::new(
             vision.num_tokens(),
             vision.token_dim(),
-            text.dim(),
+            text_dim,
             PROPRIO_DIM,
             ACTION_DIM,
             s1.rvq.dim,
@@ -294,9 +310,40 @@ fn measure(group: &str, runs: usize) -> anyhow::Result<Samples> {
     };
     let cb = fiveshot_models::stage2::codebooks(skills.rvq())?;
     let trainer = Stage2Trainer::new(&config, Some(&cb), &OptimConfig::default(), 1, 0, &dev)?;
+    trainer.save(dir)?;
+    Ok(Stage2::load(dir, &dev)?)
+}
+
+/// Runs one group's variants (and, for `one-thread`, the pipelined rows) for `runs` steps each.
+fn measure(group: &str, runs: usize) -> anyhow::Result<Samples> {
+    let weights = DefaultWeights::find(None)?;
+    let dev = Device::Cpu;
+    let (vision, text) = weights.load(&dev)?;
+    let skills = SkillEncoder::load(&fiveshot_adapt::adapt::shipped_skills(), &dev)?;
     let dir = tempfile::tempdir()?;
-    trainer.save(dir.path())?;
-    let model = Stage2::load(dir.path(), &dev)?;
+    let model = policy_for(&vision, &skills, text.dim(), &dir.path().join("policy"))?;
+    // The finer tokens, with a Stage I encoder (random weights) and a policy of their shape.
+    let fine_vision = vision
+        .clone()
+        .with_input_size(128)?
+        .with_tap(EfficientNetTap::Stride16);
+    let fine_skills = {
+        let cfg = Stage1Config::new(
+            fine_vision.token_dim(),
+            2 * fine_vision.num_tokens(),
+            text.dim(),
+            ACTION_DIM,
+        );
+        let path = dir.path().join("fine-skills");
+        Stage1Trainer::new(&cfg, &OptimConfig::default(), 1, 0, &dev)?.save(&path)?;
+        SkillEncoder::load(&path, &dev)?
+    };
+    let fine_model = policy_for(
+        &fine_vision,
+        &fine_skills,
+        text.dim(),
+        &dir.path().join("fine-policy"),
+    )?;
     let embedding = text.embed(&["put the red block in the bowl"])?;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let frames: [Vec<u8>; 2] = std::array::from_fn(|_| {
@@ -311,11 +358,17 @@ fn measure(group: &str, runs: usize) -> anyhow::Result<Samples> {
     };
     let mut steps: Vec<Step<'_>> = variants
         .iter()
-        .map(|_| Step::new(&vision, &skills, &model, embedding.clone()))
+        .map(|v| {
+            if v.3 {
+                Step::new(&fine_vision, &fine_skills, &fine_model, embedding.clone())
+            } else {
+                Step::new(&vision, &skills, &model, embedding.clone())
+            }
+        })
         .collect();
     let mut ms = vec![Vec::with_capacity(runs); variants.len()];
     for i in 0..runs + 5 {
-        for (k, &(_, threads, prior_every)) in variants.iter().enumerate() {
+        for (k, &(_, threads, prior_every, _)) in variants.iter().enumerate() {
             let t = Instant::now();
             steps[k].run(&frames, threads, i, prior_every);
             if i >= 5 {

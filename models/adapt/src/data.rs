@@ -46,7 +46,11 @@ impl Corpus {
 
     /// Tokens of both cameras at sample `k` flattened to `[2 * tokens, dim]`.
     fn frame(&self, e: usize, k: usize) -> Result<Tensor> {
-        self.episodes[e].vision.get(k)?.flatten(0, 1)
+        self.episodes[e]
+            .vision
+            .get(k)?
+            .flatten(0, 1)?
+            .to_dtype(candle_core::DType::F32)
     }
 
     /// Rewrites every episode's action chunks, encoded in the base frame, in `frame` (once:
@@ -115,8 +119,8 @@ fn chunk_tensor(
 #[derive(Debug)]
 pub struct Stage1Sampler<'a> {
     corpus: &'a Corpus,
-    index: Vec<(usize, usize)>,
-    horizon: usize,
+    /// (episode, sample, samples ahead of the future frame).
+    index: Vec<(usize, usize, usize)>,
     actions: Normalizer,
 }
 
@@ -124,19 +128,24 @@ impl<'a> Stage1Sampler<'a> {
     pub fn new(corpus: &'a Corpus, horizon: usize, actions: Normalizer) -> Self {
         let mut index = Vec::new();
         for (e, ep) in corpus.episodes.iter().enumerate() {
+            // The future frame is `horizon` reader steps on: fewer kept samples when the
+            // episode was subsampled (a stride that does not divide the horizon keeps none).
+            if !horizon.is_multiple_of(ep.sample_stride) {
+                continue;
+            }
+            let ahead = horizon / ep.sample_stride;
             for k in 0..ep.len() {
-                if k + horizon < ep.len()
+                if k + ahead < ep.len()
                     && ep.action_valid[k].iter().all(|v| *v)
                     && ep.actions[k].len() == horizon
                 {
-                    index.push((e, k));
+                    index.push((e, k, ahead));
                 }
             }
         }
         Self {
             corpus,
             index,
-            horizon,
             actions,
         }
     }
@@ -151,16 +160,17 @@ impl<'a> Stage1Sampler<'a> {
 
     /// Sample `i`'s (episode, step) in the corpus.
     pub fn sample(&self, i: usize) -> (usize, usize) {
-        self.index[i]
+        let (e, k, _) = self.index[i];
+        (e, k)
     }
 
     /// The samples `picks` (indices into this sampler) as one batch.
     pub fn batch_of(&self, picks: &[usize], device: &Device) -> Result<SkillBatch> {
         let (mut now, mut fut, mut text, mut act) = (vec![], vec![], vec![], vec![]);
         for &i in picks {
-            let (e, k) = self.index[i];
+            let (e, k, ahead) = self.index[i];
             now.push(self.corpus.frame(e, k)?);
-            fut.push(self.corpus.frame(e, k + self.horizon)?);
+            fut.push(self.corpus.frame(e, k + ahead)?);
             text.push(self.corpus.text_for(e, device)?);
             act.push(chunk_tensor(
                 &self.corpus.episodes[e].actions[k],

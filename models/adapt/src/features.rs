@@ -52,6 +52,16 @@ impl Augment {
     };
 }
 
+/// Keeps items 0, `stride`, 2 `stride`, ...
+fn keep_every<T>(v: &mut Vec<T>, stride: usize) {
+    let mut k = 0;
+    v.retain(|_| {
+        let kept = k % stride == 0;
+        k += 1;
+        kept
+    });
+}
+
 /// One episode, encoded.
 #[derive(Debug, Clone)]
 pub struct EpisodeFeatures {
@@ -72,9 +82,38 @@ pub struct EpisodeFeatures {
     pub action_valid: Vec<Vec<bool>>,
     /// Per sample: the TCP pose (x y z qx qy qz qw), to turn predictions back into targets.
     pub tcp: Vec<[f64; 7]>,
+    /// Reader samples per kept sample (1: every 10 Hz sample; 2 after
+    /// [`EpisodeFeatures::subsample`]`(2)`). Action chunks keep the reader's rate whatever it is.
+    pub sample_stride: usize,
 }
 
 impl EpisodeFeatures {
+    /// Keeps every `stride`-th sample (from the first): a Stage I corpus at 5 Hz holds half the
+    /// tokens, and a sample's future frame `H` reader steps on is still a kept sample when
+    /// `stride` divides `H`. Augmented views are dropped (Stage I uses none).
+    pub fn subsample(&mut self, stride: usize) -> candle_core::Result<()> {
+        if stride <= 1 {
+            return Ok(());
+        }
+        let keep: Vec<u32> = (0..self.len() as u32).step_by(stride).collect();
+        let idx = Tensor::new(keep.as_slice(), self.vision.device())?;
+        self.vision = self.vision.index_select(&idx, 0)?;
+        self.views.clear();
+        keep_every(&mut self.proprio, stride);
+        keep_every(&mut self.actions, stride);
+        keep_every(&mut self.action_valid, stride);
+        keep_every(&mut self.tcp, stride);
+        self.sample_stride *= stride;
+        Ok(())
+    }
+
+    /// Stores the tokens in half precision (they are read back as f32 per batch): the
+    /// memory a large corpus's tokens take, halved.
+    pub fn compact(&mut self) -> candle_core::Result<()> {
+        self.vision = self.vision.to_dtype(DType::F16)?;
+        Ok(())
+    }
+
     pub fn len(&self) -> usize {
         self.proprio.len()
     }
@@ -346,6 +385,7 @@ pub fn episode_features(
         actions,
         action_valid,
         tcp,
+        sample_stride: 1,
     })
 }
 

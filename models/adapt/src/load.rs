@@ -130,8 +130,60 @@ pub fn encode_with(
         bar.inc(1);
     }
     bar.finish_and_clear();
+    let text = embed_instructions(&episodes, text)?;
+    Ok(Corpus {
+        episodes,
+        text,
+    })
+}
+
+/// The episodes in `paths` (files or folders; `what` names them in errors) loaded and encoded
+/// one at a time, so only one episode's frames are ever in memory: a corpus larger than
+/// memory. Each keeps every `stride`-th sample, its tokens in half precision when `compact`.
+/// Tokens are cached in `cache` as [`encode`] caches them.
+pub fn encode_streaming(
+    paths: &[PathBuf],
+    what: &str,
+    cache: &Path,
+    frozen: &Frozen,
+    stride: usize,
+    compact: bool,
+    device: &Device,
+) -> anyhow::Result<Corpus> {
+    let files = Dataset::files(paths).with_context(|| format!("listing {what}"))?;
+    if files.is_empty() {
+        bail!("no episodes in {paths:?}");
+    }
+    let cfg = dataset_config();
+    let bar = progress(files.len() as u64, "episodes encoded");
+    let mut episodes = Vec::with_capacity(files.len());
+    for (i, f) in files.iter().enumerate() {
+        let ep = fiveshot_recordings::dataset::load_episode(f, i, &cfg)
+            .with_context(|| format!("loading {what}"))?;
+        let mut features = episode_features(&ep, frozen.vision(), Some(cache), Augment::NONE, device)?;
+        drop(ep);
+        features.subsample(stride)?;
+        if compact {
+            features.compact()?;
+        }
+        episodes.push(features);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let text = embed_instructions(&episodes, frozen.text())?;
+    Ok(Corpus {
+        episodes,
+        text,
+    })
+}
+
+/// Every distinct instruction's sentence embedding.
+fn embed_instructions(
+    episodes: &[crate::features::EpisodeFeatures],
+    text: &dyn TextEncoder,
+) -> anyhow::Result<HashMap<String, Vec<f32>>> {
     let mut embeddings = HashMap::new();
-    for e in &episodes {
+    for e in episodes {
         if !embeddings.contains_key(&e.instruction) {
             let v = text
                 .embed(&[e.instruction.as_str()])?
@@ -140,10 +192,7 @@ pub fn encode_with(
             embeddings.insert(e.instruction.clone(), v);
         }
     }
-    Ok(Corpus {
-        episodes,
-        text: embeddings,
-    })
+    Ok(embeddings)
 }
 
 /// A progress bar (drawn only on a terminal) over `len` units of `what`.

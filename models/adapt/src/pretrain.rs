@@ -61,6 +61,10 @@ pub struct PretrainArgs {
     /// Continue from the checkpoint in --out.
     #[arg(long)]
     pub resume: bool,
+    /// Keep every N-th 10 Hz sample (N divides the 10-step chunk): 2 halves the frames to
+    /// encode and the tokens to hold, for corpora of thousands of episodes.
+    #[arg(long, default_value_t = 1)]
+    pub sample_stride: usize,
     /// Only write the corpus's action statistics (`actions.json`) into --out and stop: for a
     /// checkpoint trained before pretrain wrote them (the statistics depend on the corpus alone).
     #[arg(long)]
@@ -87,28 +91,49 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
     let start = Instant::now();
     let device = Device::Cpu;
     let dataset_cfg = crate::load::dataset_config();
-    let dataset = crate::load::load_dataset(&args.corpus, "the corpus")?;
-    let chunks: Vec<_> = dataset
-        .episodes
-        .iter()
-        .map(|e| crate::features::action_chunks(e, args.action_frame))
-        .collect();
-    let action_norm = crate::data::fit_action_normalizer(
-        chunks.iter().map(|(c, v)| (c.as_slice(), v.as_slice())),
-    )
-    .map_err(|e| anyhow::anyhow!("fitting the corpus's action statistics: {e}"))?;
-    drop(chunks);
+    if args.sample_stride == 0 || !dataset_cfg.horizon.is_multiple_of(args.sample_stride) {
+        bail!(
+            "--sample-stride {} must divide the chunk's {} steps (1, 2, 5 or 10)",
+            args.sample_stride,
+            dataset_cfg.horizon
+        );
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let stats_path = args.out.join(crate::adapt::SKILL_ACTIONS_FILE);
-    fiveshot_models::checkpoint::write_atomic(
-        &stats_path,
-        serde_json::to_string_pretty(&action_norm)?.as_bytes(),
-    )
-    .with_context(|| format!("writing {}", stats_path.display()))?;
+    let write_stats = |norm: &fiveshot_models::norm::Normalizer| -> anyhow::Result<()> {
+        fiveshot_models::checkpoint::write_atomic(
+            &stats_path,
+            serde_json::to_string_pretty(norm)?.as_bytes(),
+        )
+        .with_context(|| format!("writing {}", stats_path.display()))
+    };
+    let fit = |chunks: &[(Vec<Vec<[f64; ACTION_DIM]>>, Vec<Vec<bool>>)]| {
+        crate::data::fit_action_normalizer(
+            chunks.iter().map(|(c, v)| (c.as_slice(), v.as_slice())),
+        )
+        .map_err(|e| anyhow::anyhow!("fitting the corpus's action statistics: {e}"))
+    };
     if args.stats_only {
+        // One episode at a time, the samples training would keep.
+        let files = fiveshot_recordings::dataset::Dataset::files(&args.corpus)
+            .context("listing the corpus")?;
+        let mut chunks = Vec::with_capacity(files.len());
+        for (i, f) in files.iter().enumerate() {
+            let ep = fiveshot_recordings::dataset::load_episode(f, i, &dataset_cfg)
+                .context("loading the corpus")?;
+            let (c, v) = crate::features::action_chunks(&ep, args.action_frame);
+            chunks.push((
+                c.into_iter().step_by(args.sample_stride).collect(),
+                v.into_iter().step_by(args.sample_stride).collect(),
+            ));
+        }
+        if chunks.is_empty() {
+            bail!("no episodes in {:?}", args.corpus);
+        }
+        write_stats(&fit(&chunks)?)?;
         return Ok(PretrainSummary {
-            episodes: dataset.episodes.len(),
+            episodes: chunks.len(),
             samples: 0,
             steps: 0,
             wall_s: start.elapsed().as_secs_f64(),
@@ -138,15 +163,26 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
     }
     let frozen = crate::load::Frozen::load(&record, &device)?;
     record.write(&args.out)?;
-    let corpus = crate::load::encode(
-        &dataset,
+    // One episode's frames in memory at a time, the tokens in half precision: a corpus of
+    // thousands of episodes fits (docs/CORPUS.md, "Encoding").
+    let mut corpus = crate::load::encode_streaming(
+        &args.corpus,
+        "the corpus",
         &args.out.join("features"),
-        crate::features::Augment::NONE,
         &frozen,
+        args.sample_stride,
+        true,
         &device,
     )?;
-    let mut corpus = corpus;
     corpus.express_actions(args.action_frame);
+    let chunks: Vec<_> = corpus
+        .episodes
+        .iter()
+        .map(|e| (e.actions.clone(), e.action_valid.clone()))
+        .collect();
+    let action_norm = fit(&chunks)?;
+    drop(chunks);
+    write_stats(&action_norm)?;
     let (vision, text) = (frozen.vision(), frozen.text());
     let mut config = Stage1Config::new(
         vision.token_dim(),

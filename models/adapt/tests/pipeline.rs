@@ -200,6 +200,7 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         image_size: fiveshot_backbones::DEFAULT_INPUT_SIZE,
         tap: Default::default(),
         action_frame: Default::default(),
+        sample_stride: 1,
         steps: 6,
         batch: 8,
         lr: 3e-4,
@@ -210,6 +211,7 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     };
     let summary = fiveshot_adapt::pretrain::run(&pre).unwrap();
     assert_eq!(summary.steps, 6);
+    let every_sample = summary.samples;
     SkillEncoder::load(&skills, &Device::Cpu).unwrap();
     let logged = std::fs::read_to_string(skills.join("train.jsonl")).unwrap();
     assert!(logged.contains("\"codebook\""), "{logged}");
@@ -427,7 +429,18 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     pre.image_size = 64;
     pre.tap = fiveshot_backbones::EfficientNetTap::Stride16;
     pre.action_frame = fiveshot_adapt::actions::ActionFrame::Tool;
-    fiveshot_adapt::pretrain::run(&pre).unwrap();
+    // Every other sample: half the Stage I samples (their future frame still a kept one).
+    pre.sample_stride = 2;
+    let strided = fiveshot_adapt::pretrain::run(&pre).unwrap();
+    assert!(
+        strided.samples.abs_diff(every_sample / 2) <= 6,
+        "{} samples at stride 2, {every_sample} at 1",
+        strided.samples
+    );
+    pre.sample_stride = 3;
+    let err = format!("{:#}", fiveshot_adapt::pretrain::run(&pre).unwrap_err());
+    assert!(err.contains("--sample-stride 3"), "{err}");
+    pre.sample_stride = 2;
     let record = fiveshot_adapt::adapt::SkillBackbone::read(&pre.out).unwrap();
     assert_eq!(
         (record.input_size, record.tap, record.action_frame),

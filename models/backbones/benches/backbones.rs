@@ -15,7 +15,7 @@ use candle_nn::{VarBuilder, VarMap};
 use fiveshot_backbones::depthwise::DepthwiseConv;
 use fiveshot_backbones::weights::Weights;
 use fiveshot_backbones::{
-    DefaultWeights, EfficientNetLite0, Fit, RgbFrame, ScratchCnn, ScratchCnnConfig, TextEncoder,
+    DefaultWeights, EfficientNetLite0, EfficientNetTap, Fit, RgbFrame, ScratchCnn, ScratchCnnConfig, TextEncoder,
     VisionBackbone, frames_to_tensor,
 };
 
@@ -206,6 +206,25 @@ fn main() {
                         &format!(
                             "EfficientNet-Lite0 encode {size} px, B={batch} ({} tokens)",
                             model.num_tokens()
+                        ),
+                        || {
+                            model.encode(&x).unwrap();
+                        },
+                    );
+                }
+            }
+            // The stride-16 tap: stages 6-7 and the head are not run.
+            for &size in if full { &[96usize, 128][..] } else { &[128][..] } {
+                let model = EfficientNetLite0::from_weights(&weights, size)
+                    .unwrap()
+                    .with_tap(EfficientNetTap::Stride16);
+                for batch in [1, 2] {
+                    let x = Tensor::rand(0f32, 1f32, (batch, 3, size, size), &dev).unwrap();
+                    b.time(
+                        &format!(
+                            "EfficientNet-Lite0 stride-16 tap {size} px, B={batch} ({} tokens x {})",
+                            model.num_tokens(),
+                            model.token_dim()
                         ),
                         || {
                             model.encode(&x).unwrap();
