@@ -221,6 +221,8 @@ pub enum ExpertCliError {
     Device(#[from] DeviceError),
     #[error(transparent)]
     Bus(#[from] fiveshot_bus::BusError),
+    #[error("{0}")]
+    Usage(String),
 }
 
 /// Runs the expert on the bus for `args.episodes` episodes; prints one line per episode.
@@ -233,7 +235,9 @@ pub async fn run_expert(
     let task = registry.task(&args.task)?;
     let bus = bus_args.open().await?;
     let mut episodes = Vec::new();
-    for seed in args.seed..args.seed + args.episodes {
+    let seeds =
+        crate::seed_range(args.seed, args.episodes, "--seed").map_err(ExpertCliError::Usage)?;
+    for seed in seeds {
         let episode = run_expert_on_bus(
             &bus,
             task,

@@ -21,8 +21,9 @@ pub use scene::{
     BOWL_WALL_M, BUTTON_CAP_M, BUTTON_HOUSING_M, ObjectKind, ObjectSpec, ObjectState, WorldState,
 };
 pub use spec::{
-    Color, ExpertSpec, Layout, MAX_REACH_M, MIN_REACH_M, ObjectTemplate, PALETTE, Predicate, Split,
-    Task, TaskError, TaskFile,
+    BASE_CLEARANCE_M, Color, ExpertSpec, Layout, MAX_REACH_M, MIN_MASS_KG, MIN_REACH_M,
+    ObjectTemplate, PALETTE, Predicate, Split, TABLE_X_M, TABLE_Y_M, Task, TaskError, TaskFile,
+    seed_range,
 };
 pub use success::{Gripper, HOLD_S, SuccessTracker, Verdict, evaluate};
 

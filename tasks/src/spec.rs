@@ -14,6 +14,27 @@ pub const MIN_REACH_M: f64 = 0.18;
 /// Farthest an object may stand from the base's axis, m (UR3 reach 0.5 m, with the gripper
 /// pointing down at table height).
 pub const MAX_REACH_M: f64 = 0.45;
+/// The simulated table top in base_link, m (x, then y): `drivers/sim`'s table geom, checked
+/// against its scene by a test there. Every footprint must lie on it.
+pub const TABLE_X_M: [f64; 2] = [-0.3, 0.9];
+pub const TABLE_Y_M: [f64; 2] = [-0.6, 0.6];
+/// No footprint may come nearer the base's axis than this, m (the base is 64 mm in radius).
+pub const BASE_CLEARANCE_M: f64 = 0.1;
+/// Lightest free object, kg: below it MuJoCo's contacts fail (the solver needs mass to push).
+pub const MIN_MASS_KG: f64 = 0.005;
+
+/// Seeds `first .. first + count`, or an error naming `flag` when the range overflows.
+pub fn seed_range(first: u64, count: u64, flag: &str) -> Result<std::ops::Range<u64>, String> {
+    first
+        .checked_add(count)
+        .map(|end| first..end)
+        .ok_or_else(|| {
+            format!(
+                "{flag} {first} + {count} episodes passes the largest seed ({})",
+                u64::MAX
+            )
+        })
+}
 
 /// Which part of the family a task belongs to.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -377,8 +398,11 @@ fn validate(file: &TaskFile) -> Result<Parsed, String> {
             file.time_limit_s
         ));
     }
-    if !(file.min_separation_m.is_finite() && file.min_separation_m >= 0.0) {
-        return Err("min_separation_m: must be >= 0".into());
+    if !(file.min_separation_m.is_finite() && (0.0..=0.2).contains(&file.min_separation_m)) {
+        return Err(format!(
+            "min_separation_m: {} must be in [0, 0.2] m",
+            file.min_separation_m
+        ));
     }
     let mut names = HashSet::new();
     let mut kinds = Vec::new();
@@ -399,9 +423,18 @@ fn validate(file: &TaskFile) -> Result<Parsed, String> {
             return Err(format!("{field}.name: {:?} appears twice", t.name));
         }
         let kind = parse_kind(t, &field)?;
-        for (axis, [lo, hi]) in [("x_m", t.x_m), ("y_m", t.y_m), ("yaw_deg", t.yaw_deg)] {
+        for (axis, [lo, hi], bound) in [
+            ("x_m", t.x_m, 1.0),
+            ("y_m", t.y_m, 1.0),
+            ("yaw_deg", t.yaw_deg, 360.0),
+        ] {
             if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
                 return Err(format!("{field}.{axis}: [{lo}, {hi}] is not a range"));
+            }
+            if lo < -bound || hi > bound {
+                return Err(format!(
+                    "{field}.{axis}: [{lo}, {hi}] leaves -{bound}..{bound}"
+                ));
             }
         }
         // The rectangle of positions must stay within the arm's reach over the table.
@@ -415,10 +448,30 @@ fn validate(file: &TaskFile) -> Result<Parsed, String> {
                 t.x_m, t.y_m
             ));
         }
-        if let Some(m) = t.mass_kg
-            && !(m.is_finite() && m > 0.0 && m <= 2.0)
+        // The whole footprint on the table and clear of the robot's base.
+        let r = kind.footprint_radius_m();
+        if t.x_m[0] - r < TABLE_X_M[0]
+            || t.x_m[1] + r > TABLE_X_M[1]
+            || t.y_m[0] - r < TABLE_Y_M[0]
+            || t.y_m[1] + r > TABLE_Y_M[1]
         {
-            return Err(format!("{field}.mass_kg: {m} must be in (0, 2] kg"));
+            return Err(format!(
+                "{field}: placement x_m {:?}, y_m {:?} with a {r:.3} m footprint leaves the table (x {TABLE_X_M:?}, y {TABLE_Y_M:?} m)",
+                t.x_m, t.y_m
+            ));
+        }
+        if near - r < BASE_CLEARANCE_M {
+            return Err(format!(
+                "{field}: placement x_m {:?}, y_m {:?} puts its {r:.3} m footprint within {BASE_CLEARANCE_M} m of the robot base's axis",
+                t.x_m, t.y_m
+            ));
+        }
+        if let Some(m) = t.mass_kg
+            && !(m.is_finite() && (MIN_MASS_KG..=2.0).contains(&m))
+        {
+            return Err(format!(
+                "{field}.mass_kg: {m} must be in [{MIN_MASS_KG}, 2] kg"
+            ));
         }
         rgba.push(t.color.rgba(&format!("{field}.color"))?);
         kinds.push(kind);

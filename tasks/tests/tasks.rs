@@ -205,6 +205,32 @@ fn bad_files_name_the_file_and_the_field() {
         ("split = \"pretrain\"", "split = \"test\"", "split"),
         ("skill = \"pick_place\"", "skill = \"juggle\"", "juggle"),
         ("time_limit_s = 20", "time_limit_s = -1", "time_limit_s"),
+        // Finite but absurd numbers, which once passed and then panicked or broke MuJoCo.
+        (
+            "yaw_deg = [-45, 45]",
+            "yaw_deg = [-1e308, 1e308]",
+            "objects[0] (red_block).yaw_deg",
+        ),
+        (
+            "color = \"red\"",
+            "color = \"red\"\nmass_kg = 1e-9",
+            "objects[0] (red_block).mass_kg",
+        ),
+        (
+            "size_m = [0.15, 0.05]",
+            "size_m = [0.4, 0.05]",
+            "robot base",
+        ),
+        (
+            "x_m = [0.22, 0.38]\ny_m = [0.03",
+            "x_m = [-0.3, -0.2]\ny_m = [0.03",
+            "leaves the table",
+        ),
+        (
+            "time_limit_s = 20",
+            "time_limit_s = 20\nmin_separation_m = 1e300",
+            "min_separation_m",
+        ),
     ];
     for (from, to, want) in cases {
         assert!(GOOD.contains(from), "{from}");
@@ -264,7 +290,9 @@ fn handled(task: &Task) -> Vec<(&'static str, String)> {
         ExpertSpec::PickPlace { object, target } => {
             vec![("object", object.clone()), ("target", target.clone())]
         }
-        ExpertSpec::Push { object, zone } => vec![("object", object.clone()), ("target", zone.clone())],
+        ExpertSpec::Push { object, zone } => {
+            vec![("object", object.clone()), ("target", zone.clone())]
+        }
         ExpertSpec::Press { button } => vec![("object", button.clone())],
         ExpertSpec::PickLift { object, .. } => vec![("object", object.clone())],
     }
@@ -304,7 +332,21 @@ fn pretraining_layouts_cover_every_evaluation_layout() {
                         .iter()
                         .any(|(r, n)| *r == role && contains(range(p, n), range(e, &name)))
                 });
-            assert!(covered, "{}: no pretraining task covers its {role} {name}", e.id());
+            assert!(
+                covered,
+                "{}: no pretraining task covers its {role} {name}",
+                e.id()
+            );
         }
     }
+}
+
+#[test]
+fn seed_ranges_that_overflow_are_refused() {
+    assert_eq!(fiveshot_tasks::seed_range(5, 3, "--seed").unwrap(), 5..8);
+    let err = fiveshot_tasks::seed_range(u64::MAX, 1, "--seed").unwrap_err();
+    assert!(
+        err.contains("--seed") && err.contains("largest seed"),
+        "{err}"
+    );
 }

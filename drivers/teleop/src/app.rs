@@ -403,7 +403,9 @@ async fn run_expert(
         )));
     }
     drop(joints);
-    for (index, seed) in (args.seed..args.seed + args.episodes).enumerate() {
+    let seeds = fiveshot_tasks::seed_range(args.seed, args.episodes, "--seed")
+        .map_err(TeleopError::Usage)?;
+    for (index, seed) in seeds.enumerate() {
         session.seed = seed;
         if !session.reset_scene().await? {
             return Err(TeleopError::Usage(format!(

@@ -124,13 +124,23 @@ type Variant = (&'static str, bool, usize, bool);
 const ALL_CORES: [Variant; 3] = [
     ("before: B=2, ops on all cores", false, 1, false),
     ("per-camera threads, ops on all cores", true, 1, false),
-    ("B=2, ops on all cores, prior once per chunk", false, 10, false),
+    (
+        "B=2, ops on all cores, prior once per chunk",
+        false,
+        10,
+        false,
+    ),
 ];
 /// Variants run with one thread per op (`RAYON_NUM_THREADS=1`, as `fiveshot execute`, `eval`
 /// and `demo` run).
 const ONE_THREAD: [Variant; 4] = [
     ("B=2, one thread per op", false, 1, false),
-    ("**now: per-camera threads, one thread per op**", true, 1, false),
+    (
+        "**now: per-camera threads, one thread per op**",
+        true,
+        1,
+        false,
+    ),
     (
         "per-camera threads, one thread per op, prior once per chunk",
         true,

@@ -185,7 +185,10 @@ mod tests {
         // After the 90 degree yaw, base +y is the tool's +x (the flip about x leaves x alone).
         let expected = tcp.rotation.inverse() * Vector3::new(0.0, 0.05, 0.0);
         for i in 0..3 {
-            assert!((tool[i] - expected[i]).abs() < 1e-12, "{tool:?} vs {expected:?}");
+            assert!(
+                (tool[i] - expected[i]).abs() < 1e-12,
+                "{tool:?} vs {expected:?}"
+            );
         }
         assert!((tool[0] - 0.05).abs() < 1e-12, "{tool:?}");
         assert_eq!(&tool[3..], &base[3..]);

@@ -442,20 +442,22 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     };
     let (vision, text) = (frozen.vision(), frozen.text());
     let pixel_corpus = match &scratch {
-        Some(cfg) => Some(crate::load::encode_with(
-            &dataset,
-            None,
-            augment,
-            &PixelInput {
-                input_size: cfg.input_size,
-            },
-            text,
-            &device,
-        )
-        .map(|mut c| {
-            c.express_actions(frozen_kind.action_frame);
-            c
-        })?),
+        Some(cfg) => Some(
+            crate::load::encode_with(
+                &dataset,
+                None,
+                augment,
+                &PixelInput {
+                    input_size: cfg.input_size,
+                },
+                text,
+                &device,
+            )
+            .map(|mut c| {
+                c.express_actions(frozen_kind.action_frame);
+                c
+            })?,
+        ),
         None => None,
     };
     let Some(corpus) = frozen_corpus.as_ref().or(pixel_corpus.as_ref()) else {

@@ -131,10 +131,7 @@ pub fn encode_with(
     }
     bar.finish_and_clear();
     let text = embed_instructions(&episodes, text)?;
-    Ok(Corpus {
-        episodes,
-        text,
-    })
+    Ok(Corpus { episodes, text })
 }
 
 /// The episodes in `paths` (files or folders; `what` names them in errors) loaded and encoded
@@ -160,7 +157,8 @@ pub fn encode_streaming(
     for (i, f) in files.iter().enumerate() {
         let ep = fiveshot_recordings::dataset::load_episode(f, i, &cfg)
             .with_context(|| format!("loading {what}"))?;
-        let mut features = episode_features(&ep, frozen.vision(), Some(cache), Augment::NONE, device)?;
+        let mut features =
+            episode_features(&ep, frozen.vision(), Some(cache), Augment::NONE, device)?;
         drop(ep);
         features.subsample(stride)?;
         if compact {
@@ -171,10 +169,7 @@ pub fn encode_streaming(
     }
     bar.finish_and_clear();
     let text = embed_instructions(&episodes, frozen.text())?;
-    Ok(Corpus {
-        episodes,
-        text,
-    })
+    Ok(Corpus { episodes, text })
 }
 
 /// Every distinct instruction's sentence embedding.

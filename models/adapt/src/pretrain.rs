@@ -109,10 +109,8 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
         .with_context(|| format!("writing {}", stats_path.display()))
     };
     let fit = |chunks: &[(Vec<Vec<[f64; ACTION_DIM]>>, Vec<Vec<bool>>)]| {
-        crate::data::fit_action_normalizer(
-            chunks.iter().map(|(c, v)| (c.as_slice(), v.as_slice())),
-        )
-        .map_err(|e| anyhow::anyhow!("fitting the corpus's action statistics: {e}"))
+        crate::data::fit_action_normalizer(chunks.iter().map(|(c, v)| (c.as_slice(), v.as_slice())))
+            .map_err(|e| anyhow::anyhow!("fitting the corpus's action statistics: {e}"))
     };
     if args.stats_only {
         // One episode at a time, the samples training would keep.

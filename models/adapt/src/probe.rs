@@ -743,22 +743,23 @@ mod tests {
         let open = step(0.0, 0.0, 0.08);
         let closed = step(0.0, 0.0, 0.0);
         assert_eq!(phase_of(&[open, step(0.0, 0.0, 0.0)]), Some(Phase::Grasp));
-        assert_eq!(phase_of(&[closed, step(0.0, 0.05, 0.08)]), Some(Phase::Release));
+        assert_eq!(
+            phase_of(&[closed, step(0.0, 0.05, 0.08)]),
+            Some(Phase::Release)
+        );
         // Carrying: closed all through, whatever the measured opening.
         assert_eq!(phase_of(&[closed, step(0.0, 0.05, 0.0)]), Some(Phase::Lift));
-        assert_eq!(phase_of(&[open, step(0.0, -0.05, 0.08)]), Some(Phase::Descend));
+        assert_eq!(
+            phase_of(&[open, step(0.0, -0.05, 0.08)]),
+            Some(Phase::Descend)
+        );
         assert_eq!(phase_of(&[open, step(0.05, 0.0, 0.08)]), Some(Phase::Move));
         assert_eq!(phase_of(&[open, step(0.01, 0.01, 0.08)]), None);
     }
 
     #[test]
     fn consistency_counts_the_top_code_per_task() {
-        let labelled = [
-            ("a", [3, 1]),
-            ("a", [3, 2]),
-            ("b", [3, 1]),
-            ("b", [5, 1]),
-        ];
+        let labelled = [("a", [3, 1]), ("a", [3, 2]), ("b", [3, 1]), ("b", [5, 1])];
         let c = consistency(Phase::Grasp, &labelled);
         assert_eq!(c.top_level1, 3);
         assert!((c.level1_share - 0.75).abs() < 1e-12);

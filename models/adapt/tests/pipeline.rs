@@ -466,7 +466,11 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     fiveshot_adapt::adapt::run(&adapt).unwrap();
     let info = PolicyInfo::load(&adapt.out).unwrap();
     assert_eq!(
-        (info.backbone_input_size, info.backbone_tap, info.action_frame),
+        (
+            info.backbone_input_size,
+            info.backbone_tap,
+            info.action_frame
+        ),
         (
             64,
             fiveshot_backbones::EfficientNetTap::Stride16,

@@ -9,7 +9,7 @@ use std::sync::atomic::AtomicBool;
 use candle_core::{Device, Tensor};
 use fiveshot_adapt::adapt::shipped_skills;
 use fiveshot_adapt::features::{Augment, episode_features};
-use fiveshot_backbones::{DefaultWeights, TextEncoder, VisionBackbone};
+
 use fiveshot_corpus::{CorpusArgs, generate};
 use fiveshot_models::stage1::SkillEncoder;
 use fiveshot_recordings::dataset::{Dataset, DatasetConfig};
@@ -36,23 +36,24 @@ fn shipped_skills_load_and_label_real_episodes() {
             .iter()
             .all(|s| *s >= fiveshot_adapt::data::MIN_STD)
     );
-    let (vision, text) = DefaultWeights::find(None)
-        .expect("embedded weights: run .ci/setup")
-        .load(&dev)
-        .unwrap();
+    // The frozen backbone the skills were pretrained on, at their input size and tap.
+    let record = fiveshot_adapt::adapt::SkillBackbone::read(&dir).unwrap();
+    let frozen =
+        fiveshot_adapt::load::Frozen::load(&record, &dev).expect("embedded weights: run .ci/setup");
+    let (vision, text) = (frozen.vision(), frozen.text());
     let c = encoder.config();
     assert_eq!(c.vision_dim, vision.token_dim());
     assert_eq!(c.vision_tokens, 2 * vision.num_tokens());
     assert_eq!(c.text_dim, text.dim());
     assert_eq!((c.rvq.codes, c.rvq.levels, c.horizon), (16, 2, 10));
 
-    // Two held-out episodes (corpus seeds past the shipped corpus' 20 per task).
+    // Two held-out episodes (corpus seeds far past the shipped corpus' episodes per task).
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("episodes");
     let args = CorpusArgs {
         tasks: vec!["press_blue_button".into(), "bowl_blue_block".into()],
         episodes_per_task: 1,
-        seed_offset: 50,
+        seed_offset: 9_000,
         jobs: Some(1),
         ..CorpusArgs::new(&out)
     };
@@ -66,7 +67,7 @@ fn shipped_skills_load_and_label_real_episodes() {
     assert_eq!(dataset.episodes.len(), 2);
     let mut sequences = Vec::new();
     for ep in &dataset.episodes {
-        let f = episode_features(ep, &vision, None, Augment::NONE, &dev).unwrap();
+        let f = episode_features(ep, vision, None, Augment::NONE, &dev).unwrap();
         let n = f.len();
         let emb = text.embed(&[f.instruction.as_str()]).unwrap();
         let now: Vec<Tensor> = (0..n)

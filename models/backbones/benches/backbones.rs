@@ -15,8 +15,8 @@ use candle_nn::{VarBuilder, VarMap};
 use fiveshot_backbones::depthwise::DepthwiseConv;
 use fiveshot_backbones::weights::Weights;
 use fiveshot_backbones::{
-    DefaultWeights, EfficientNetLite0, EfficientNetTap, Fit, RgbFrame, ScratchCnn, ScratchCnnConfig, TextEncoder,
-    VisionBackbone, frames_to_tensor,
+    DefaultWeights, EfficientNetLite0, EfficientNetTap, Fit, RgbFrame, ScratchCnn,
+    ScratchCnnConfig, TextEncoder, VisionBackbone, frames_to_tensor,
 };
 
 struct Bench {
@@ -214,7 +214,11 @@ fn main() {
                 }
             }
             // The stride-16 tap: stages 6-7 and the head are not run.
-            for &size in if full { &[96usize, 128][..] } else { &[128][..] } {
+            for &size in if full {
+                &[96usize, 128][..]
+            } else {
+                &[128][..]
+            } {
                 let model = EfficientNetLite0::from_weights(&weights, size)
                     .unwrap()
                     .with_tap(EfficientNetTap::Stride16);

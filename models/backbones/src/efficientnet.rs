@@ -31,7 +31,9 @@ pub const EFFICIENTNET_STRIDE16_DIM: usize = 112;
 const STRIDE16_BLOCKS: usize = 11;
 
 /// Which feature map becomes the tokens.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum EfficientNetTap {
     /// The head conv (stride 32, 1280 channels): the map the ImageNet classifier pools, the
@@ -293,7 +295,11 @@ impl EfficientNetLite0 {
 
     /// Feature map at `tap`: `[B, H/s, W/s, C]` (s and C from the tap). Blocks past the tap
     /// are not run.
-    pub fn tapped_nhwc(&self, images: &Tensor, tap: EfficientNetTap) -> candle_core::Result<Tensor> {
+    pub fn tapped_nhwc(
+        &self,
+        images: &Tensor,
+        tap: EfficientNetTap,
+    ) -> candle_core::Result<Tensor> {
         let (_, c, h, w) = images.dims4()?;
         if c != 3 {
             candle_core::bail!(

@@ -424,7 +424,9 @@ pub fn evaluate(args: &EvalArgs, mut progress: impl FnMut(&Rollout)) -> anyhow::
     let seeds: Vec<u64> = if args.on_demo_seeds {
         runner.info().demo_seeds.clone()
     } else {
-        (args.seed..args.seed + args.rollouts).collect()
+        fiveshot_tasks::seed_range(args.seed, args.rollouts, "--seed")
+            .map_err(anyhow::Error::msg)?
+            .collect()
     };
     if !args.on_demo_seeds
         && task_id == runner.info().task_id

@@ -767,8 +767,10 @@ pub fn run_with_keys(
             keys,
         };
         let mut out = Vec::new();
-        for i in 0..args.rollouts {
-            let seed = args.seed + i;
+        let seeds = fiveshot_tasks::seed_range(args.seed, args.rollouts, "--seed")
+            .map_err(anyhow::Error::msg)?;
+        for (i, seed) in seeds.enumerate() {
+            let i = i as u64;
             let r = session.rollout(i as u32, seed, stop).await?;
             println!(
                 "rollout {i} (seed {seed}): {} after {:.1} s, {} policy steps ({:.1} Hz), inference p50 {:.1} ms, {} targets ({} clamped into the workspace, {} refused by the driver)",

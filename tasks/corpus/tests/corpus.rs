@@ -70,7 +70,11 @@ fn corpus_episodes_verify_load_as_samples_and_resume() {
             config
                 .episode
                 .variation
-                .episode(registry.task(task).unwrap(), seed, fiveshot_robot::HOME_JOINTS)
+                .episode(
+                    registry.task(task).unwrap(),
+                    seed,
+                    fiveshot_robot::HOME_JOINTS
+                )
                 .unwrap()
                 .layout
                 .instruction
@@ -358,7 +362,9 @@ fn variation_is_seeded_names_no_evaluation_sentence_and_swaps_colour_roles() {
                 .objects
                 .iter()
                 .zip(&task.kinds)
-                .filter(|(o, k)| !o.distractor && !matches!(k, fiveshot_tasks::ObjectKind::Bowl { .. }))
+                .filter(|(o, k)| {
+                    !o.distractor && !matches!(k, fiveshot_tasks::ObjectKind::Bowl { .. })
+                })
                 .filter_map(|(o, _)| match &o.color {
                     Color::Name(n) => Some(n.clone()),
                     Color::Rgba(_) => None,
@@ -367,7 +373,11 @@ fn variation_is_seeded_names_no_evaluation_sentence_and_swaps_colour_roles() {
         for seed in CORPUS_SEED_BASE..CORPUS_SEED_BASE + 30 {
             let v = pool.episode(task, seed, home).unwrap();
             assert_eq!(v, pool.episode(task, seed, home).unwrap(), "seeded");
-            assert!(!eval.contains(&v.layout.instruction), "{:?}", v.layout.instruction);
+            assert!(
+                !eval.contains(&v.layout.instruction),
+                "{:?}",
+                v.layout.instruction
+            );
             sentences.insert(v.layout.instruction.clone());
             for (q, h) in v.initial_joints.iter().zip(home) {
                 assert!((q - h).abs() <= 0.15 + 1e-12);
@@ -385,7 +395,12 @@ fn variation_is_seeded_names_no_evaluation_sentence_and_swaps_colour_roles() {
                 .zip(&v.layout.objects)
                 .filter(|(o, _)| o.distractor)
                 .map(|(_, s)| s)
-                .chain(v.layout.objects.iter().filter(|s| s.name == EXTRA_DISTRACTOR));
+                .chain(
+                    v.layout
+                        .objects
+                        .iter()
+                        .filter(|s| s.name == EXTRA_DISTRACTOR),
+                );
             for d in distractors {
                 let c = colour_of(d.rgba).unwrap();
                 assert!(!named.contains(&c), "{}: distractor in {c}", task.id());
@@ -397,7 +412,11 @@ fn variation_is_seeded_names_no_evaluation_sentence_and_swaps_colour_roles() {
     assert_eq!(as_target, as_distractor);
     assert!(as_target.len() >= 6, "{as_target:?}");
     // Several sentences per task on average.
-    assert!(sentences.len() > 4 * config.tasks.len(), "{}", sentences.len());
+    assert!(
+        sentences.len() > 4 * config.tasks.len(),
+        "{}",
+        sentences.len()
+    );
     // --plain is the task files alone.
     let plain = CorpusArgs {
         plain: true,
@@ -446,5 +465,8 @@ fn dart_noise_moves_the_arm_off_the_plain_path() {
         .zip(&noisy)
         .map(|(a, b)| (a.position[0] - b.position[0]).abs())
         .fold(0.0, f64::max);
-    assert!(apart > 0.005, "the base joint moved at most {apart} rad apart");
+    assert!(
+        apart > 0.005,
+        "the base joint moved at most {apart} rad apart"
+    );
 }
