@@ -105,6 +105,8 @@ fn demos(dir: &Path, task: &str) -> Vec<PathBuf> {
         tasks: vec![task.to_owned()],
         episodes_per_task: 5,
         jobs: Some(1),
+        // Demonstrations of an evaluation task look like its evaluation scenes.
+        plain: true,
         ..CorpusArgs::new(&out)
     };
     generate(&args.config().unwrap(), &AtomicBool::new(false)).unwrap();

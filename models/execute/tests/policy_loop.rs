@@ -37,6 +37,8 @@ fn policy(dir: &Path) -> PathBuf {
         episodes_per_task: 2,
         image_size: 64,
         jobs: Some(1),
+        // Demonstrations of an evaluation task look like its evaluation scenes.
+        plain: true,
         ..CorpusArgs::new(&demos)
     };
     generate(&args.config().unwrap(), &AtomicBool::new(false)).unwrap();
@@ -247,6 +249,8 @@ fn replaying_a_demonstrations_chunks_redoes_the_task() {
         episodes_per_task: 1,
         image_size: 32,
         jobs: Some(1),
+        // Demonstrations of an evaluation task look like its evaluation scenes.
+        plain: true,
         ..CorpusArgs::new(&demos)
     };
     generate(&args.config().unwrap(), &AtomicBool::new(false)).unwrap();

@@ -102,7 +102,7 @@ impl CorpusArgs {
             split: SplitChoice::Pretrain,
             tasks: Vec::new(),
             tasks_dir: None,
-            episodes_per_task: 20,
+            episodes_per_task: DEFAULT_EPISODES_PER_TASK,
             seed_offset: 0,
             jobs: None,
             model: RobotModel::Ur3,

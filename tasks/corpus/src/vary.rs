@@ -15,6 +15,8 @@
 //!   come back from where the noise pushed the arm: recoveries.
 //!
 //! Everything is drawn from the episode's seed, so an episode is as reproducible as before.
+//! Evaluation tasks are never varied: their episodes (demonstrations, held-out references)
+//! look like their evaluation scenes.
 
 use std::collections::BTreeSet;
 
@@ -114,6 +116,16 @@ impl VariationPool {
         home: [f64; 6],
     ) -> Result<EpisodeVariation, fiveshot_tasks::TaskError> {
         let mut layout = task.layout(seed)?;
+        // Episodes of an evaluation task are demonstrations or held-out references for it:
+        // they look like its evaluation scenes.
+        if task.split() == fiveshot_tasks::Split::Eval {
+            return Ok(EpisodeVariation {
+                layout,
+                initial_joints: home,
+                dart_sigma_m: 0.0,
+                dart_seed: 0,
+            });
+        }
         // Its own stream, so the task's layout (and the expert's style) stay what the seed
         // gave before variation.
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ task.id_hash() ^ 0x7a61_7269_6174_696f);

@@ -470,3 +470,28 @@ fn dart_noise_moves_the_arm_off_the_plain_path() {
         "the base joint moved at most {apart} rad apart"
     );
 }
+
+#[test]
+fn evaluation_tasks_are_never_varied() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = CorpusArgs {
+        split: fiveshot_corpus::SplitChoice::Eval,
+        ..CorpusArgs::new(dir.path())
+    }
+    .config()
+    .unwrap();
+    for task in &config.tasks {
+        for seed in CORPUS_SEED_BASE..CORPUS_SEED_BASE + 5 {
+            let v = config
+                .episode
+                .variation
+                .episode(task, seed, fiveshot_robot::HOME_JOINTS)
+                .unwrap();
+            assert_eq!(v.layout, task.layout(seed).unwrap(), "{}", task.id());
+            assert_eq!(
+                (v.initial_joints, v.dart_sigma_m),
+                (fiveshot_robot::HOME_JOINTS, 0.0)
+            );
+        }
+    }
+}
