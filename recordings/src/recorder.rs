@@ -747,6 +747,27 @@ impl<'a> Session<'a> {
             }
         };
         let task_id = pick(&event.task_id, &self.args.task);
+        // A saved take is never replaced by a new one: only a discard of that take (which
+        // deletes it) frees its name. An index already on disk (a new session on the same
+        // folder, a teleop restarted after a crash) records as the next free one instead.
+        let mut index = event.episode_index;
+        let mut path = self
+            .args
+            .out
+            .join(format::episode_file_name(&task_id, index));
+        if path.exists() {
+            let free = next_free_index(&self.args.out, &task_id);
+            let moved = self
+                .args
+                .out
+                .join(format::episode_file_name(&task_id, free));
+            println!(
+                "episode {index} of {task_id} is already saved as {}: recording this take as episode {free} ({}); discard a take to record its index again",
+                path.display(),
+                moved.display()
+            );
+            (index, path) = (free, moved);
+        }
         let model = self
             .args
             .robot_model
@@ -769,7 +790,7 @@ impl<'a> Session<'a> {
         let meta = EpisodeMeta {
             task_id: task_id.clone(),
             instruction: pick(&event.instruction, &self.args.instruction),
-            episode_index: event.episode_index,
+            episode_index: index,
             robot: self.robot.clone(),
             robot_model: model.name().to_owned(),
             robot_serial: serial,
@@ -788,11 +809,6 @@ impl<'a> Session<'a> {
                 })
                 .collect(),
         };
-        let path = self
-            .args
-            .out
-            .join(format::episode_file_name(&task_id, event.episode_index));
-        let replaces = path.exists();
         let urdf = Attachment::urdf(model);
         let options = WriterOptions {
             flush_interval: Duration::from_millis(self.args.flush_interval_ms.max(1)),
@@ -811,14 +827,8 @@ impl<'a> Session<'a> {
                 }
                 self.recording.store(true, Ordering::Relaxed);
                 println!(
-                    "recording episode {} of {task_id} -> {}{}",
-                    event.episode_index,
-                    path.display(),
-                    if replaces {
-                        " (re-record: replaces the saved take when saved)"
-                    } else {
-                        ""
-                    }
+                    "recording episode {index} of {task_id} -> {}",
+                    path.display()
                 );
             }
             Err(e) => {

@@ -175,7 +175,7 @@ fn count(ep: &EpisodeFile, topic: &str) -> u64 {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn episode_events_make_discard_and_replace_files() {
+async fn episode_events_make_discard_and_never_overwrite_files() {
     let out = tempfile::tempdir().unwrap();
     let (bus, recorder) = bus_and_recorder(
         "rec_e2e",
@@ -227,7 +227,8 @@ async fn episode_events_make_discard_and_replace_files() {
     tokio::time::sleep(Duration::from_millis(200)).await;
     d.event(EpisodeEvent::END_FAILURE, 1, "dropped it").await;
 
-    // Re-record episode 0: the new take replaces the first.
+    // Episode 0 again (a restarted session counting from 0): the saved take is kept and the
+    // new one becomes the next free index.
     d.event(EpisodeEvent::START, 0, "").await;
     let retake = d.stream(600).await;
     tokio::time::sleep(Duration::from_millis(200)).await;
@@ -255,7 +256,10 @@ async fn episode_events_make_discard_and_replace_files() {
         .into_iter()
         .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
         .collect();
-    assert_eq!(names, ["stack_0000.mcap", "stack_0001.mcap"]);
+    assert_eq!(
+        names,
+        ["stack_0000.mcap", "stack_0001.mcap", "stack_0002.mcap"]
+    );
 
     let check = |name: &str, label: Label, note: &str, (js, frames): (u64, u64)| {
         let ep = EpisodeFile::open(&out.path().join(name)).unwrap();
@@ -310,8 +314,16 @@ async fn episode_events_make_discard_and_replace_files() {
             .unwrap();
         assert_eq!(skew.max_ms, 0.0, "same stamps on both cameras");
     };
-    check("stack_0000.mcap", Label::Success, "retake", retake);
+    check("stack_0000.mcap", Label::Success, "first take", first);
     check("stack_0001.mcap", Label::Failure, "dropped it", second);
+    check("stack_0002.mcap", Label::Success, "retake", retake);
+    assert_eq!(
+        EpisodeFile::open(&out.path().join("stack_0002.mcap"))
+            .unwrap()
+            .meta
+            .episode_index,
+        2
+    );
 
     let (text, bad) = verify_dir(out.path()).unwrap();
     assert_eq!(bad, 0, "{text}");
