@@ -21,6 +21,9 @@ use rand_chacha::ChaCha8Rng;
 use crate::actions::{ACTION_DIM, ActionFrame};
 use crate::data::Stage1Sampler;
 
+/// One episode's action chunks and their steps' validity.
+type EpisodeChunks = (Vec<Vec<[f64; ACTION_DIM]>>, Vec<Vec<bool>>);
+
 /// `fiveshot pretrain` flags.
 #[derive(Debug, Clone, clap::Args)]
 pub struct PretrainArgs {
@@ -108,7 +111,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
         )
         .with_context(|| format!("writing {}", stats_path.display()))
     };
-    let fit = |chunks: &[(Vec<Vec<[f64; ACTION_DIM]>>, Vec<Vec<bool>>)]| {
+    let fit = |chunks: &[EpisodeChunks]| {
         crate::data::fit_action_normalizer(chunks.iter().map(|(c, v)| (c.as_slice(), v.as_slice())))
             .map_err(|e| anyhow::anyhow!("fitting the corpus's action statistics: {e}"))
     };
