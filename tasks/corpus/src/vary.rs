@@ -393,7 +393,7 @@ mod tests {
     #[test]
     fn dart_offset_has_the_stationary_spread_and_is_smooth() {
         let mut noise = DartNoise::new(0.01, 0.5, 7);
-        let (mut sq, mut n, mut max_step) = (0.0, 0.0, 0.0f64);
+        let (mut sq, mut n, mut step_sq) = (0.0, 0.0, 0.0);
         let mut prev = noise.offset_at(0.0);
         for i in 1..200_000 {
             let o = noise.offset_at(f64::from(i) * 0.02);
@@ -401,13 +401,15 @@ mod tests {
                 sq += o[0] * o[0] + o[1] * o[1];
                 n += 2.0;
             }
-            max_step = max_step.max((o[0] - prev[0]).abs());
+            step_sq += (o[0] - prev[0]).powi(2);
             prev = o;
         }
         let std = (sq / n).sqrt();
         assert!((std - 0.01).abs() < 0.001, "{std}");
-        // 20 ms apart, the offset moves by a fraction of its spread.
-        assert!(max_step < 0.01, "{max_step}");
+        // 20 ms apart the offset moves by a fraction of its spread: sqrt(2 (1 - a)) sigma,
+        // a = exp(-0.02 / 0.5), 0.28 of it.
+        let step_rms = (step_sq / 199_999.0).sqrt();
+        assert!((step_rms / 0.01 - 0.28).abs() < 0.02, "{step_rms}");
         assert_eq!(DartNoise::new(0.0, 0.5, 1).offset_at(3.0), [0.0, 0.0]);
     }
 }
