@@ -171,12 +171,20 @@ fn prefer_inline_rasterizer(command: &Command) {
 }
 
 /// Commands that use the cores with threads of their own: a policy step encodes the two cameras
-/// on two threads (`fiveshot_adapt::runtime::encode_cameras`), and `adapt` trains batch shards
-/// on one thread per core (`--threads`).
+/// on two threads (`fiveshot_adapt::runtime::encode_cameras`), `adapt` trains batch shards on
+/// one thread per core (`--threads`), and `pretrain`, `probe` and `adapt` encode frame batches
+/// on one thread per core. Measured on 2 cores (docs/CORPUS.md, "Encoding"): encoding 12
+/// episodes 19.6-19.9 s with one thread per op against 27.8-35.0 s with candle's split, and
+/// 300 Stage I steps (with loading) 41.5-42.6 s against 49.7 s.
 fn threads_its_own_work(command: &Command) -> bool {
     matches!(
         command,
-        Command::Execute { .. } | Command::Eval(_) | Command::Demo(_) | Command::Adapt(_)
+        Command::Execute { .. }
+            | Command::Eval(_)
+            | Command::Demo(_)
+            | Command::Adapt(_)
+            | Command::Pretrain(_)
+            | Command::Probe(_)
     )
 }
 
