@@ -119,8 +119,8 @@ fn chunk_tensor(
 #[derive(Debug)]
 pub struct Stage1Sampler<'a> {
     corpus: &'a Corpus,
-    /// (episode, sample, samples ahead of the future frame).
-    index: Vec<(usize, usize, usize)>,
+    index: Vec<(usize, usize)>,
+    horizon: usize,
     actions: Normalizer,
 }
 
@@ -139,13 +139,14 @@ impl<'a> Stage1Sampler<'a> {
                     && ep.action_valid[k].iter().all(|v| *v)
                     && ep.actions[k].len() == horizon
                 {
-                    index.push((e, k, ahead));
+                    index.push((e, k));
                 }
             }
         }
         Self {
             corpus,
             index,
+            horizon,
             actions,
         }
     }
@@ -160,15 +161,16 @@ impl<'a> Stage1Sampler<'a> {
 
     /// Sample `i`'s (episode, step) in the corpus.
     pub fn sample(&self, i: usize) -> (usize, usize) {
-        let (e, k, _) = self.index[i];
-        (e, k)
+        self.index[i]
     }
 
     /// The samples `picks` (indices into this sampler) as one batch.
     pub fn batch_of(&self, picks: &[usize], device: &Device) -> Result<SkillBatch> {
         let (mut now, mut fut, mut text, mut act) = (vec![], vec![], vec![], vec![]);
         for &i in picks {
-            let (e, k, ahead) = self.index[i];
+            let (e, k) = self.index[i];
+            // `horizon` reader steps on; fewer kept samples in a subsampled episode.
+            let ahead = self.horizon / self.corpus.episodes[e].sample_stride;
             now.push(self.corpus.frame(e, k)?);
             fut.push(self.corpus.frame(e, k + ahead)?);
             text.push(self.corpus.text_for(e, device)?);

@@ -24,6 +24,14 @@ use crate::data::Stage1Sampler;
 /// One episode's action chunks and their steps' validity.
 type EpisodeChunks = (Vec<Vec<[f64; ACTION_DIM]>>, Vec<Vec<bool>>);
 
+/// The corpus's action statistics (every valid step), as both pretraining paths fit them.
+fn fit_actions<'a>(
+    chunks: impl Iterator<Item = (&'a [Vec<[f64; ACTION_DIM]>], &'a [Vec<bool>])>,
+) -> anyhow::Result<fiveshot_models::norm::Normalizer> {
+    crate::data::fit_action_normalizer(chunks)
+        .map_err(|e| anyhow::anyhow!("fitting the corpus's action statistics: {e}"))
+}
+
 /// `fiveshot pretrain` flags.
 #[derive(Debug, Clone, clap::Args)]
 pub struct PretrainArgs {
@@ -111,15 +119,11 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
         )
         .with_context(|| format!("writing {}", stats_path.display()))
     };
-    let fit = |chunks: &[EpisodeChunks]| {
-        crate::data::fit_action_normalizer(chunks.iter().map(|(c, v)| (c.as_slice(), v.as_slice())))
-            .map_err(|e| anyhow::anyhow!("fitting the corpus's action statistics: {e}"))
-    };
     if args.stats_only {
         // One episode at a time, the samples training would keep.
         let files = fiveshot_recordings::dataset::Dataset::files(&args.corpus)
             .context("listing the corpus")?;
-        let mut chunks = Vec::with_capacity(files.len());
+        let mut chunks: Vec<EpisodeChunks> = Vec::with_capacity(files.len());
         for (i, f) in files.iter().enumerate() {
             let ep = fiveshot_recordings::dataset::load_episode(f, i, &dataset_cfg)
                 .context("loading the corpus")?;
@@ -132,7 +136,9 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
         if chunks.is_empty() {
             bail!("no episodes in {:?}", args.corpus);
         }
-        write_stats(&fit(&chunks)?)?;
+        write_stats(&fit_actions(
+            chunks.iter().map(|(c, v)| (c.as_slice(), v.as_slice())),
+        )?)?;
         return Ok(PretrainSummary {
             episodes: chunks.len(),
             samples: 0,
@@ -176,13 +182,12 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<PretrainSummary> {
         &device,
     )?;
     corpus.express_actions(args.action_frame);
-    let chunks: Vec<_> = corpus
-        .episodes
-        .iter()
-        .map(|e| (e.actions.clone(), e.action_valid.clone()))
-        .collect();
-    let action_norm = fit(&chunks)?;
-    drop(chunks);
+    let action_norm = fit_actions(
+        corpus
+            .episodes
+            .iter()
+            .map(|e| (e.actions.as_slice(), e.action_valid.as_slice())),
+    )?;
     write_stats(&action_norm)?;
     let (vision, text) = (frozen.vision(), frozen.text());
     let mut config = Stage1Config::new(

@@ -31,7 +31,6 @@ use serde::Serialize;
 use crate::actions::{ACTION_DIM, ActionFrame, pose_from_array};
 use crate::adapt::{PolicyInfo, SKILL_ACTIONS_FILE, SkillBackbone, TASK_ENCODER_DIR};
 use crate::data::{Corpus, Stage1Sampler, Stage2Sampler};
-use crate::features::Augment;
 
 /// `fiveshot probe` flags.
 #[derive(Debug, Clone, clap::Args)]
@@ -343,9 +342,16 @@ fn encode(
     if inputs.backbone == BackboneKind::Scratch {
         bail!("the probe reads models on a frozen backbone; this one trained its own CNN");
     }
-    let dataset = crate::load::load_dataset(episodes, "the held-out episodes")?;
     let frozen = crate::load::Frozen::load(inputs, device)?;
-    let mut corpus = crate::load::encode(&dataset, cache, Augment::NONE, &frozen, device)?;
+    let mut corpus = crate::load::encode_streaming(
+        episodes,
+        "the held-out episodes",
+        cache,
+        &frozen,
+        1,
+        false,
+        device,
+    )?;
     corpus.express_actions(inputs.action_frame);
     Ok(corpus)
 }
