@@ -44,6 +44,10 @@ pub struct DatasetConfig {
     pub image_tolerance_ms: f64,
     /// Oldest proprioception used for a sample.
     pub state_tolerance_ms: f64,
+    /// [`Dataset::load`] verifies every file first and refuses one that `fiveshot episodes
+    /// verify` finds damaged ([`RecordingError::Refused`]); with this set it uses the part that
+    /// reads instead, and says so in [`Episode::damage`].
+    pub allow_damaged: bool,
 }
 
 impl Default for DatasetConfig {
@@ -58,6 +62,7 @@ impl Default for DatasetConfig {
             image_tolerance_ms: 20.0,
             // Three periods of a 125 Hz CB3 controller.
             state_tolerance_ms: 25.0,
+            allow_damaged: false,
         }
     }
 }
@@ -106,6 +111,9 @@ pub struct Episode {
     pub meta: EpisodeMeta,
     pub samples: Vec<Sample>,
     pub stats: AlignStats,
+    /// A damaged file used under [`DatasetConfig::allow_damaged`]: what is wrong and how much
+    /// of it was used.
+    pub damage: Option<String>,
 }
 
 /// A set of episodes as samples.
@@ -116,12 +124,21 @@ pub struct Dataset {
 
 impl Dataset {
     /// Loads every episode of `paths` (files or folders of episodes). Interrupted `.part` files
-    /// are left out: recover them first.
+    /// are left out: recover them first. Each file is verified first (as `fiveshot episodes
+    /// verify`): a damaged one is refused, naming it and its first problem, unless
+    /// [`DatasetConfig::allow_damaged`] (then its readable part is used and
+    /// [`Episode::damage`] says how much that is).
     pub fn load(paths: &[PathBuf], cfg: &DatasetConfig) -> Result<Self, RecordingError> {
         let files = Self::files(paths)?;
         let mut episodes = Vec::new();
         for (i, f) in files.iter().enumerate() {
-            episodes.push(load_episode(f, i, cfg)?);
+            let note = crate::verify(f).admit(cfg.allow_damaged)?;
+            let mut episode = load_episode(f, i, cfg)?;
+            if let Some(note) = note {
+                tracing::warn!("{note}");
+                episode.damage = Some(note);
+            }
+            episodes.push(episode);
         }
         Ok(Self { episodes })
     }
@@ -251,7 +268,12 @@ pub fn load_episode(
     let mut frames: HashMap<&'static str, Series<usize>> = HashMap::new();
     let mut frame_counts: HashMap<&'static str, usize> = HashMap::new();
     for m in file.messages()? {
-        let m = m?;
+        let m = match m {
+            Ok(m) => m,
+            // The part that reads, for a damaged file the caller accepted.
+            Err(_) if cfg.allow_damaged => break,
+            Err(e) => return Err(e),
+        };
         let topic = m.channel.topic.as_str();
         if let Some(camera) = camera_of_topic(topic).and_then(camera_key) {
             let stamp = frame_stamp(&m).map_err(decode_err)?;
@@ -359,7 +381,11 @@ pub fn load_episode(
     let mut counts = [0usize; 2];
     if !plan.is_empty() {
         for m in file.messages()? {
-            let m = m?;
+            let m = match m {
+                Ok(m) => m,
+                Err(_) if cfg.allow_damaged => break,
+                Err(e) => return Err(e),
+            };
             let Some(c) = camera_of_topic(&m.channel.topic)
                 .and_then(camera_key)
                 .map(|k| usize::from(k == "wrist"))
@@ -449,6 +475,7 @@ pub fn load_episode(
         meta: file.meta.clone(),
         samples,
         stats,
+        damage: None,
     })
 }
 

@@ -47,6 +47,19 @@ pub enum RecordingError {
         field: String,
         reason: String,
     },
+    /// `fiveshot episodes verify` finds the file damaged, and it was to be trained on or
+    /// reviewed: refused unless the caller allows damaged input (`--allow-damaged`).
+    #[error(
+        "{}: damaged episode, refused: {}{}; `fiveshot episodes verify {}` lists every problem; recover it (`fiveshot episodes recover`) or pass --allow-damaged to use its intact part",
+        path.display(),
+        problems.first().map(String::as_str).unwrap_or("unknown problem"),
+        if problems.len() > 1 { format!(" (and {} more)", problems.len() - 1) } else { String::new() },
+        path.display()
+    )]
+    Refused {
+        path: PathBuf,
+        problems: Vec<String>,
+    },
     /// A message did not decode as its channel's type.
     #[error("{}: {source}", path.display())]
     Decode {

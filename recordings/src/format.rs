@@ -324,13 +324,7 @@ pub fn rfc3339_utc(ns: i64) -> String {
 /// The capture stamp of a CDR payload whose type starts with a `std_msgs/Header` (or is a
 /// `rosgraph_msgs/Clock`), read from its first 8 body bytes without decoding the rest.
 pub fn cdr_stamp_ns(def: &fiveshot_msgs::MsgDef, cdr: &[u8]) -> Option<i64> {
-    let first_field = def
-        .text
-        .lines()
-        .map(str::trim)
-        .find(|l| !l.is_empty() && !l.starts_with('#') && !l.contains('='))?;
-    let ty = first_field.split_whitespace().next()?;
-    if ty != "std_msgs/Header" && ty != "builtin_interfaces/Time" {
+    if !stamp_first(def) {
         return None;
     }
     let body = cdr.get(4..12)?;
@@ -348,6 +342,37 @@ pub fn cdr_stamp_ns(def: &fiveshot_msgs::MsgDef, cdr: &[u8]) -> Option<i64> {
         )
     };
     Some(i64::from(sec) * 1_000_000_000 + i64::from(nanosec))
+}
+
+/// Rewrites the capture stamp of a CDR message whose first field is a header or a time (as
+/// [`cdr_stamp_ns`] reads it); `false` (and `cdr` unchanged) for other types or a short buffer.
+pub fn set_cdr_stamp_ns(def: &fiveshot_msgs::MsgDef, cdr: &mut [u8], stamp_ns: i64) -> bool {
+    if !stamp_first(def) || cdr.len() < 12 {
+        return false;
+    }
+    let little = cdr[1] == 1;
+    let t = fiveshot_msgs::builtin_interfaces::Time::from_nanos(stamp_ns);
+    let (sec, nanosec) = if little {
+        (t.sec.to_le_bytes(), t.nanosec.to_le_bytes())
+    } else {
+        (t.sec.to_be_bytes(), t.nanosec.to_be_bytes())
+    };
+    cdr[4..8].copy_from_slice(&sec);
+    cdr[8..12].copy_from_slice(&nanosec);
+    true
+}
+
+/// Whether the type's first field is a `std_msgs/Header` or a `builtin_interfaces/Time`.
+fn stamp_first(def: &fiveshot_msgs::MsgDef) -> bool {
+    let first_field = def
+        .text
+        .lines()
+        .map(str::trim)
+        .find(|l| !l.is_empty() && !l.starts_with('#') && !l.contains('='));
+    matches!(
+        first_field.and_then(|f| f.split_whitespace().next()),
+        Some("std_msgs/Header" | "builtin_interfaces/Time")
+    )
 }
 
 /// The fiveshot definition of a ROS 2 type name.

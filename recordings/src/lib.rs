@@ -37,7 +37,7 @@ pub use read::{
 };
 pub use recorder::{RecordArgs, RecordSummary, record, record_with_stop};
 pub use recover::{Recovered, default_output, recover};
-pub use sync::{SyncConfig, SyncReport, SyncTracker};
+pub use sync::{LeftOut, LeftOutReason, SyncConfig, SyncReport, SyncTracker};
 pub use writer::{Attachment, EpisodeWriter, FinishedEpisode, WriterOptions};
 
 /// The MCAP topic of a camera's frames: `/camera/<name>/image`, or `.../image/compressed`.

@@ -456,26 +456,98 @@ pub fn read_messages(
 pub struct Verification {
     pub path: PathBuf,
     pub episode: Option<EpisodeFile>,
+    /// Messages read (up to the first unreadable record of a damaged file).
     pub messages: u64,
+    /// Everything found: the damage, then the sync report's warnings.
     pub problems: Vec<String>,
+    /// The problems that make the data unfit to train on or review as it is: everything but
+    /// the sync report's warnings (a stalled camera is recorded faithfully; a cut file, a CRC
+    /// mismatch, a foreign schema or another scene's messages are not).
+    pub damage: Vec<String>,
 }
 
 impl Verification {
     pub fn ok(&self) -> bool {
         self.problems.is_empty()
     }
+
+    /// Messages the file's summary counts (complete files only).
+    pub fn summary_messages(&self) -> Option<u64> {
+        let e = self.episode.as_ref().filter(|e| e.complete)?;
+        e.channels.iter().map(|c| c.messages).sum()
+    }
+
+    /// The intact part a caller using this damaged file gets, in words: messages read, against
+    /// the summary's count where there is one.
+    pub fn intact_part(&self) -> String {
+        match self.summary_messages() {
+            Some(total) if total >= self.messages => format!(
+                "{} of {total} messages readable ({} dropped)",
+                self.messages,
+                total - self.messages
+            ),
+            _ => format!(
+                "{} messages readable; how many followed is unknown (no summary)",
+                self.messages
+            ),
+        }
+    }
+
+    /// `Err(RecordingError::Refused)` if the file is damaged, unless `allow_damaged` (then a
+    /// note of what is used, for the caller to show).
+    pub fn admit(&self, allow_damaged: bool) -> Result<Option<String>, RecordingError> {
+        if self.damage.is_empty() {
+            return Ok(None);
+        }
+        if !allow_damaged {
+            return Err(RecordingError::Refused {
+                path: self.path.clone(),
+                problems: self.damage.clone(),
+            });
+        }
+        Ok(Some(format!(
+            "{}: damaged ({}), used as far as it reads (--allow-damaged): {}",
+            self.path.display(),
+            self.damage.join("; "),
+            self.intact_part()
+        )))
+    }
 }
 
 /// Checks one file: it opens as an episode, every record and CRC reads, every channel is
 /// `cdr` / `ros2msg` with the schema fiveshot defines for its type, every message decodes as its
-/// type, the counts agree with the summary, the metadata is complete, and the sync report has no
-/// warnings.
+/// type, the counts agree with the summary, the metadata is complete, the sync report has no
+/// warnings, every message lies in the episode's span (its START and END events' stamps) and
+/// each topic's capture stamps and log times never run backwards.
 pub fn verify(path: &Path) -> Verification {
-    let mut v = Verification {
+    let pass = verify_all(path);
+    let mut problems = pass.problems.clone();
+    problems.extend(pass.warnings);
+    Verification {
+        path: pass.path,
+        episode: pass.episode,
+        messages: pass.messages,
+        problems,
+        damage: pass.problems,
+    }
+}
+
+/// [`verify`]'s pass: the damage and the sync report's warnings apart.
+struct Pass {
+    path: PathBuf,
+    episode: Option<EpisodeFile>,
+    messages: u64,
+    problems: Vec<String>,
+    warnings: Vec<String>,
+}
+
+fn verify_all(path: &Path) -> Pass {
+    let mut v = Pass {
         path: path.to_owned(),
         episode: None,
         messages: 0,
         problems: Vec::new(),
+        warnings: Vec::new(),
     };
     let episode = match EpisodeFile::open(path) {
         Ok(e) => e,
@@ -505,7 +577,7 @@ pub fn verify(path: &Path) -> Verification {
         )),
         Some(report) => {
             for w in &report.warnings {
-                v.problems.push(format!("{}: sync: {w}", path.display()));
+                v.warnings.push(format!("{}: sync: {w}", path.display()));
             }
         }
     }
@@ -527,6 +599,13 @@ pub fn verify(path: &Path) -> Verification {
         .with_validate_summary_section_crc(episode.complete);
     let mut channels: HashMap<u16, mcap::records::Channel> = HashMap::new();
     let mut schemas: HashMap<u16, (String, String, Vec<u8>)> = HashMap::new();
+    let defs: HashMap<&'static str, &'static fiveshot_msgs::MsgDef> =
+        fiveshot_msgs::all_definitions()
+            .into_iter()
+            .map(|d| (d.name, d))
+            .collect();
+    let events_topic = format::mcap_topic(fiveshot_bus::topics::episode_events().suffix());
+    let mut times = TopicTimes::default();
     let result = scan(&mut file, options, |r| {
         match r {
             Record::Schema { header, data } => {
@@ -548,6 +627,13 @@ pub fn verify(path: &Path) -> Verification {
                     .get(&channel.schema_id)
                     .map(|s| s.0.clone())
                     .unwrap_or_default();
+                let stamp = defs
+                    .get(type_name.as_str())
+                    .and_then(|def| format::cdr_stamp_ns(def, &data));
+                if channel.topic == events_topic {
+                    times.event(&data);
+                }
+                times.note(&channel.topic, stamp, header.log_time);
                 if let std::collections::hash_map::Entry::Vacant(entry) =
                     schema_checked.entry(channel.id)
                 {
@@ -585,6 +671,9 @@ pub fn verify(path: &Path) -> Verification {
         v.problems
             .push(RecordingError::from_mcap(path, &e).to_string());
     }
+    for p in times.problems(&events_topic) {
+        v.problems.push(format!("{}: {p}", path.display()));
+    }
     for (topic, (n, first)) in decode_errors {
         v.problems.push(format!(
             "{}: {topic}: {n} messages do not decode: {first}",
@@ -607,6 +696,93 @@ pub fn verify(path: &Path) -> Verification {
     }
     v.episode = Some(episode);
     v
+}
+
+/// Capture stamps and log times per topic, and the episode's span from its events, for
+/// [`verify`].
+#[derive(Default)]
+struct TopicTimes {
+    topics: BTreeMap<String, Vec<(Option<i64>, u64)>>,
+    start_ns: Option<i64>,
+    end_ns: Option<i64>,
+}
+
+impl TopicTimes {
+    fn note(&mut self, topic: &str, stamp_ns: Option<i64>, log_time: u64) {
+        match self.topics.get_mut(topic) {
+            Some(v) => v.push((stamp_ns, log_time)),
+            None => {
+                self.topics
+                    .insert(topic.to_owned(), vec![(stamp_ns, log_time)]);
+            }
+        }
+    }
+
+    fn event(&mut self, cdr: &[u8]) {
+        use fiveshot_msgs::fiveshot_msgs::EpisodeEvent;
+        let Ok(e) = fiveshot_msgs::decode::<EpisodeEvent>(cdr) else {
+            return;
+        };
+        let stamp = e.header.stamp.to_nanos();
+        match e.kind {
+            EpisodeEvent::START if self.start_ns.is_none() => self.start_ns = Some(stamp),
+            EpisodeEvent::END_SUCCESS | EpisodeEvent::END_FAILURE
+                if self.end_ns.is_none() && stamp > 0 =>
+            {
+                self.end_ns = Some(stamp);
+            }
+            _ => {}
+        }
+    }
+
+    /// Messages outside the span, and stamps or log times that run backwards, per topic.
+    fn problems(&self, events_topic: &str) -> Vec<String> {
+        let s = |ns: i64| ns as f64 * 1e-9;
+        let mut out = Vec::new();
+        for (topic, times) in &self.topics {
+            if topic != events_topic {
+                let outside: Vec<i64> = times
+                    .iter()
+                    .filter_map(|&(stamp, _)| stamp)
+                    .filter(|&st| {
+                        self.start_ns.is_some_and(|a| st < a) || self.end_ns.is_some_and(|b| st > b)
+                    })
+                    .collect();
+                if let Some(first) = outside.first() {
+                    let span =
+                        |ns: Option<i64>| ns.map_or("-".to_owned(), |n| format!("{:.3}", s(n)));
+                    out.push(format!(
+                        "{topic}: {} messages stamped outside the episode (START {} s, END {} s), the first at {:.3} s",
+                        outside.len(),
+                        span(self.start_ns),
+                        span(self.end_ns),
+                        s(*first)
+                    ));
+                }
+            }
+            let stamps: Vec<i64> = times.iter().filter_map(|&(stamp, _)| stamp).collect();
+            let back: Vec<(i64, i64)> = stamps
+                .windows(2)
+                .filter(|w| w[1] < w[0])
+                .map(|w| (w[0], w[1]))
+                .collect();
+            if let Some(&(a, b)) = back.first() {
+                out.push(format!(
+                    "{topic}: capture stamps run backwards {} times, the first from {:.3} s to {:.3} s",
+                    back.len(),
+                    s(a),
+                    s(b)
+                ));
+            }
+            let logs_back = times.windows(2).filter(|w| w[1].1 < w[0].1).count();
+            if logs_back > 0 {
+                out.push(format!(
+                    "{topic}: log times run backwards {logs_back} times"
+                ));
+            }
+        }
+        out
+    }
 }
 
 fn check_channel(

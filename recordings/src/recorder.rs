@@ -26,6 +26,7 @@ use fiveshot_robot::RobotModel;
 
 use crate::format::{self, EpisodeMeta, Label};
 use crate::images::{self, ImageFormat};
+use crate::sync::LeftOutReason;
 use crate::writer::{Attachment, EpisodeWriter, FinishedEpisode, WriterOptions};
 
 /// Flags of `fiveshot record`.
@@ -285,6 +286,10 @@ const DRAIN_TIMEOUT: Duration = Duration::from_secs(3);
 /// Longest wait at the end of an episode for the cameras' frames stamped before the END that
 /// are still on their way (compression, transport under load: up to ~100 ms measured).
 const CAMERA_GRACE: Duration = Duration::from_millis(300);
+/// How long received data waits before it is written: an END (from another process than the
+/// driver) that arrives up to this much after the driver's messages stamped past it still
+/// leaves them out of the episode.
+const HOLD: Duration = Duration::from_millis(100);
 
 impl Forward {
     fn subscribe<M: Message>(
@@ -483,8 +488,23 @@ struct Session<'a> {
     status: Option<RobotStatus>,
     last_saved: Option<PathBuf>,
     summary: RecordSummary,
-    /// The latest stamp written per camera topic in the current episode.
+    /// The latest stamp received per camera topic in the current episode (written or not).
     camera_stamps: HashMap<String, i64>,
+    /// The episode's span on the robot's clock: its START event's stamp ...
+    span_start_ns: Option<i64>,
+    /// ... and the receive time of its START event (messages received earlier are not its own).
+    start_log_ns: i64,
+    /// The latest stamp written per topic in the current episode: a message stamped earlier
+    /// (the next scene after a `sim/reset` restarted the clock) is left out.
+    topic_stamps: HashMap<String, i64>,
+    /// The latest stamp seen on the latched topics (status, camera info), recording or not:
+    /// the robot's time for an episode started from the keyboard.
+    latest_stamp_ns: Option<i64>,
+    /// A START's drain request: recording begins once every forwarder has acknowledged it (or
+    /// at the deadline).
+    opening: Option<(u64, Instant)>,
+    /// Data received, not yet written ([`Session::hold`]).
+    held: VecDeque<(Instant, Data)>,
 }
 
 impl<'a> Session<'a> {
@@ -507,6 +527,12 @@ impl<'a> Session<'a> {
             last_saved: None,
             summary: RecordSummary::default(),
             camera_stamps: HashMap::new(),
+            span_start_ns: None,
+            start_log_ns: i64::MIN,
+            topic_stamps: HashMap::new(),
+            latest_stamp_ns: None,
+            opening: None,
+            held: VecDeque::new(),
         }
     }
 
@@ -534,10 +560,19 @@ impl<'a> Session<'a> {
                     return;
                 }
             }
+            if let Some((request, deadline)) = self.opening
+                && (self.drain.all_acked(request) || Instant::now() >= deadline)
+            {
+                self.opening = None;
+                if self.current.is_some() {
+                    self.recording.store(true, Ordering::Relaxed);
+                }
+            }
             if self.closing.as_ref().is_some_and(|c| self.ready_to_save(c)) {
                 let later = self.complete_close(rx);
                 pending.extend(later);
             }
+            self.release(false);
             if let Some(w) = self.current.as_mut()
                 && let Err(e) = w.flush_if_due()
             {
@@ -587,11 +622,12 @@ impl<'a> Session<'a> {
             match item {
                 Item::Data(data) => {
                     self.latch(&data);
-                    self.write(&data);
+                    self.hold(data);
                 }
                 other => later.push_back(other),
             }
         }
+        self.release(true);
         if let Some(c) = self.closing.take() {
             if Instant::now() >= c.deadline && !self.drain.all_acked(c.request) {
                 tracing::warn!(
@@ -609,12 +645,12 @@ impl<'a> Session<'a> {
         match item {
             Item::Data(data) => {
                 self.latch(&data);
-                self.write(&data);
+                self.hold(data);
                 false
             }
             Item::Event(event, data) => {
                 if event.kind != EpisodeEvent::START {
-                    self.write(&data);
+                    self.write_unchecked(&data);
                 }
                 self.on_event(&event, Some(data))
             }
@@ -627,6 +663,9 @@ impl<'a> Session<'a> {
     }
 
     fn latch(&mut self, data: &Data) {
+        if let Some(stamp) = data.stamp_ns {
+            self.latest_stamp_ns = Some(self.latest_stamp_ns.map_or(stamp, |s| s.max(stamp)));
+        }
         if data.def.name == CameraInfo::DEF.name {
             if let Ok(info) = fiveshot_msgs::decode::<CameraInfo>(&data.cdr) {
                 self.camera_info.insert(data.topic.clone(), info);
@@ -650,19 +689,81 @@ impl<'a> Session<'a> {
         );
     }
 
+    /// Keeps a data message back for [`HOLD`] before writing it, so that an END arriving after
+    /// messages stamped later than it (they come from another process) still leaves them out.
+    fn hold(&mut self, data: Data) {
+        if self.current.is_some() {
+            if let Some(stamp) = data.stamp_ns
+                && (data.def.name == Image::DEF.name || data.def.name == CompressedImage::DEF.name)
+            {
+                let last = self
+                    .camera_stamps
+                    .entry(data.topic.clone())
+                    .or_insert(i64::MIN);
+                *last = (*last).max(stamp);
+            }
+            self.held.push_back((Instant::now() + HOLD, data));
+        }
+    }
+
+    /// Writes the held messages whose hold has passed (`all`: every one).
+    fn release(&mut self, all: bool) {
+        let now = Instant::now();
+        while let Some((due, _)) = self.held.front() {
+            if !all && *due > now {
+                break;
+            }
+            if let Some((_, data)) = self.held.pop_front() {
+                self.write(&data);
+            }
+        }
+    }
+
+    /// Writes a data message if it belongs to the episode ([`Session::outside`]); counts it in
+    /// the sync report otherwise.
     fn write(&mut self, data: &Data) {
+        if self.current.is_none() {
+            return;
+        }
+        if let Some(reason) = self.outside(data) {
+            if let Some(w) = self.current.as_mut() {
+                w.note_left_out(&data.topic, reason);
+            }
+            return;
+        }
+        if let Some(stamp) = data.stamp_ns {
+            self.topic_stamps.insert(data.topic.clone(), stamp);
+        }
+        self.write_unchecked(data);
+    }
+
+    /// Why `data` lies outside the current episode, if it does: stamped (or, without a stamp,
+    /// received) before its START, stamped after its END once the END has arrived, or stamped
+    /// earlier than its topic's previous message.
+    fn outside(&self, data: &Data) -> Option<LeftOutReason> {
+        let end = self.closing.as_ref().and_then(|c| c.end_stamp_ns);
+        let Some(stamp) = data.stamp_ns else {
+            return (data.log_ns < self.start_log_ns).then_some(LeftOutReason::BeforeStart);
+        };
+        if self.span_start_ns.is_some_and(|start| stamp < start) {
+            Some(LeftOutReason::BeforeStart)
+        } else if end.is_some_and(|end| stamp > end) {
+            Some(LeftOutReason::AfterEnd)
+        } else if self
+            .topic_stamps
+            .get(&data.topic)
+            .is_some_and(|&last| stamp < last)
+        {
+            Some(LeftOutReason::Backwards)
+        } else {
+            None
+        }
+    }
+
+    fn write_unchecked(&mut self, data: &Data) {
         let Some(w) = self.current.as_mut() else {
             return;
         };
-        if let Some(stamp) = data.stamp_ns
-            && (data.def.name == Image::DEF.name || data.def.name == CompressedImage::DEF.name)
-        {
-            let last = self
-                .camera_stamps
-                .entry(data.topic.clone())
-                .or_insert(i64::MIN);
-            *last = (*last).max(stamp);
-        }
         if let Err(e) = w.write_cdr(&data.topic, data.def, data.log_ns, data.stamp_ns, &data.cdr) {
             self.fail(&e.to_string());
         }
@@ -671,6 +772,7 @@ impl<'a> Session<'a> {
     /// An episode stopped by a write error: the part stays recoverable, the recorder goes on.
     fn fail(&mut self, message: &str) {
         self.recording.store(false, Ordering::Relaxed);
+        self.held.clear();
         if let Some(w) = self.current.take() {
             w.abandon();
         }
@@ -689,6 +791,10 @@ impl<'a> Session<'a> {
                 let index = next_free_index(&self.args.out, &self.args.task);
                 let mut e = event(EpisodeEvent::START);
                 e.episode_index = index;
+                // A key has no robot clock: the latest stamp the robot sent stands in for it.
+                e.header.stamp = fiveshot_msgs::builtin_interfaces::Time::from_nanos(
+                    self.latest_stamp_ns.unwrap_or(0),
+                );
                 self.on_event(&e, None)
             }
             'g' => self.on_event(&event(EpisodeEvent::END_SUCCESS), None),
@@ -710,9 +816,10 @@ impl<'a> Session<'a> {
                     tracing::warn!("START while recording: ending the current episode unlabeled");
                     self.end_current(Label::Unlabeled, "a new episode started");
                 }
-                self.start(event);
+                let start_log_ns = data.as_ref().map_or_else(format::unix_now_ns, |d| d.log_ns);
+                self.start(event, start_log_ns);
                 if let Some(d) = data {
-                    self.write(&d);
+                    self.write_unchecked(&d);
                 }
             }
             EpisodeEvent::END_SUCCESS | EpisodeEvent::END_FAILURE => {
@@ -737,8 +844,12 @@ impl<'a> Session<'a> {
         false
     }
 
-    fn start(&mut self, event: &EpisodeEvent) {
+    fn start(&mut self, event: &EpisodeEvent, start_log_ns: i64) {
         self.camera_stamps.clear();
+        self.topic_stamps.clear();
+        let span_start = event.header.stamp.to_nanos();
+        self.span_start_ns = Some(span_start);
+        self.start_log_ns = start_log_ns;
         let pick = |a: &str, b: &str| {
             if a.is_empty() {
                 b.to_owned()
@@ -818,14 +929,28 @@ impl<'a> Session<'a> {
         match EpisodeWriter::create(&path, meta, &[urdf], options) {
             Ok(w) => {
                 self.current = Some(w);
+                // The latched status and camera info hold at the START: written with its stamp
+                // and receive time (their own stamps may predate a `sim/reset`, whose clock
+                // restarts at 0; inside the episode they would run backwards).
                 let latched: Vec<Data> = self.latched.drain().map(|(_, d)| d).collect();
-                let now = format::unix_now_ns();
-                for mut d in latched {
-                    d.log_ns = now;
-                    self.write(&d);
+                for d in latched {
+                    let mut copy = Data {
+                        topic: d.topic.clone(),
+                        def: d.def,
+                        log_ns: start_log_ns,
+                        stamp_ns: d.stamp_ns,
+                        cdr: d.cdr.clone(),
+                    };
+                    if format::set_cdr_stamp_ns(copy.def, &mut copy.cdr, span_start) {
+                        copy.stamp_ns = Some(span_start);
+                    }
+                    self.write(&copy);
                     self.latched.insert(d.topic.clone(), d);
                 }
-                self.recording.store(true, Ordering::Relaxed);
+                // Record once every forwarder has emptied its queue: what was queued before the
+                // START (the scene before a `sim/reset`, a backlog) is not this episode's.
+                let request = self.drain.request.fetch_add(1, Ordering::AcqRel) + 1;
+                self.opening = Some((request, Instant::now() + DRAIN_TIMEOUT));
                 println!(
                     "recording episode {index} of {task_id} -> {}",
                     path.display()
@@ -857,6 +982,7 @@ impl<'a> Session<'a> {
 
     /// Saves the episode with `end_ns` (unix ns) as its end time.
     fn end_current_at(&mut self, label: Label, note: &str, end_ns: i64) {
+        self.release(true);
         let Some(w) = self.current.take() else {
             return;
         };
@@ -881,6 +1007,7 @@ impl<'a> Session<'a> {
 
     fn discard(&mut self) {
         self.recording.store(false, Ordering::Relaxed);
+        self.held.clear();
         if let Some(w) = self.current.take() {
             match w.discard() {
                 Ok(path) => {

@@ -38,6 +38,7 @@ impl Default for SyncConfig {
 pub struct SyncTracker {
     topics: BTreeMap<String, Track>,
     first_log_ns: Option<i64>,
+    left_out: BTreeMap<String, LeftOut>,
 }
 
 #[derive(Debug, Default, Clone)]
@@ -70,6 +71,31 @@ pub struct Skew {
     pub mean_ms: f64,
 }
 
+/// Messages of one topic that reached the recorder but lie outside the episode, so were not
+/// written: stamped before its START or after its END (a backlog, the next scene after a
+/// `sim/reset`), or stamped earlier than the topic's previous message (a clock that restarted).
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LeftOut {
+    pub topic: String,
+    pub before_start: u64,
+    pub after_end: u64,
+    pub backwards: u64,
+}
+
+impl LeftOut {
+    pub fn total(&self) -> u64 {
+        self.before_start + self.after_end + self.backwards
+    }
+}
+
+/// Why a message was left out of an episode ([`LeftOut`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LeftOutReason {
+    BeforeStart,
+    AfterEnd,
+    Backwards,
+}
+
 /// The sync report of one episode.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct SyncReport {
@@ -77,6 +103,10 @@ pub struct SyncReport {
     pub topics: Vec<TopicSync>,
     pub skews: Vec<Skew>,
     pub warnings: Vec<String>,
+    /// Messages received but left out (outside the episode's span); absent in files recorded
+    /// before 2026-12-25.
+    #[serde(default)]
+    pub left_out: Vec<LeftOut>,
 }
 
 /// Whether an MCAP topic is a camera's image stream, and which camera.
@@ -103,6 +133,22 @@ impl SyncTracker {
         }
     }
 
+    /// Counts one message of `topic` that was not written, and why.
+    pub fn note_left_out(&mut self, topic: &str, reason: LeftOutReason) {
+        let entry = self
+            .left_out
+            .entry(topic.to_owned())
+            .or_insert_with(|| LeftOut {
+                topic: topic.to_owned(),
+                ..LeftOut::default()
+            });
+        match reason {
+            LeftOutReason::BeforeStart => entry.before_start += 1,
+            LeftOutReason::AfterEnd => entry.after_end += 1,
+            LeftOutReason::Backwards => entry.backwards += 1,
+        }
+    }
+
     /// Declares a topic the report must mention even if nothing arrives (the cameras).
     pub fn expect(&mut self, topic: &str) {
         self.topics.entry(topic.to_owned()).or_default();
@@ -113,6 +159,7 @@ impl SyncTracker {
         let start = self.first_log_ns.unwrap_or(end_log_ns);
         let mut report = SyncReport {
             duration_s: (end_log_ns - start).max(0) as f64 * 1e-9,
+            left_out: self.left_out.values().cloned().collect(),
             ..SyncReport::default()
         };
         let mut camera_stamps: Vec<(&str, &[i64])> = Vec::new();
@@ -333,6 +380,9 @@ impl SyncReport {
                 format!("{:.2}", s.max_ms),
             );
         }
+        for l in &self.left_out {
+            m.insert(format!("{}.left_out", l.topic), l.total().to_string());
+        }
         m.insert("warnings".into(), self.warnings.join("; "));
         m.insert(
             "json".into(),
@@ -373,6 +423,13 @@ impl fmt::Display for SyncReport {
                 f,
                 "  skew {} vs {}: max {:.2} ms, mean {:.2} ms",
                 s.a, s.b, s.max_ms, s.mean_ms
+            )?;
+        }
+        for l in &self.left_out {
+            writeln!(
+                f,
+                "  left out (outside the episode) {}: {} before START, {} after END, {} stamped backwards",
+                l.topic, l.before_start, l.after_end, l.backwards
             )?;
         }
         if self.warnings.is_empty() {

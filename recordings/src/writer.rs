@@ -318,6 +318,12 @@ impl EpisodeWriter {
         self.flush_if_due()
     }
 
+    /// Counts a message of `topic` that reached the recorder but lies outside the episode (not
+    /// written); the sync report lists the counts.
+    pub fn note_left_out(&mut self, topic: &str, reason: crate::sync::LeftOutReason) {
+        self.tracker.note_left_out(topic, reason);
+    }
+
     /// Encodes and writes a typed message.
     pub fn write<M: Message>(
         &mut self,
@@ -367,7 +373,9 @@ impl EpisodeWriter {
         let report = self.report(end_log_ns);
         let result = EpisodeResult {
             label,
-            end_time_ns: format::unix_now_ns(),
+            // The episode's end as the caller knows it (the END's arrival; for a recovered file
+            // its last message), not the moment the file is closed.
+            end_time_ns: end_log_ns,
             duration_s: (self.last_log_ns - self.first_log_ns.unwrap_or(self.last_log_ns)) as f64
                 * 1e-9,
             messages: self.messages,

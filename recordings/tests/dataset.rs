@@ -271,3 +271,46 @@ fn a_joint_state_missing_an_arm_joint_is_an_error() {
         "{err}"
     );
 }
+
+/// A file `fiveshot episodes verify` rejects is refused by name, not trained on silently; with
+/// `allow_damaged` its readable part loads, and the episode says how much that was.
+#[test]
+fn a_damaged_file_is_refused_unless_allowed() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = write(dir.path(), ImageFormat::Raw);
+    let whole = Dataset::load(std::slice::from_ref(&path), &DatasetConfig::default()).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+    let err = Dataset::load(std::slice::from_ref(&path), &DatasetConfig::default()).unwrap_err();
+    let text = err.to_string();
+    assert!(
+        matches!(err, fiveshot_recordings::RecordingError::Refused { .. }),
+        "{err:?}"
+    );
+    assert!(text.contains("jitter_0000.mcap"), "{text}");
+    assert!(text.contains("--allow-damaged"), "{text}");
+
+    let allowed = DatasetConfig {
+        allow_damaged: true,
+        ..DatasetConfig::default()
+    };
+    let part = Dataset::load(std::slice::from_ref(&path), &allowed).unwrap();
+    let note = part.episodes[0].damage.as_deref().unwrap();
+    assert!(
+        note.contains("jitter_0000.mcap") && note.contains("messages readable"),
+        "{note}"
+    );
+    // The part that reads is used: at most the whole file's samples, from fewer messages.
+    assert!(
+        part.len() <= whole.len(),
+        "{} of {} samples",
+        part.len(),
+        whole.len()
+    );
+    let messages = fiveshot_recordings::verify(&path).messages;
+    assert!(
+        note.contains(&format!("{messages} messages readable")),
+        "{note}"
+    );
+    assert!(whole.episodes[0].damage.is_none());
+}

@@ -149,7 +149,10 @@ fn disk_full_stops_the_episode_and_keeps_what_was_written() {
         r.messages
     );
     let rec = EpisodeFile::open(&out).unwrap();
-    assert_eq!(rec.result.unwrap().label, Label::Interrupted);
+    let result = rec.result.unwrap();
+    assert_eq!(result.label, Label::Interrupted);
+    // Its end is its last message's, not the time of recovery.
+    assert_eq!(result.end_time_ns, (r.messages as i64 - 1) * 33 * MS);
     let v = verify(&out);
     // The recovered episode has only a front camera: the sync report says so, nothing else.
     assert!(

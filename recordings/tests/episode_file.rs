@@ -217,6 +217,100 @@ fn round_trip_keeps_the_ros2_profile_metadata_and_every_message() {
     assert_eq!(v.messages, result.messages);
 }
 
+/// A file as the recorder wrote them before 2026-12-25: a START at 1 s and an END at 2 s, a
+/// latched status from before a reset (18.2 s) followed by the episode's own, joint states
+/// from before the START and, after the END, the next scene's (stamped 8 ms) with a log time
+/// that runs backwards. `verify` names each topic with its counts.
+#[test]
+fn verify_reports_messages_outside_the_span_and_stamps_that_run_backwards() {
+    use fiveshot_msgs::fiveshot_msgs::{EpisodeEvent, RobotStatus};
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join(format::episode_file_name("pick_cube", 1));
+    let mut w = EpisodeWriter::create(&path, meta(), &[], WriterOptions::default()).unwrap();
+    let event = |kind, ns| EpisodeEvent {
+        header: Header::new(ns, "base_link"),
+        kind,
+        ..Default::default()
+    };
+    let status = |ns| RobotStatus {
+        header: Header::new(ns, "base_link"),
+        ..Default::default()
+    };
+    let js = |ns: i64| JointState {
+        header: Header::new(ns, "base_link"),
+        ..joint_state(0)
+    };
+    let log = |ms: i64| T0 + ms * MS;
+    w.write(
+        "/episode/events",
+        log(0),
+        Some(1000 * MS),
+        &event(EpisodeEvent::START, 1000 * MS),
+    )
+    .unwrap();
+    w.write("/status", log(0), Some(18_200 * MS), &status(18_200 * MS))
+        .unwrap();
+    w.write("/status", log(500), Some(1500 * MS), &status(1500 * MS))
+        .unwrap();
+    for ms in [990, 995] {
+        w.write("/joint_states", log(0), Some(ms * MS), &js(ms * MS))
+            .unwrap();
+    }
+    for ms in (1000..=2000).step_by(8) {
+        w.write("/joint_states", log(ms - 1000), Some(ms * MS), &js(ms * MS))
+            .unwrap();
+    }
+    w.write(
+        "/episode/events",
+        log(1000),
+        Some(2000 * MS),
+        &event(EpisodeEvent::END_SUCCESS, 2000 * MS),
+    )
+    .unwrap();
+    w.write("/joint_states", log(999), Some(8 * MS), &js(8 * MS))
+        .unwrap();
+    w.finish(Label::Success, "", log(1100), &[]).unwrap();
+
+    let v = verify(&path);
+    let has = |needle: &str| v.problems.iter().any(|p| p.contains(needle));
+    assert!(
+        has(
+            "/status: 1 messages stamped outside the episode (START 1.000 s, END 2.000 s), the first at 18.200 s"
+        ),
+        "{:?}",
+        v.problems
+    );
+    assert!(
+        has(
+            "/joint_states: 3 messages stamped outside the episode (START 1.000 s, END 2.000 s), the first at 0.990 s"
+        ),
+        "{:?}",
+        v.problems
+    );
+    assert!(
+        has("/status: capture stamps run backwards 1 times, the first from 18.200 s to 1.500 s"),
+        "{:?}",
+        v.problems
+    );
+    assert!(
+        has(
+            "/joint_states: capture stamps run backwards 1 times, the first from 2.000 s to 0.008 s"
+        ),
+        "{:?}",
+        v.problems
+    );
+    assert!(
+        has("/joint_states: log times run backwards 1 times"),
+        "{:?}",
+        v.problems
+    );
+    assert!(
+        v.problems
+            .iter()
+            .all(|p| p.contains(&*path.to_string_lossy()))
+    );
+}
+
 #[test]
 fn corrupt_truncated_and_foreign_files_name_the_file() {
     let dir = tempfile::tempdir().unwrap();

@@ -369,13 +369,143 @@ async fn frames_in_flight_at_the_end_are_kept() {
     assert_eq!(summary.saved.len(), 1, "{:?}", summary.errors);
     let ep = EpisodeFile::open(&out.path().join("stack_0000.mcap")).unwrap();
     for topic in ["/camera/front/image", "/camera/wrist/image"] {
-        // The late frame is in; the one past the END may be too (it ends the wait).
+        // The late frame is in; the one past the END ends the wait and is left out.
         let n = count(&ep, topic);
-        assert!(
-            n == frames + 1 || n == frames + 2,
-            "{topic}: {n} frames, {frames} streamed + 1 late"
-        );
+        assert_eq!(n, frames + 1, "{topic}: {frames} streamed + 1 late");
     }
+    drop(bus);
+}
+
+/// Stamps of every message of `path` per topic, in file order, with their log times.
+fn stamps_by_topic(path: &std::path::Path) -> std::collections::BTreeMap<String, Vec<(i64, u64)>> {
+    let defs: std::collections::HashMap<_, _> = fiveshot_msgs::all_definitions()
+        .into_iter()
+        .map(|d| (d.name, d))
+        .collect();
+    let mut out: std::collections::BTreeMap<String, Vec<(i64, u64)>> = Default::default();
+    let ep = EpisodeFile::open(path).unwrap();
+    for m in ep.messages().unwrap() {
+        let m = m.unwrap();
+        let schema = m.channel.schema.as_ref().unwrap();
+        let def = defs[schema.name.as_str()];
+        if let Some(stamp) = fiveshot_recordings::format::cdr_stamp_ns(def, &m.data) {
+            out.entry(m.channel.topic.clone())
+                .or_default()
+                .push((stamp, m.log_time));
+        }
+    }
+    out
+}
+
+/// The two cases a rollout recorded by `fiveshot demo` showed: the latched status and camera
+/// info from before a `sim/reset` (stamped 18.2 s, in an episode starting at 0), and, after the
+/// END, the next scene's first messages (stamped 8-16 ms, after the reset restarted the clock)
+/// arriving while the recorder waits for the cameras. Neither is written; the sync report
+/// counts them; every topic's stamps and log times run forward; verify agrees.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn messages_from_outside_the_episode_are_left_out() {
+    let out = tempfile::tempdir().unwrap();
+    let (bus, recorder) = bus_and_recorder(
+        "rec_span",
+        RecordArgs {
+            out: out.path().to_owned(),
+            front_format: ImageFormat::Raw,
+            wrist_format: ImageFormat::Raw,
+            ..RecordArgs::default()
+        },
+    )
+    .await;
+    let status = bus.publisher(&topics::status()).await.unwrap();
+    let front_info = bus
+        .publisher(&topics::camera_info(Camera::Front))
+        .await
+        .unwrap();
+    let mut d = Driver::new(&bus).await;
+    let old_scene = 18_200 * MS;
+    let status_at = |ns: i64| RobotStatus {
+        header: Header::new(ns, "base_link"),
+        driver: "sim".into(),
+        ..Default::default()
+    };
+    status.put(&status_at(old_scene)).await.unwrap();
+    front_info
+        .put(&CameraInfo::pinhole(
+            Header::new(old_scene, "front_camera"),
+            64,
+            48,
+            1.0,
+        ))
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    // The scene was reset: the clock starts again at 0.
+    d.event(EpisodeEvent::START, 0, "").await;
+    d.stream(250).await;
+    status.put(&status_at(d.tick * 10 * MS)).await.unwrap();
+    d.stream(250).await;
+    let end_ns = d.tick * 10 * MS;
+    d.send_event(EpisodeEvent::END_SUCCESS, 0, "").await;
+    // The same scene goes on past the END, then the next one starts at 0.
+    let js = |ns: i64| JointState {
+        header: Header::new(ns, "base_link"),
+        name: vec!["shoulder_pan_joint".into()],
+        position: vec![0.0],
+        velocity: vec![0.0],
+        effort: vec![0.0],
+    };
+    d.joints.put(&js(end_ns + 10 * MS)).await.unwrap();
+    for ns in [8 * MS, 16 * MS] {
+        d.joints.put(&js(ns)).await.unwrap();
+    }
+    d.frame_pair(12 * MS).await;
+    status.put(&status_at(16 * MS)).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    d.event(EpisodeEvent::QUIT, 0, "").await;
+    let summary = tokio::task::spawn_blocking(move || recorder.join().unwrap())
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(summary.saved.len(), 1, "{:?}", summary.errors);
+    let path = out.path().join("stack_0000.mcap");
+    for (topic, stamps) in stamps_by_topic(&path) {
+        for (i, &(stamp, _)) in stamps.iter().enumerate() {
+            assert!(
+                (0..=end_ns).contains(&stamp),
+                "{topic}: message {i} stamped {stamp} ns, outside 0..={end_ns}"
+            );
+        }
+        for w in stamps.windows(2) {
+            assert!(w[1].0 >= w[0].0, "{topic}: stamps run backwards: {w:?}");
+            assert!(w[1].1 >= w[0].1, "{topic}: log times run backwards: {w:?}");
+        }
+        if topic == "/status" || topic == "/camera/front/camera_info" {
+            assert_eq!(
+                stamps[0].0, 0,
+                "{topic}: the latched copy holds at the START"
+            );
+        }
+    }
+    let ep = EpisodeFile::open(&path).unwrap();
+    assert_eq!(
+        count(&ep, "/status"),
+        2,
+        "the latched copy and the one in the episode"
+    );
+    let sync = ep.sync.unwrap();
+    let left = |topic: &str| {
+        sync.left_out
+            .iter()
+            .find(|l| l.topic == topic)
+            .unwrap_or_else(|| panic!("{topic} not in {:?}", sync.left_out))
+            .clone()
+    };
+    let joints = left("/joint_states");
+    assert_eq!((joints.after_end, joints.backwards), (1, 2), "{joints:?}");
+    assert_eq!(left("/camera/front/image").backwards, 1);
+    assert_eq!(left("/camera/wrist/image").backwards, 1);
+    assert_eq!(left("/status").backwards, 1);
+    let (text, bad) = verify_dir(out.path()).unwrap();
+    assert_eq!(bad, 0, "{text}");
     drop(bus);
 }
 

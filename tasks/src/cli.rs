@@ -47,6 +47,25 @@ pub enum TasksCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Demonstration layouts that cover the task's layout space (docs/TASKS.md, "Planned
+    /// demonstrations"): each one's seed and object placements, and the coverage of the plan
+    /// against as many consecutive seeds.
+    Plan {
+        id: String,
+        /// How many layouts.
+        #[arg(long, default_value_t = 5)]
+        count: usize,
+        /// The first candidate seed (candidates: this and the next 511); the default is where
+        /// the results bench's demonstrations start.
+        #[arg(long, default_value_t = 1_000_000)]
+        seed: u64,
+        /// Seeds already recorded (comma-separated): plan the next layouts around them.
+        #[arg(long, value_delimiter = ',')]
+        recorded: Vec<u64>,
+        /// The plan as JSON (the layouts, then the coverage).
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 impl clap::ValueEnum for Split {
@@ -172,6 +191,102 @@ pub fn show(task: &Task, seed: u64) -> Result<String, TaskError> {
     Ok(out)
 }
 
+/// The `tasks plan` text: each planned layout's seed and named placements (mm, degrees, and the
+/// offset of each object from the previous layout), then the coverage of the plan beside that of
+/// the first `planned.len()` candidate seeds taken in order.
+pub fn plan_text(
+    task: &Task,
+    planned: &[crate::Layout],
+    recorded: &[crate::Layout],
+    first_seed: u64,
+) -> Result<String, TaskError> {
+    use crate::plan::{COVERAGE_SEEDS, coverage, nearest_m};
+    let mut out = format!(
+        "{} planned demonstration layouts for {} (x, y in the robot's base frame):\n",
+        planned.len(),
+        task.id()
+    );
+    let mut previous: Option<&crate::Layout> = recorded.last();
+    for (i, layout) in planned.iter().enumerate() {
+        let mut all: Vec<crate::Layout> = recorded.to_vec();
+        all.extend(planned[..i].iter().cloned());
+        let gap = nearest_m(task, layout, &all);
+        let _ = writeln!(
+            out,
+            "{}. seed {} ({}){}",
+            i + 1,
+            layout.seed,
+            layout.instruction,
+            if gap.is_finite() {
+                format!(", {:.0} mm from the nearest earlier layout", gap * 1e3)
+            } else {
+                String::new()
+            }
+        );
+        for (o, t) in layout.objects.iter().zip(&task.file.objects) {
+            let offset = previous
+                .and_then(|p| p.objects.iter().find(|q| q.name == o.name))
+                .map(|q| {
+                    format!(
+                        ", moved {:+.0} / {:+.0} mm, {:+.0} deg",
+                        (o.position_m[0] - q.position_m[0]) * 1e3,
+                        (o.position_m[1] - q.position_m[1]) * 1e3,
+                        (o.yaw_rad - q.yaw_rad).to_degrees()
+                    )
+                })
+                .unwrap_or_default();
+            let _ = writeln!(
+                out,
+                "   {:<16} x {:>4.0} mm  y {:>5.0} mm  yaw {:>4.0} deg{}{offset}",
+                o.name,
+                o.position_m[0] * 1e3,
+                o.position_m[1] * 1e3,
+                o.yaw_rad.to_degrees(),
+                if t.distractor { " (distractor)" } else { "" }
+            );
+        }
+        previous = Some(layout);
+    }
+    let mut with_plan = recorded.to_vec();
+    with_plan.extend(planned.iter().cloned());
+    let n = planned.len() as u64;
+    let consecutive: Vec<crate::Layout> = (first_seed..first_seed + n)
+        .map(|s| task.layout(s))
+        .collect::<Result<_, _>>()?;
+    let mut with_consecutive = recorded.to_vec();
+    with_consecutive.extend(consecutive);
+    let (p, c) = (
+        coverage(task, &with_plan)?,
+        coverage(task, &with_consecutive)?,
+    );
+    let _ = writeln!(
+        out,
+        "coverage of the task's layout space ({} layouts, seeds {}..{}; distance: the largest displacement of the named objects):",
+        p.layouts, COVERAGE_SEEDS.start, COVERAGE_SEEDS.end
+    );
+    let _ = writeln!(
+        out,
+        "  {:<28} {:>8} {:>8} {:>8} {:>13}",
+        "", "<= 20 mm", "<= 40 mm", "<= 60 mm", "mean nearest"
+    );
+    for (name, cov) in [
+        ("planned".to_owned(), &p),
+        (format!("seeds {first_seed}..{}", first_seed + n), &c),
+    ] {
+        let share = |r: f64| format!("{:.0}%", 100.0 * cov.share_within(r).unwrap_or(0.0));
+        let _ = writeln!(
+            out,
+            "  {:<28} {:>8} {:>8} {:>8} {:>10.0} mm",
+            name,
+            share(0.02),
+            share(0.04),
+            share(0.06),
+            cov.mean_nearest_m * 1e3
+        );
+    }
+    Ok(out)
+}
+
 /// Runs the `tasks` subcommand, printing to stdout.
 pub fn run_tasks(args: &TasksArgs, command: &TasksCommand) -> Result<(), TaskError> {
     let registry = args.registry()?;
@@ -187,6 +302,36 @@ pub fn run_tasks(args: &TasksArgs, command: &TasksCommand) -> Result<(), TaskErr
                 );
             } else {
                 print!("{}", show(task, *seed)?);
+            }
+        }
+        TasksCommand::Plan {
+            id,
+            count,
+            seed,
+            recorded,
+            json,
+        } => {
+            let task = registry.task(id)?;
+            let recorded: Vec<crate::Layout> = recorded
+                .iter()
+                .map(|&s| task.layout(s))
+                .collect::<Result<_, _>>()?;
+            let end = seed.saturating_add(crate::plan::PLAN_CANDIDATES);
+            let planned = crate::plan::plan(task, *count, *seed..end, &recorded)?;
+            if *json {
+                let mut all = recorded.clone();
+                all.extend(planned.iter().cloned());
+                let report = serde_json::json!({
+                    "task": task.id(),
+                    "layouts": planned,
+                    "coverage": crate::plan::coverage(task, &all)?,
+                });
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&report).unwrap_or_default()
+                );
+            } else {
+                print!("{}", plan_text(task, &planned, &recorded, *seed)?);
             }
         }
     }

@@ -9,6 +9,7 @@
 pub mod cli;
 mod device;
 mod expert;
+pub mod plan;
 mod scene;
 mod spec;
 mod success;

@@ -153,6 +153,7 @@ fn run(rate_hz: f64, events: usize) -> (Vec<f64>, Vec<f64>) {
                 rate_hz: 50.0,
                 spacemouse: None,
                 episodes: 1,
+                seeds: Vec::new(),
                 tasks: fiveshot_tasks::cli::TasksArgs { tasks_dir: None },
             };
             rt.block_on(fiveshot_teleop::run_with(

@@ -99,8 +99,11 @@ enum Command {
     /// The whole five-shot pipeline on the simulated UR3: five expert demonstrations recorded
     /// over the bus, adapt, execute, evaluate, one Rerun recording of the session.
     Demo(fiveshot_execute::demo::DemoArgs),
-    /// Recorded episodes: list, info, verify, recover.
-    Episodes(fiveshot_recordings::EpisodesArgs),
+    /// Recorded episodes: list, info, verify, recover, coverage.
+    Episodes {
+        #[command(subcommand)]
+        command: EpisodesCli,
+    },
     /// Review episodes in the Rerun viewer (or save them as .rrd).
     Review(fiveshot_review::ReviewArgs),
     /// The robot description: URDF / MJCF export, forward and inverse kinematics.
@@ -289,10 +292,69 @@ fn main() -> Result<()> {
         }
         Command::Eval(args) => fiveshot_execute::eval::run(&args).map(drop),
         Command::Demo(args) => fiveshot_execute::demo::run(&args),
-        Command::Episodes(args) => fiveshot_recordings::episodes(&args),
+        Command::Episodes {
+            command: EpisodesCli::Format(command),
+        } => fiveshot_recordings::episodes(&fiveshot_recordings::EpisodesArgs { command }),
+        Command::Episodes {
+            command: EpisodesCli::Coverage { dir, task, tasks },
+        } => episodes_coverage(&dir, task.as_deref(), &tasks),
         Command::Review(args) => fiveshot_review::run(&args),
         Command::Robot { command } => robot(command),
     }
+}
+
+/// `fiveshot episodes`: the episode-format commands, and coverage, which joins the episodes'
+/// metadata with their task's layouts.
+#[derive(Debug, Subcommand)]
+enum EpisodesCli {
+    #[command(flatten)]
+    Format(fiveshot_recordings::EpisodesCommand),
+    /// What the demonstrations in a folder cover of their task's layout space: the share within
+    /// 20, 40 and 60 mm of one, from each episode's task and seed (docs/TASKS.md, "Planned
+    /// demonstrations"); a warning naming the uncovered region under half within 40 mm.
+    Coverage {
+        dir: PathBuf,
+        /// Only this task's episodes (default: every task in the folder).
+        #[arg(long)]
+        task: Option<String>,
+        #[command(flatten)]
+        tasks: fiveshot_tasks::cli::TasksArgs,
+    },
+}
+
+/// Seeds per task of the episodes in `dir` (from each file's metadata), then one summary each.
+fn episodes_coverage(
+    dir: &std::path::Path,
+    only: Option<&str>,
+    tasks: &fiveshot_tasks::cli::TasksArgs,
+) -> Result<()> {
+    let registry = tasks.registry()?;
+    let mut seeds: std::collections::BTreeMap<String, Vec<u64>> = Default::default();
+    for path in fiveshot_recordings::episode_paths(dir)? {
+        let episode = fiveshot_recordings::EpisodeFile::open(&path)?;
+        let task = episode.meta.task_id.clone();
+        if only.is_none_or(|t| t == task) {
+            seeds.entry(task).or_default().push(episode.meta.seed);
+        }
+    }
+    if seeds.is_empty() {
+        anyhow::bail!(
+            "no episodes{} in {}",
+            only.map(|t| format!(" of {t}")).unwrap_or_default(),
+            dir.display()
+        );
+    }
+    for (task_id, seeds) in seeds {
+        let task = registry
+            .task(&task_id)
+            .with_context(|| format!("episodes of task {task_id:?} in {}", dir.display()))?;
+        let (text, warning) = fiveshot_tasks::plan::coverage_summary(task, &seeds)?;
+        println!("{text}");
+        if let Some(w) = warning {
+            println!("WARNING: {w}");
+        }
+    }
+    Ok(())
 }
 
 fn write_out(text: &str, out: Option<PathBuf>) -> Result<()> {

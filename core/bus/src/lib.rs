@@ -21,7 +21,7 @@ mod survey;
 pub mod topics;
 
 pub use args::{BusArgs, DEFAULT_HUB, ZenohMode};
-pub use pubsub::{Publisher, Received, Subscriber};
+pub use pubsub::{Publisher, Received, Subscriber, wire_encoding};
 pub use shutdown::stop_on_signals;
 pub use survey::{TopicStats, format_survey, survey};
 pub use topics::{Camera, Topic};

@@ -28,8 +28,11 @@ impl<M: Message> Publisher<M> {
         // Reliable (ordered, retransmitted); on congestion the topic's choice: streams drop
         // at a link that stays full (a stuck reader loses samples, nobody else waits), episode
         // markers wait.
+        // Self-describing on the wire: CDR, with the ROS 2 type as the encoding's schema
+        // (`application/cdr;sensor_msgs/msg/JointState`), as zenoh's ROS 2 bridges publish.
         let inner = session
             .declare_publisher(key.clone())
+            .encoding(wire_encoding(M::DEF))
             .reliability(Reliability::Reliable)
             .congestion_control(topic.congestion())
             .priority(topic.priority())
@@ -105,6 +108,12 @@ impl<M: Message> Publisher<M> {
     pub async fn put_raw(&self, cdr: Vec<u8>) -> Result<(), BusError> {
         self.inner.put(cdr).await.map_err(|e| self.zenoh_err(&e))
     }
+}
+
+/// The zenoh encoding every sample of type `def` is published with: `application/cdr` with the
+/// full ROS 2 type name as its schema.
+pub fn wire_encoding(def: &fiveshot_msgs::MsgDef) -> zenoh::bytes::Encoding {
+    zenoh::bytes::Encoding::APPLICATION_CDR.with_schema(def.name)
 }
 
 /// A received message with its raw CDR payload (what the recorder writes to MCAP).
@@ -313,5 +322,52 @@ impl<M: Message> Subscriber<M> {
         self.decode_errors
             .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         tracing::warn!("skipping malformed message: {err}");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fiveshot_msgs::sensor_msgs::JointState;
+
+    /// A subscriber that has not read our docs learns the encoding and the ROS 2 type of a key
+    /// from the sample itself.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn samples_name_cdr_and_their_ros2_type() {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .map(|a| a.port())
+            .unwrap();
+        let bus = crate::BusArgs::loopback("enc", Some(port), &[])
+            .open()
+            .await
+            .unwrap();
+        let topic = crate::topics::joint_states();
+        let raw = bus
+            .session()
+            .declare_subscriber(bus.key(&topic))
+            .await
+            .unwrap();
+        let publisher = bus.publisher(&topic).await.unwrap();
+        assert!(
+            publisher
+                .wait_for_subscribers(Duration::from_secs(10))
+                .await
+                .unwrap()
+        );
+        publisher.put(&JointState::default()).await.unwrap();
+        let sample = tokio::time::timeout(Duration::from_secs(10), raw.recv_async())
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(
+            sample.encoding().to_string(),
+            "application/cdr;sensor_msgs/msg/JointState"
+        );
+        assert_eq!(
+            *sample.encoding(),
+            zenoh::bytes::Encoding::APPLICATION_CDR.with_schema("sensor_msgs/msg/JointState")
+        );
+        let _ = bus.close().await;
     }
 }

@@ -55,6 +55,10 @@ pub struct TeleopArgs {
     /// Expert device: episodes to record, with seeds seed, seed+1, ...
     #[arg(long, default_value_t = 1)]
     pub episodes: u64,
+    /// Expert device: record exactly these scene seeds instead (comma-separated), e.g. the
+    /// layouts `fiveshot tasks plan` chose.
+    #[arg(long, value_delimiter = ',', conflicts_with = "episodes")]
+    pub seeds: Vec<u64>,
     #[command(flatten)]
     pub tasks: TasksArgs,
 }
@@ -403,9 +407,14 @@ async fn run_expert(
         )));
     }
     drop(joints);
-    let seeds = fiveshot_tasks::seed_range(args.seed, args.episodes, "--seed")
-        .map_err(TeleopError::Usage)?;
-    for (index, seed) in seeds.enumerate() {
+    let seeds: Vec<u64> = if args.seeds.is_empty() {
+        fiveshot_tasks::seed_range(args.seed, args.episodes, "--seed")
+            .map_err(TeleopError::Usage)?
+            .collect()
+    } else {
+        args.seeds.clone()
+    };
+    for (index, seed) in seeds.into_iter().enumerate() {
         session.seed = seed;
         if !session.reset_scene().await? {
             return Err(TeleopError::Usage(format!(

@@ -97,6 +97,10 @@ pub struct AdaptArgs {
     /// labels still come from the frozen Stage I encoder (training only).
     #[arg(long)]
     pub backbone: Option<BackboneKind>,
+    /// Train on damaged demonstrations (ones `fiveshot episodes verify` rejects) as far as
+    /// they read, saying for each how much that is; without it they are refused.
+    #[arg(long)]
+    pub allow_damaged: bool,
 }
 
 /// At most this many data-parallel shards by default: batches of 32 split further only add
@@ -367,11 +371,43 @@ pub struct AdaptSummary {
     pub last: Option<Stage2Step>,
 }
 
+/// What the simulated demonstrations cover of their task's layout space, with a warning when
+/// under half of it lies within 40 mm of one (docs/TASKS.md, "Planned demonstrations"). Real
+/// robot episodes (no seeded layout) and tasks this build does not know are left out.
+fn print_coverage(dataset: &fiveshot_recordings::dataset::Dataset) {
+    let Ok(registry) = fiveshot_tasks::Registry::embedded() else {
+        return;
+    };
+    let mut seeds: std::collections::BTreeMap<&str, Vec<u64>> = Default::default();
+    for e in &dataset.episodes {
+        if e.meta.driver == "sim" {
+            seeds
+                .entry(e.meta.task_id.as_str())
+                .or_default()
+                .push(e.meta.seed);
+        }
+    }
+    for (task_id, seeds) in seeds {
+        let Some(task) = registry.get(task_id) else {
+            continue;
+        };
+        match fiveshot_tasks::plan::coverage_summary(task, &seeds) {
+            Ok((text, warning)) => {
+                println!("coverage: {text}");
+                if let Some(w) = warning {
+                    println!("WARNING: {w}");
+                }
+            }
+            Err(e) => eprintln!("WARNING: coverage of {task_id}: {e}"),
+        }
+    }
+}
+
 pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     let start = Instant::now();
     let device = Device::Cpu;
     let dataset_cfg = crate::load::dataset_config();
-    let dataset = crate::load::load_dataset(&args.demos, "the demonstrations")?;
+    let dataset = crate::load::load_dataset(&args.demos, "the demonstrations", args.allow_damaged)?;
     let tasks: std::collections::BTreeSet<&str> = dataset
         .episodes
         .iter()
@@ -380,6 +416,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     if tasks.len() > 1 {
         bail!("the demonstrations mix tasks {tasks:?}: adapt one task at a time");
     }
+    print_coverage(&dataset);
     let skills = args.skills.clone().unwrap_or_else(shipped_skills);
     // The frozen backbone: the skills' own (behaviour cloning uses the same, so the two
     // compare on the same features).

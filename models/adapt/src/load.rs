@@ -26,10 +26,19 @@ pub fn dataset_config() -> DatasetConfig {
     }
 }
 
-/// Loads `paths` (`what` names them in errors: "the corpus", "the demonstrations").
-pub fn load_dataset(paths: &[PathBuf], what: &str) -> anyhow::Result<Dataset> {
-    let dataset =
-        Dataset::load(paths, &dataset_config()).with_context(|| format!("loading {what}"))?;
+/// Loads `paths` (`what` names them in errors: "the corpus", "the demonstrations"), each
+/// verified first: a damaged file is refused unless `allow_damaged`.
+pub fn load_dataset(paths: &[PathBuf], what: &str, allow_damaged: bool) -> anyhow::Result<Dataset> {
+    let cfg = DatasetConfig {
+        allow_damaged,
+        ..dataset_config()
+    };
+    let dataset = Dataset::load(paths, &cfg).with_context(|| format!("loading {what}"))?;
+    for e in &dataset.episodes {
+        if let Some(note) = &e.damage {
+            println!("WARNING: {note}");
+        }
+    }
     if dataset.episodes.is_empty() {
         bail!("no episodes in {paths:?}");
     }

@@ -251,6 +251,7 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         proprio_noise: 0.0,
         threads: None,
         backbone: None,
+        allow_damaged: false,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt).unwrap();
     assert_eq!(summary.steps, 4);

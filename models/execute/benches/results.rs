@@ -454,6 +454,7 @@ fn run_one(
             threads: (o.jobs > 1).then_some(1),
             backbone: (method == "boost-scratch")
                 .then_some(fiveshot_backbones::BackboneKind::Scratch),
+            allow_damaged: false,
         })?;
         println!(
             "{task} {method} seed {seed}: adapted in {:.0} s",

@@ -36,6 +36,10 @@ pub struct DemoArgs {
     pub task: String,
     #[arg(long, default_value_t = 5)]
     pub demos: u64,
+    /// Where the demonstrations' layouts come from: consecutive seeds from 0 (`random`), or
+    /// `fiveshot tasks plan`'s layouts covering the task's layout space (`planned`).
+    #[arg(long, value_enum, default_value_t = DemoLayouts::Random)]
+    pub demo_layouts: DemoLayouts,
     /// Stage I checkpoint (default: the shipped one).
     #[arg(long)]
     pub skills: Option<PathBuf>,
@@ -48,12 +52,41 @@ pub struct DemoArgs {
     /// Rollouts evaluated in lockstep.
     #[arg(long, default_value_t = 10)]
     pub eval_rollouts: u64,
-    /// Robot name on the bus.
-    #[arg(long, default_value = "demo")]
+    /// Robot name on the bus: by default the simulated robot's own (its URDF's), so the bus
+    /// keys (`fiveshot/ur3/...`) and the session's Rerun entities (`world/ur3`) name it alike.
+    #[arg(long, default_value = "ur3")]
     pub robot: String,
     /// Camera frame size (square) of the simulator, as in the Stage I corpus.
     #[arg(long, default_value_t = 128)]
     pub image_size: u32,
+}
+
+/// [`DemoArgs::demo_layouts`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum DemoLayouts {
+    Random,
+    Planned,
+}
+
+/// The demonstrations' scene seeds: `0..n`, or `n` planned among the candidates `0..512`.
+fn demo_seeds(task: &str, n: u64, layouts: DemoLayouts) -> anyhow::Result<Vec<u64>> {
+    match layouts {
+        DemoLayouts::Random => Ok((0..n).collect()),
+        DemoLayouts::Planned => {
+            let registry = fiveshot_tasks::Registry::embedded()?;
+            let task = registry.task(task)?;
+            let count = usize::try_from(n)?;
+            Ok(fiveshot_tasks::plan::plan(
+                task,
+                count,
+                0..fiveshot_tasks::plan::PLAN_CANDIDATES,
+                &[],
+            )?
+            .iter()
+            .map(|l| l.seed)
+            .collect())
+        }
+    }
 }
 
 /// A child process that is interrupted (SIGINT, so it finishes its files) when dropped.
@@ -182,20 +215,17 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         2,
         &format!("{} expert demonstrations of {}", args.demos, args.task),
     );
+    let seeds = demo_seeds(&args.task, args.demos, args.demo_layouts)?
+        .iter()
+        .map(u64::to_string)
+        .collect::<Vec<_>>()
+        .join(",");
+    println!("         layouts ({:?}): seeds {seeds}", args.demo_layouts);
     let mut teleop = Proc::spawn(
         "teleop",
         &strings(&[
-            "teleop",
-            "--robot",
-            robot,
-            "--device",
-            "expert",
-            "--task",
-            &args.task,
-            "--seed",
-            "0",
-            "--episodes",
-            &args.demos.to_string(),
+            "teleop", "--robot", robot, "--device", "expert", "--task", &args.task, "--seeds",
+            &seeds,
         ]),
         &logs.join("teleop.log"),
     )?;
@@ -237,6 +267,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         proprio_noise: 0.0,
         threads: None,
         backbone: None,
+        allow_damaged: false,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt)?;
     println!(

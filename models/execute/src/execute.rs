@@ -319,6 +319,8 @@ impl Session<'_> {
         let stream = Arc::new(Mutex::new(Stream {
             agg: Aggregator::new(self.args.aggregation),
             now_s: 0.0,
+            now_at: Instant::now(),
+            last_stamp_s: f64::NEG_INFINITY,
             running: true,
             sent: 0,
             clamped: 0,
@@ -363,11 +365,17 @@ impl Session<'_> {
             if let Some(q) = or_stop!(named, "joint_states").pop() {
                 latest.joints = Some(q);
             }
+            let mut new_pose = false;
             for s in or_stop!(poses.drain(), "bus") {
                 now_s = s.msg.header.stamp.to_secs_f64();
                 latest.tcp = Some((s.msg.pose.to_isometry(), now_s, Instant::now()));
+                new_pose = true;
             }
-            or_stop!(lock(&stream), "target stream").now_s = now_s;
+            if new_pose {
+                let mut s = or_stop!(lock(&stream), "target stream");
+                s.now_s = now_s;
+                s.now_at = Instant::now();
+            }
             if let Some(g) = or_stop!(grippers.drain(), "bus").pop() {
                 latest.gripper_m = Some(g.msg.opening_m);
             }
@@ -529,9 +537,10 @@ impl Session<'_> {
             let s = lock(&stream)?;
             (s.sent, s.clamped)
         };
+        let stop_stamp_s = lock(&stream)?.target_stamp_s();
         targets
             .put(&Target {
-                header: Header::at_secs(now_s, "base_link"),
+                header: Header::at_secs(stop_stamp_s, "base_link"),
                 mode: Target::MODE_STOP,
                 source: "policy".into(),
                 ..Target::default()
@@ -544,7 +553,9 @@ impl Session<'_> {
             } else {
                 EpisodeEvent::END_FAILURE
             };
-            events.put(&event(kind, now_s, &stopped_by)).await?;
+            // Stamped when made, as the targets: after the STOP, so the episode holds it.
+            let end_stamp_s = lock(&stream)?.target_stamp_s();
+            events.put(&event(kind, end_stamp_s, &stopped_by)).await?;
         }
         let duration_s = now_s - start_s.unwrap_or(now_s);
         Ok(BusRollout {
@@ -570,8 +581,11 @@ impl Session<'_> {
 /// What the target stream shares with the control loop.
 struct Stream {
     agg: Aggregator,
-    /// The robot's clock: the latest TCP pose stamp.
+    /// The robot's clock: the latest TCP pose stamp, and when it arrived.
     now_s: f64,
+    now_at: Instant,
+    /// The stamp of the last target sent.
+    last_stamp_s: f64,
     running: bool,
     sent: u64,
     /// Targets kept inside the workspace (`keep_in_workspace` moved them).
@@ -580,6 +594,24 @@ struct Stream {
     motion: fiveshot_motion::MotionConfig,
     /// The gripper's stroke (both robots carry the 2F-85).
     stroke_m: f64,
+}
+
+impl Stream {
+    /// A target's stamp: when it is made, on the robot's clock (the latest TCP pose stamp plus
+    /// the wall time since it arrived, at most one target period, so a stalled pose stream
+    /// never stamps ahead of the robot by more than that), and always later than the previous
+    /// target's. Stamping with the pose alone repeated stamps whenever no pose arrived between
+    /// two targets.
+    fn target_stamp_s(&mut self) -> f64 {
+        let since = self
+            .now_at
+            .elapsed()
+            .as_secs_f64()
+            .min(1.0 / TARGET_RATE_HZ);
+        let stamp = (self.now_s + since).max(self.last_stamp_s + 1e-6);
+        self.last_stamp_s = stamp;
+        stamp
+    }
 }
 
 fn lock(stream: &Mutex<Stream>) -> anyhow::Result<std::sync::MutexGuard<'_, Stream>> {
@@ -613,6 +645,7 @@ async fn stream_targets(
                 break;
             }
             let now_s = s.now_s;
+            let stamp_s = s.target_stamp_s();
             match s.agg.target_at(now_s) {
                 Some((pose, g)) => {
                     let g = keep_in_gripper_range(g, s.stroke_m);
@@ -633,7 +666,7 @@ async fn stream_targets(
                         }
                         s.clamped += 1;
                     }
-                    Some(Target::tcp_pose(&kept, g, now_s, "policy"))
+                    Some(Target::tcp_pose(&kept, g, stamp_s, "policy"))
                 }
                 None => None,
             }
@@ -815,6 +848,48 @@ pub fn run_with_keys(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Targets made between two TCP poses get their own stamps: later than the pose, later
+    /// than the previous target, never more than one target period ahead of the robot.
+    #[test]
+    fn targets_are_stamped_when_made_and_never_repeat() {
+        let mut s = Stream {
+            agg: Aggregator::new(0.01),
+            now_s: 12.0,
+            now_at: Instant::now(),
+            last_stamp_s: f64::NEG_INFINITY,
+            running: true,
+            sent: 0,
+            clamped: 0,
+            motion: fiveshot_motion::MotionConfig::default(),
+            stroke_m: 0.085,
+        };
+        let mut stamps = Vec::new();
+        for _ in 0..5 {
+            stamps.push(s.target_stamp_s());
+            std::thread::sleep(Duration::from_millis(3));
+        }
+        // The pose stream stalls: still distinct stamps, at most one period ahead (+ the
+        // microsecond steps).
+        std::thread::sleep(Duration::from_millis(30));
+        for _ in 0..3 {
+            stamps.push(s.target_stamp_s());
+        }
+        for w in stamps.windows(2) {
+            assert!(w[1] > w[0], "{stamps:?}");
+        }
+        let lead = stamps.last().unwrap() - 12.0;
+        assert!(lead <= 1.0 / TARGET_RATE_HZ + 1e-5, "{lead}");
+        assert!(stamps[0] >= 12.0);
+        // Stamps survive the header's nanosecond rounding as distinct values.
+        let ns: Vec<i64> = stamps
+            .iter()
+            .map(|&t| Header::at_secs(t, "base_link").stamp.to_nanos())
+            .collect();
+        for w in ns.windows(2) {
+            assert!(w[1] > w[0], "{ns:?}");
+        }
+    }
 
     /// The shipped bridge configs and the motion layer's own file all give the driver's
     /// limits; a bad value names the file.

@@ -80,6 +80,7 @@ fn policy(dir: &Path) -> PathBuf {
         proprio_noise: 0.0,
         threads: None,
         backbone: None,
+        allow_damaged: false,
     })
     .unwrap();
     policy

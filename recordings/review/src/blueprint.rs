@@ -8,8 +8,8 @@ use rerun::blueprint::{
 
 use crate::paths;
 
-/// The review layout for an episode with `cameras`.
-pub fn layout(cameras: &[String]) -> Blueprint {
+/// The review layout for an episode with `cameras`, its time panel on `timeline`.
+pub fn layout(cameras: &[String], timeline: &str) -> Blueprint {
     let camera_views: Vec<ContainerLike> = cameras
         .iter()
         .map(|c| {
@@ -54,5 +54,5 @@ pub fn layout(cameras: &[String]) -> Blueprint {
         .into(),
     ]);
     Blueprint::new(Horizontal::new([left.into(), plots.into()]).with_column_shares([0.55, 0.45]))
-        .with_time_panel(TimePanel::new().with_timeline(paths::TIMELINE_CAPTURE))
+        .with_time_panel(TimePanel::new().with_timeline(timeline.to_owned()))
 }

@@ -20,6 +20,7 @@ use std::path::{Path, PathBuf};
 use fiveshot_recordings::{EpisodeFile, RecordingError};
 
 pub use episode::{Logged, log_episode};
+pub use live::live;
 
 /// Rerun application id of reviewed episodes (one recording per episode).
 pub const APPLICATION_ID: &str = "fiveshot_review";
@@ -79,6 +80,11 @@ pub struct ReviewArgs {
     /// `--live`: stop after this many seconds (Ctrl-C otherwise).
     #[arg(long, requires = "live")]
     pub duration_s: Option<f64>,
+    /// Review damaged episodes (ones `fiveshot episodes verify` rejects: interrupted, cut,
+    /// CRC mismatches, foreign schemas) as far as they read, saying how much that is; without
+    /// it they are refused.
+    #[arg(long, conflicts_with = "live")]
+    pub allow_damaged: bool,
     /// Save to an .rrd file instead of showing (one episode), or into this folder as
     /// `<episode>.rrd` (several episodes).
     #[arg(long, value_name = "OUT.rrd", conflicts_with_all = ["spawn", "connect"])]
@@ -124,6 +130,8 @@ pub struct Reviewed {
     /// The .rrd written (for `--save`).
     pub rrd: Option<PathBuf>,
     pub logged: Logged,
+    /// A damaged episode reviewed under `--allow-damaged`: what is wrong, how much was used.
+    pub damage: Option<String>,
 }
 
 /// The episode files named by `inputs` (folders expanded, sorted by name).
@@ -146,13 +154,17 @@ pub fn episode_inputs(inputs: &[PathBuf]) -> Result<Vec<PathBuf>, ReviewError> {
     Ok(out)
 }
 
-/// Opens every episode first (so a bad file fails before anything is written or shown), then
-/// logs each into its own recording.
+/// Opens and verifies every episode first (so a bad file fails before anything is written or
+/// shown: a damaged one unless `--allow-damaged`), then logs each into its own recording.
 pub fn review(args: &ReviewArgs) -> Result<Vec<Reviewed>, ReviewError> {
     let paths = episode_inputs(&args.inputs)?;
     let episodes = paths
         .iter()
         .map(|p| EpisodeFile::open(p))
+        .collect::<Result<Vec<_>, _>>()?;
+    let damage = paths
+        .iter()
+        .map(|p| fiveshot_recordings::verify(p).admit(args.allow_damaged))
         .collect::<Result<Vec<_>, _>>()?;
     let output = args.output();
     let save_dir = match &output {
@@ -166,7 +178,7 @@ pub fn review(args: &ReviewArgs) -> Result<Vec<Reviewed>, ReviewError> {
         _ => None,
     };
     let mut out = Vec::new();
-    for episode in &episodes {
+    for (episode, damage) in episodes.iter().zip(damage) {
         let rrd = match (&output, &save_dir) {
             (Output::Save(_), Some(dir)) => Some(dir.join(rrd_name(&episode.path))),
             (Output::Save(path), None) => Some(path.clone()),
@@ -177,6 +189,7 @@ pub fn review(args: &ReviewArgs) -> Result<Vec<Reviewed>, ReviewError> {
             episode: episode.path.clone(),
             rrd,
             logged,
+            damage,
         });
     }
     Ok(out)
@@ -219,7 +232,7 @@ fn review_one(
     } else {
         cameras
     };
-    blueprint::layout(&cameras)
+    blueprint::layout(&cameras, paths::TIMELINE_CAPTURE)
         .send(
             &rec,
             rerun::blueprint::BlueprintActivation {
@@ -240,14 +253,21 @@ fn review_one(
 pub fn run(args: &ReviewArgs) -> anyhow::Result<()> {
     if let Some(robot) = &args.live {
         let stop = fiveshot_bus::stop_on_signals()?;
-        let logged = live::live(robot, args, &stop)?;
+        let logged = live(robot, args, &stop)?;
         println!(
-            "live {robot}: frames {:?}, {} joint states, {} targets, {} events",
-            logged.camera_frames, logged.joint_states, logged.targets, logged.events
+            "live {robot}: frames {:?}, {} joint states, {} targets, {} events, {} scene resets",
+            logged.camera_frames,
+            logged.joint_states,
+            logged.targets,
+            logged.events,
+            logged.segments
         );
         return Ok(());
     }
     for r in review(args)? {
+        if let Some(note) = &r.damage {
+            println!("WARNING: {note}");
+        }
         let frames: Vec<String> = r
             .logged
             .camera_frames

@@ -30,15 +30,18 @@ pub fn live(robot: &str, args: &ReviewArgs, stop: &AtomicBool) -> Result<Logged,
         }),
     }
     .map_err(rerun_err)?;
-    blueprint::layout(&["front".to_owned(), "wrist".to_owned()])
-        .send(
-            &rec,
-            rerun::blueprint::BlueprintActivation {
-                make_active: true,
-                make_default: true,
-            },
-        )
-        .map_err(rerun_err)?;
+    blueprint::layout(
+        &["front".to_owned(), "wrist".to_owned()],
+        crate::paths::TIMELINE_SESSION,
+    )
+    .send(
+        &rec,
+        rerun::blueprint::BlueprintActivation {
+            make_active: true,
+            make_default: true,
+        },
+    )
+    .map_err(rerun_err)?;
     let model: RobotModel = args.robot_model.parse().map_err(|_| {
         ReviewError::Usage(format!("--robot-model {:?}: ur3 or ur3e", args.robot_model))
     })?;

@@ -7,6 +7,14 @@ pub const TIMELINE_CAPTURE: &str = "capture_time";
 /// Frame index: the number of primary-camera frames (front, else the first camera) seen so far,
 /// set on every message, so stepping the frame timeline steps camera frame by camera frame.
 pub const TIMELINE_FRAME: &str = "frame";
+/// Session time (live review only): time since the review started, at each message's
+/// arrival. Monotonic across `sim/reset`s, which restart capture time at 0 for every episode,
+/// so a whole session (five demonstrations and the rollouts of `fiveshot demo`) scrubs in
+/// order; the live layout's time panel opens on it.
+pub const TIMELINE_SESSION: &str = "session_time";
+/// Segment (live review only): how many times the robot's clock restarted (scene resets) so
+/// far: segment `n` is the `n`-th scene of the session, whose capture times start again.
+pub const TIMELINE_SEGMENT: &str = "segment";
 
 /// Camera images: `cameras/<name>` (raw `Image` or JPEG/PNG `EncodedImage`).
 pub fn camera(name: &str) -> String {

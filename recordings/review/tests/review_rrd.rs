@@ -211,6 +211,7 @@ fn args(inputs: Vec<PathBuf>, save: PathBuf) -> ReviewArgs {
         insecure_network: false,
         robot_model: "ur3".into(),
         memory_limit: "2GB".into(),
+        allow_damaged: false,
         duration_s: None,
     }
 }
@@ -393,4 +394,45 @@ fn a_corrupt_or_foreign_file_is_an_error_naming_it_and_writes_nothing() {
     std::fs::create_dir(&empty).unwrap();
     let err = fiveshot_review::review(&args(vec![empty.clone()], rrd.clone())).unwrap_err();
     assert!(err.to_string().contains("no episode files"), "{err}");
+}
+
+/// A file `fiveshot episodes verify` rejects (here cut short, as by a crash without recovery)
+/// is refused, naming it and the problem; `--allow-damaged` reviews the part that reads and
+/// says how much that is.
+#[test]
+fn a_damaged_episode_is_refused_unless_allowed() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = write_episode(dir.path());
+    let bytes = std::fs::read(&path).unwrap();
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() * 6 / 10]).unwrap();
+    let rrd = dir.path().join("cut.rrd");
+    let err = fiveshot_review::review(&args(vec![cut.clone()], rrd.clone())).unwrap_err();
+    let text = err.to_string();
+    assert!(
+        matches!(
+            err,
+            ReviewError::Recording(fiveshot_recordings::RecordingError::Refused { .. })
+        ),
+        "{err:?}"
+    );
+    assert!(text.contains(&cut.display().to_string()), "{text}");
+    assert!(text.contains("--allow-damaged"), "{text}");
+    assert!(!rrd.exists());
+
+    let allowed = ReviewArgs {
+        allow_damaged: true,
+        ..args(vec![cut.clone()], rrd.clone())
+    };
+    let reviewed = fiveshot_review::review(&allowed).unwrap();
+    let note = reviewed[0].damage.as_deref().unwrap();
+    assert!(note.contains("messages readable"), "{note}");
+    let logged = &reviewed[0].logged;
+    let frames: u64 = logged.camera_frames.values().sum();
+    assert!(logged.joint_states > 0);
+    assert!(
+        logged.joint_states + frames < JOINT_STATES as u64 + 2 * FRAMES as u64,
+        "{logged:?}"
+    );
+    assert!(rrd.exists());
 }

@@ -1,0 +1,391 @@
+//! Planned demonstration layouts and what a set of demonstrations covers.
+//!
+//! Five-shot policies succeed where an evaluation layout is near one of the five
+//! demonstrations and fail 60 mm or more away from all of them (docs/RESULTS.md, "Coverage").
+//! The distance is the results bench's: between two layouts, the largest planar displacement of
+//! the task's named objects (distractors left out); from a layout to a set of demonstrations,
+//! the smallest such distance. [`coverage`] measures, over a fixed sample of the task's layout
+//! space, the share within a radius of a demonstration; [`plan`] picks demonstration layouts
+//! that cover the space: greedily, the candidate that most lowers the mean distance from the
+//! space to its nearest demonstration (a k-median design), given the layouts already recorded.
+//!
+//! Every planned layout is a seeded layout of the task (a candidate seed), so the simulator,
+//! the expert and teleop lay it out from its seed as they lay out any other.
+
+use std::ops::Range;
+
+use crate::spec::{Layout, Task, TaskError};
+
+/// The seeds of the layout sample the planner optimises over (never demonstration, evaluation,
+/// validation or corpus seeds).
+pub const PLAN_REFERENCE_SEEDS: Range<u64> = 3_000_000..3_001_000;
+/// The seeds of the layout sample coverage is reported on: apart from the planner's, so a
+/// planned set is not scored on the sample it was fitted to.
+pub const COVERAGE_SEEDS: Range<u64> = 3_100_000..3_101_000;
+/// How many candidate seeds the planner chooses from by default.
+pub const PLAN_CANDIDATES: u64 = 512;
+/// The coverage radii reported, m.
+pub const COVERAGE_RADII_M: [f64; 3] = [0.02, 0.04, 0.06];
+
+/// Planar positions of a task's named (non-distractor) objects in a layout, in file order.
+fn named_positions(task: &Task, layout: &Layout) -> Vec<[f64; 2]> {
+    task.file
+        .objects
+        .iter()
+        .zip(&layout.objects)
+        .filter(|(t, _)| !t.distractor)
+        .map(|(_, o)| [o.position_m[0], o.position_m[1]])
+        .collect()
+}
+
+fn distance(a: &[[f64; 2]], b: &[[f64; 2]]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(p, q)| (p[0] - q[0]).hypot(p[1] - q[1]))
+        .fold(0.0, f64::max)
+}
+
+/// The distance between two layouts of `task`, m: the largest planar displacement of its named
+/// objects (the results bench's metric).
+pub fn layout_distance_m(task: &Task, a: &Layout, b: &Layout) -> f64 {
+    distance(&named_positions(task, a), &named_positions(task, b))
+}
+
+/// The distance from `layout` to the nearest of `demos`, m (infinite without demos).
+pub fn nearest_m(task: &Task, layout: &Layout, demos: &[Layout]) -> f64 {
+    let p = named_positions(task, layout);
+    demos
+        .iter()
+        .map(|d| distance(&p, &named_positions(task, d)))
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// What a set of demonstration layouts covers of a task's layout space.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct Coverage {
+    /// Layouts of the sample ([`COVERAGE_SEEDS`]).
+    pub layouts: usize,
+    /// `(radius m, share)`: the share of the sample within the radius of a demonstration.
+    pub within: Vec<(f64, f64)>,
+    pub mean_nearest_m: f64,
+    pub max_nearest_m: f64,
+}
+
+impl Coverage {
+    /// The share within `radius_m` (one of the reported radii).
+    pub fn share_within(&self, radius_m: f64) -> Option<f64> {
+        self.within
+            .iter()
+            .find(|(r, _)| (r - radius_m).abs() < 1e-9)
+            .map(|&(_, s)| s)
+    }
+}
+
+fn layouts(task: &Task, seeds: Range<u64>) -> Result<Vec<Vec<[f64; 2]>>, TaskError> {
+    seeds
+        .map(|s| task.layout(s).map(|l| named_positions(task, &l)))
+        .collect()
+}
+
+/// Coverage of `demos` over the task's layout sample [`COVERAGE_SEEDS`], at
+/// [`COVERAGE_RADII_M`].
+pub fn coverage(task: &Task, demos: &[Layout]) -> Result<Coverage, TaskError> {
+    let sample = layouts(task, COVERAGE_SEEDS)?;
+    let demos: Vec<Vec<[f64; 2]>> = demos.iter().map(|d| named_positions(task, d)).collect();
+    let nearest: Vec<f64> = sample
+        .iter()
+        .map(|p| {
+            demos
+                .iter()
+                .map(|d| distance(p, d))
+                .fold(f64::INFINITY, f64::min)
+        })
+        .collect();
+    let n = nearest.len().max(1) as f64;
+    Ok(Coverage {
+        layouts: nearest.len(),
+        within: COVERAGE_RADII_M
+            .iter()
+            .map(|&r| (r, nearest.iter().filter(|&&d| d <= r).count() as f64 / n))
+            .collect(),
+        mean_nearest_m: nearest.iter().sum::<f64>() / n,
+        max_nearest_m: nearest.iter().copied().fold(0.0, f64::max),
+    })
+}
+
+/// `count` demonstration layouts for `task` chosen from the seeds `candidates`, given the
+/// layouts already `recorded`: each the candidate that most lowers the mean distance from the
+/// planner's layout sample ([`PLAN_REFERENCE_SEEDS`]) to its nearest demonstration (ties: the
+/// lower seed). Deterministic for given arguments.
+pub fn plan(
+    task: &Task,
+    count: usize,
+    candidates: Range<u64>,
+    recorded: &[Layout],
+) -> Result<Vec<Layout>, TaskError> {
+    let reference = layouts(task, PLAN_REFERENCE_SEEDS)?;
+    let candidate_layouts: Vec<Layout> = candidates
+        .map(|s| task.layout(s))
+        .collect::<Result<_, _>>()?;
+    let candidate_pos: Vec<Vec<[f64; 2]>> = candidate_layouts
+        .iter()
+        .map(|l| named_positions(task, l))
+        .collect();
+    // Distances from every candidate to every reference layout.
+    let dist: Vec<Vec<f64>> = candidate_pos
+        .iter()
+        .map(|c| reference.iter().map(|r| distance(c, r)).collect())
+        .collect();
+    let mut nearest: Vec<f64> = reference
+        .iter()
+        .map(|r| {
+            recorded
+                .iter()
+                .map(|d| distance(r, &named_positions(task, d)))
+                .fold(f64::INFINITY, f64::min)
+        })
+        .collect();
+    let mut chosen: Vec<usize> = Vec::with_capacity(count);
+    for _ in 0..count {
+        let mut best: Option<(f64, usize)> = None;
+        for (i, row) in dist.iter().enumerate() {
+            if chosen.contains(&i) {
+                continue;
+            }
+            let total: f64 = row.iter().zip(&nearest).map(|(&d, &n)| d.min(n)).sum();
+            if best.is_none_or(|(b, _)| total < b) {
+                best = Some((total, i));
+            }
+        }
+        let Some((_, i)) = best else { break };
+        for (n, &d) in nearest.iter_mut().zip(&dist[i]) {
+            *n = n.min(d);
+        }
+        chosen.push(i);
+    }
+    // Then swaps (as PAM refines k-medoids): replace a chosen layout by a candidate while that
+    // lowers the total distance, a few passes at most.
+    let recorded_nearest: Vec<f64> = reference
+        .iter()
+        .map(|r| {
+            recorded
+                .iter()
+                .map(|d| distance(r, &named_positions(task, d)))
+                .fold(f64::INFINITY, f64::min)
+        })
+        .collect();
+    let total_without = |chosen: &[usize], skip: usize| -> Vec<f64> {
+        recorded_nearest
+            .iter()
+            .enumerate()
+            .map(|(r, &n)| {
+                chosen
+                    .iter()
+                    .enumerate()
+                    .filter(|&(j, _)| j != skip)
+                    .map(|(_, &c)| dist[c][r])
+                    .fold(n, f64::min)
+            })
+            .collect()
+    };
+    for _pass in 0..3 {
+        let mut improved = false;
+        for j in 0..chosen.len() {
+            let without = total_without(&chosen, j);
+            let current: f64 = without
+                .iter()
+                .zip(&dist[chosen[j]])
+                .map(|(&n, &d)| n.min(d))
+                .sum();
+            let mut best = (current, chosen[j]);
+            for (i, row) in dist.iter().enumerate() {
+                if chosen.contains(&i) {
+                    continue;
+                }
+                let total: f64 = without.iter().zip(row).map(|(&n, &d)| n.min(d)).sum();
+                if total < best.0 - 1e-12 {
+                    best = (total, i);
+                }
+            }
+            if best.1 != chosen[j] {
+                chosen[j] = best.1;
+                improved = true;
+            }
+        }
+        if !improved {
+            break;
+        }
+    }
+    Ok(chosen
+        .into_iter()
+        .map(|i| candidate_layouts[i].clone())
+        .collect())
+}
+
+/// The coverage summary `fiveshot episodes coverage` and `fiveshot adapt` print for
+/// demonstrations of `task` on the layouts of `seeds`, and a warning when under half the space
+/// lies within 40 mm of one, naming where the uncovered layouts put each named object (their
+/// mean position).
+pub fn coverage_summary(task: &Task, seeds: &[u64]) -> Result<(String, Option<String>), TaskError> {
+    let demos: Vec<Layout> = seeds
+        .iter()
+        .map(|&s| task.layout(s))
+        .collect::<Result<_, _>>()?;
+    let c = coverage(task, &demos)?;
+    let share = |r: f64| 100.0 * c.share_within(r).unwrap_or(0.0);
+    let text = format!(
+        "{}: {} demonstration layouts cover {:.0}% of the task's layout space within 20 mm, {:.0}% within 40 mm, {:.0}% within 60 mm (mean distance to the nearest {:.0} mm)",
+        task.id(),
+        demos.len(),
+        share(0.02),
+        share(0.04),
+        share(0.06),
+        c.mean_nearest_m * 1e3
+    );
+    if c.share_within(0.04).unwrap_or(0.0) >= 0.5 {
+        return Ok((text, None));
+    }
+    // Where the uncovered layouts put the named objects, on average.
+    let mut sums: Vec<(String, [f64; 2], usize)> = task
+        .file
+        .objects
+        .iter()
+        .filter(|o| !o.distractor)
+        .map(|o| (o.name.clone(), [0.0; 2], 0))
+        .collect();
+    for seed in COVERAGE_SEEDS {
+        let layout = task.layout(seed)?;
+        if nearest_m(task, &layout, &demos) <= 0.04 {
+            continue;
+        }
+        for (name, sum, n) in &mut sums {
+            if let Some(o) = layout.objects.iter().find(|o| &o.name == name) {
+                sum[0] += o.position_m[0];
+                sum[1] += o.position_m[1];
+                *n += 1;
+            }
+        }
+    }
+    let places: Vec<String> = sums
+        .iter()
+        .filter(|(_, _, n)| *n > 0)
+        .map(|(name, sum, n)| {
+            format!(
+                "{name} around x {:.0} mm, y {:.0} mm",
+                sum[0] / *n as f64 * 1e3,
+                sum[1] / *n as f64 * 1e3
+            )
+        })
+        .collect();
+    let warning = format!(
+        "only {:.0}% of {}'s layouts lie within 40 mm of a demonstration: policies fail far from every demonstration. The uncovered layouts have {}; `fiveshot tasks plan {} --recorded {}` suggests where to record next",
+        share(0.04),
+        task.id(),
+        places.join(", "),
+        task.id(),
+        seeds
+            .iter()
+            .map(u64::to_string)
+            .collect::<Vec<_>>()
+            .join(",")
+    );
+    Ok((text, Some(warning)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Registry;
+
+    /// On every evaluation task, five planned layouts cover the held-out layout sample better
+    /// than five random ones: a mean distance to the nearest demonstration at least 10% below
+    /// the average of 20 random sets of five (consecutive seeds, as the results bench takes its
+    /// demonstrations), below the bench's own set (seeds 1,000,000-1,000,004), and at least its
+    /// share within 40 mm.
+    #[test]
+    fn planned_layouts_cover_more_than_random_seeds() {
+        let registry = Registry::embedded().unwrap();
+        let base = 1_000_000;
+        for task in registry.split(crate::Split::Eval) {
+            let planned = plan(task, 5, base..base + PLAN_CANDIDATES, &[]).unwrap();
+            let p = coverage(task, &planned).unwrap();
+            let random = |first: u64| {
+                let set: Vec<Layout> = (first..first + 5)
+                    .map(|s| task.layout(s).unwrap())
+                    .collect();
+                coverage(task, &set).unwrap()
+            };
+            let bench = random(base);
+            let mean_random = (0..20)
+                .map(|k| random(base + 5 * k).mean_nearest_m)
+                .sum::<f64>()
+                / 20.0;
+            eprintln!(
+                "{}: mean nearest planned {:.1} mm, random sets {:.1} mm, the bench's {:.1} mm; within 40 mm {:.3} vs {:.3}",
+                task.id(),
+                p.mean_nearest_m * 1e3,
+                mean_random * 1e3,
+                bench.mean_nearest_m * 1e3,
+                p.share_within(0.04).unwrap(),
+                bench.share_within(0.04).unwrap()
+            );
+            assert!(p.mean_nearest_m <= 0.9 * mean_random, "{}", task.id());
+            assert!(p.mean_nearest_m < bench.mean_nearest_m, "{}", task.id());
+            assert!(
+                p.share_within(0.04) >= bench.share_within(0.04),
+                "{}: {p:?} vs {bench:?}",
+                task.id()
+            );
+            // Deterministic, and distinct layouts.
+            assert_eq!(
+                plan(task, 5, base..base + PLAN_CANDIDATES, &[]).unwrap(),
+                planned
+            );
+            let mut seeds: Vec<u64> = planned.iter().map(|l| l.seed).collect();
+            seeds.sort_unstable();
+            seeds.dedup();
+            assert_eq!(seeds.len(), 5);
+        }
+    }
+
+    /// Two demonstrations cover little: the summary warns and names the region; a planned set
+    /// of 60 covers more than half and does not.
+    #[test]
+    fn the_summary_warns_when_demonstrations_cover_under_half() {
+        let registry = Registry::embedded().unwrap();
+        let task = registry.task("bowl_red_block").unwrap();
+        let (text, warning) = coverage_summary(task, &[1_000_000, 1_000_001]).unwrap();
+        assert!(text.contains("2 demonstration layouts cover"), "{text}");
+        let warning = warning.unwrap();
+        assert!(
+            warning.contains("red_block around x") && warning.contains("bowl around x"),
+            "{warning}"
+        );
+        let seeds: Vec<u64> = plan(task, 60, 1_000_000..1_000_512, &[])
+            .unwrap()
+            .iter()
+            .map(|l| l.seed)
+            .collect();
+        let (text, warning) = coverage_summary(task, &seeds).unwrap();
+        assert!(warning.is_none(), "{text}");
+    }
+
+    /// Layouts already recorded count: the next planned one goes where they are not.
+    #[test]
+    fn the_next_layout_avoids_the_recorded_ones() {
+        let registry = Registry::embedded().unwrap();
+        let task = registry.task("bowl_red_block").unwrap();
+        let base = 1_000_000;
+        let first = plan(task, 3, base..base + 128, &[]).unwrap();
+        let next = plan(task, 1, base..base + 128, &first).unwrap();
+        assert!(!first.contains(&next[0]));
+        let gap = nearest_m(task, &next[0], &first);
+        assert!(
+            gap > 0.03,
+            "the fourth layout is {:.1} mm from the first three",
+            gap * 1e3
+        );
+        // The distance is the largest displacement of the named objects.
+        assert_eq!(layout_distance_m(task, &first[0], &first[0]), 0.0);
+    }
+}
