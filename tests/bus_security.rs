@@ -136,6 +136,7 @@ fn the_secure_simulator_moves_only_for_control_apps_on_exact_keys() {
         seed: 0,
         viewer: false,
         tasks_dir: None,
+        tier: fiveshot_tasks::Tier::Wide,
     };
     let stop = Arc::new(AtomicBool::new(false));
     let driver_stop = Arc::clone(&stop);

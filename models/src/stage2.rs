@@ -1085,6 +1085,45 @@ impl Stage2Trainer {
     ) -> std::result::Result<(), crate::checkpoint::CheckpointError> {
         crate::checkpoint::save(dir, CHECKPOINT_KIND, &self.model.cfg, &self.varmap)
     }
+
+    /// Fine-tuning: every variable takes its value in the Stage II checkpoint `dir`, which must
+    /// have been trained with this trainer's config (a differing field is named). The step
+    /// count, the learning-rate schedule and the optimiser's moments start afresh.
+    pub fn init_from(
+        &mut self,
+        dir: &std::path::Path,
+        device: &Device,
+    ) -> std::result::Result<(), crate::checkpoint::CheckpointError> {
+        use crate::checkpoint::CheckpointError;
+        let theirs: Stage2Config = crate::checkpoint::load_config(dir, CHECKPOINT_KIND)?;
+        if theirs != self.model.cfg {
+            let (a, b) = (
+                serde_json::to_value(&theirs).unwrap_or_default(),
+                serde_json::to_value(&self.model.cfg).unwrap_or_default(),
+            );
+            let differ: Vec<String> = a
+                .as_object()
+                .into_iter()
+                .flatten()
+                .filter(|(k, v)| b.get(k.as_str()) != Some(v))
+                .map(|(k, v)| format!("{k} = {v} (here {})", b.get(k.as_str()).unwrap_or_default()))
+                .collect();
+            return Err(CheckpointError::Config {
+                path: dir.join("config.json"),
+                message: format!(
+                    "trained with another Stage II config: {}",
+                    differ.join(", ")
+                ),
+            });
+        }
+        let tensors = crate::checkpoint::load_weights(dir, &self.varmap, device)?;
+        crate::checkpoint::fill_varmap(&self.varmap, &tensors).map_err(|source| {
+            CheckpointError::Candle {
+                path: dir.into(),
+                source,
+            }
+        })
+    }
 }
 
 impl Stage2 {

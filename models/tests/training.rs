@@ -164,3 +164,51 @@ fn one_seed_trains_identically() {
     assert_eq!(a, run(3));
     assert_ne!(a, run(4));
 }
+
+/// Fine-tuning starts where the checkpoint ended: a trainer initialised from a trained Stage II
+/// (another seed, so other initial weights) takes its first step at the trained loss, not at a
+/// fresh network's; a checkpoint of another config is refused, naming the field.
+#[test]
+fn stage2_fine_tunes_from_a_trained_checkpoint() {
+    let cfg = common::stage2_config(true, SkillSource::Prior);
+    let optim = OptimConfig {
+        lr: 2e-3,
+        warmup_steps: 10,
+        ..OptimConfig::default()
+    };
+    let cb = common::codebook(&cfg);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let batches: Vec<_> = (0..100)
+        .map(|_| common::policy_batch(&cfg, 32, &mut rng))
+        .collect();
+    let mut pretrained = Stage2Trainer::new(&cfg, Some(&cb), &optim, 100, 1, &Device::Cpu).unwrap();
+    let trained: Vec<f32> = batches
+        .iter()
+        .map(|b| pretrained.step(b).unwrap().action_mse)
+        .collect();
+    let dir = tempfile::tempdir().unwrap();
+    pretrained.save(dir.path()).unwrap();
+
+    let first_step = |init: bool| {
+        let mut t = Stage2Trainer::new(&cfg, Some(&cb), &optim, 100, 2, &Device::Cpu).unwrap();
+        if init {
+            t.init_from(dir.path(), &Device::Cpu).unwrap();
+        }
+        t.step(&batches[0]).unwrap().action_mse
+    };
+    let (fresh, tuned) = (first_step(false), first_step(true));
+    let end = mean(&trained[trained.len() - 10..]);
+    assert!(
+        tuned < 2.0 * end && tuned < 0.3 * fresh,
+        "first step: fine-tuned {tuned}, fresh {fresh}; end of pretraining {end}"
+    );
+
+    let mut other = cfg.clone();
+    other.history += 1;
+    let mut t = Stage2Trainer::new(&other, Some(&cb), &optim, 100, 2, &Device::Cpu).unwrap();
+    let err = t
+        .init_from(dir.path(), &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("history"), "{err}");
+}

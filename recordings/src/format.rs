@@ -127,6 +127,9 @@ pub struct EpisodeMeta {
     pub operator: String,
     /// Scene seed in the simulator, 0 on hardware.
     pub seed: u64,
+    /// Layout tier of the simulated scene (`paper`, `wide`); empty on hardware and in files
+    /// written before tiers.
+    pub tier: String,
     /// `fiveshot <version>` of the recorder.
     pub software_version: String,
     /// Wall-clock start, nanoseconds since the Unix epoch (UTC).
@@ -152,6 +155,9 @@ impl EpisodeMeta {
         put("driver", self.driver.clone());
         put("operator", self.operator.clone());
         put("seed", self.seed.to_string());
+        if !self.tier.is_empty() {
+            put("tier", self.tier.clone());
+        }
         put("software_version", self.software_version.clone());
         put("start_time_ns", self.start_time_ns.to_string());
         put("start_time", rfc3339_utc(self.start_time_ns));
@@ -174,6 +180,7 @@ impl EpisodeMeta {
             driver: m.get("driver").cloned().unwrap_or_default(),
             operator: get("operator")?.to_owned(),
             seed: parse(path, META_EPISODE, m, "seed")?,
+            tier: m.get("tier").cloned().unwrap_or_default(),
             software_version: get("software_version")?.to_owned(),
             start_time_ns: parse(path, META_EPISODE, m, "start_time_ns")?,
             image_formats: m
@@ -412,6 +419,7 @@ mod tests {
             driver: "sim".into(),
             operator: "ada".into(),
             seed: 42,
+            tier: "paper".into(),
             software_version: "fiveshot 0.1.0".into(),
             start_time_ns: 1_797_216_540_000_000_000,
             image_formats: BTreeMap::from([("front".into(), "jpeg".into())]),
@@ -419,6 +427,10 @@ mod tests {
         let path = Path::new("x.mcap");
         let map = meta.to_map();
         assert_eq!(EpisodeMeta::from_map(path, &map).unwrap(), meta);
+        // Files from before tiers have no `tier` key.
+        let mut old = map.clone();
+        old.remove("tier");
+        assert_eq!(EpisodeMeta::from_map(path, &old).unwrap().tier, "");
         let mut broken = map.clone();
         broken.remove("seed");
         let err = EpisodeMeta::from_map(path, &broken)

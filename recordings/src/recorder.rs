@@ -908,6 +908,7 @@ impl<'a> Session<'a> {
             driver,
             operator: pick(&event.operator_name, &self.args.operator),
             seed: event.seed,
+            tier: event.tier.clone(),
             software_version: format!("fiveshot {}", env!("CARGO_PKG_VERSION")),
             start_time_ns: format::unix_now_ns(),
             image_formats: Camera::ALL

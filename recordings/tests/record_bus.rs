@@ -136,6 +136,7 @@ impl Driver {
             task_id: "stack".into(),
             instruction: "stack the blocks".into(),
             seed: 11,
+            tier: "paper".into(),
             operator_name: "grace".into(),
             note: note.into(),
         };

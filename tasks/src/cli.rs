@@ -9,7 +9,7 @@ use fiveshot_bus::BusArgs;
 use crate::Registry;
 use crate::device::{BusEpisode, DeviceError, DeviceOptions, run_expert_on_bus};
 use crate::scene::ObjectKind;
-use crate::spec::{ExpertSpec, Predicate, Split, Task, TaskError};
+use crate::spec::{ExpertSpec, Predicate, Split, Task, TaskError, Tier};
 
 /// Where tasks come from: the shipped ones plus a user folder.
 #[derive(Clone, Debug, Default, clap::Args)]
@@ -17,15 +17,20 @@ pub struct TasksArgs {
     /// Also load the task files in this folder.
     #[arg(long, global = true)]
     pub tasks_dir: Option<PathBuf>,
+    /// Layout tier: `wide` (the task files' ranges) or `paper` (each object within a 5 x 5 cm
+    /// square at the middle of its range, yaw within 10 degrees; docs/TASKS.md).
+    #[arg(long, global = true, default_value_t = Tier::Wide)]
+    pub tier: Tier,
 }
 
 impl TasksArgs {
+    /// The shipped tasks plus `--tasks-dir`, in `--tier`.
     pub fn registry(&self) -> Result<Registry, TaskError> {
         let mut registry = Registry::embedded()?;
         if let Some(dir) = &self.tasks_dir {
             registry.load_dir(dir)?;
         }
-        Ok(registry)
+        Ok(registry.in_tier(self.tier))
     }
 }
 
@@ -173,19 +178,25 @@ pub fn show(task: &Task, seed: u64) -> Result<String, TaskError> {
     }
     let _ = writeln!(
         out,
-        "scene for seed {seed} (instruction: {:?}):",
-        layout.instruction
+        "scene for seed {seed} ({} tier; instruction: {:?}):",
+        task.tier, layout.instruction
     );
-    for (o, t) in layout.objects.iter().zip(&f.objects) {
+    for ((o, t), place) in layout.objects.iter().zip(&f.objects).zip(task.placements()) {
         let _ = writeln!(
             out,
-            "  {:<18} {:<28} at x {:.3} y {:.3} m, yaw {:>4.0} deg{}",
+            "  {:<18} {:<28} at x {:.3} y {:.3} m, yaw {:>4.0} deg{} (range x {:.3}..{:.3}, y {:.3}..{:.3} m, yaw {:.0}..{:.0} deg)",
             o.name,
             describe_kind(&o.kind),
             o.position_m[0],
             o.position_m[1],
             o.yaw_rad.to_degrees(),
-            if t.distractor { " (distractor)" } else { "" }
+            if t.distractor { " (distractor)" } else { "" },
+            place.x_m[0],
+            place.x_m[1],
+            place.y_m[0],
+            place.y_m[1],
+            place.yaw_deg[0],
+            place.yaw_deg[1],
         );
     }
     Ok(out)

@@ -8,7 +8,7 @@ use std::time::Duration;
 use fiveshot_bus::{Bus, BusError, control, topics};
 
 use crate::expert::{EXPERT_RATE_HZ, Expert, Observation, Step};
-use crate::scene::WorldState;
+use crate::scene::{ResetReply, ResetRequest, WorldState};
 use crate::spec::Task;
 use crate::success::{Gripper, SuccessTracker};
 
@@ -68,6 +68,28 @@ async fn world(bus: &Bus) -> Result<WorldState, DeviceError> {
     })
 }
 
+/// Sends `request` on `sim/reset` and reads the typed reply; `Ok(None)` when nobody answers (a
+/// real robot has no `sim/reset`).
+pub async fn reset_scene(
+    bus: &Bus,
+    request: &ResetRequest,
+    timeout: Duration,
+) -> Result<Option<ResetReply>, DeviceError> {
+    match bus
+        .request(control::SIM_RESET, request.to_json(), timeout)
+        .await
+    {
+        Ok(reply) => serde_json::from_slice(&reply)
+            .map(Some)
+            .map_err(|e| DeviceError::BadReply {
+                key: bus.control_key(control::SIM_RESET),
+                reason: e.to_string(),
+            }),
+        Err(BusError::NoReply { .. }) => Ok(None),
+        Err(e) => Err(e.into()),
+    }
+}
+
 /// Runs `task`'s expert with the variation of `seed` against the robot on `bus` until it is
 /// done (or succeeded), the time limit passes, or `stop` is set.
 pub async fn run_expert_on_bus(
@@ -93,20 +115,17 @@ pub async fn run_expert_on_bus(
         .ok_or_else(|| no_state("tcp_pose"))?;
     let mut instruction = None;
     if options.reset {
-        let request = serde_json::json!({ "task": task.id(), "seed": seed });
-        let reply = bus
-            .request(
-                control::SIM_RESET,
-                request.to_string().into_bytes(),
-                Duration::from_secs(10),
-            )
-            .await?;
-        let reply: serde_json::Value =
-            serde_json::from_slice(&reply).map_err(|e| DeviceError::BadReply {
-                key: bus.control_key(control::SIM_RESET),
-                reason: e.to_string(),
-            })?;
-        instruction = reply["instruction"].as_str().map(str::to_owned);
+        let reply = reset_scene(
+            bus,
+            &ResetRequest::task(task, seed),
+            Duration::from_secs(10),
+        )
+        .await?
+        .ok_or_else(|| DeviceError::BadReply {
+            key: bus.control_key(control::SIM_RESET),
+            reason: "no reply: the expert needs the simulator".into(),
+        })?;
+        instruction = reply.instruction;
         // States from before the reset are of the old scene.
         let _ = poses.drain()?;
         let _ = grippers.drain()?;

@@ -16,15 +16,16 @@ mod success;
 
 use std::path::Path;
 
-pub use device::{BusEpisode, DeviceError, DeviceOptions, run_expert_on_bus};
+pub use device::{BusEpisode, DeviceError, DeviceOptions, reset_scene, run_expert_on_bus};
 pub use expert::{EXPERT_RATE_HZ, Expert, ExpertCommand, Observation, Step, Style, down_rotation};
 pub use scene::{
-    BOWL_WALL_M, BUTTON_CAP_M, BUTTON_HOUSING_M, ObjectKind, ObjectSpec, ObjectState, WorldState,
+    BOWL_WALL_M, BUTTON_CAP_M, BUTTON_HOUSING_M, ObjectKind, ObjectSpec, ObjectState, ResetReply,
+    ResetRequest, WorldState,
 };
 pub use spec::{
     BASE_CLEARANCE_M, Color, ExpertSpec, Layout, MAX_REACH_M, MIN_MASS_KG, MIN_REACH_M,
-    ObjectTemplate, PALETTE, Predicate, Split, TABLE_X_M, TABLE_Y_M, Task, TaskError, TaskFile,
-    seed_range,
+    ObjectTemplate, PALETTE, PAPER_BOX_M, PAPER_YAW_DEG, Placement, Predicate, Split, TABLE_X_M,
+    TABLE_Y_M, Task, TaskError, TaskFile, Tier, seed_range,
 };
 pub use success::{Gripper, HOLD_S, SuccessTracker, Verdict, evaluate};
 
@@ -105,6 +106,14 @@ impl Registry {
             (a.split() != Split::Eval, a.id()).cmp(&(b.split() != Split::Eval, b.id()))
         });
         tasks
+    }
+
+    /// Every task in the layout tier `tier`.
+    pub fn in_tier(mut self, tier: Tier) -> Self {
+        for task in &mut self.tasks {
+            *task = task.in_tier(tier);
+        }
+        self
     }
 
     /// The tasks of one split, by id.

@@ -245,40 +245,62 @@ pub fn coverage_summary(task: &Task, seeds: &[u64]) -> Result<(String, Option<St
     if c.share_within(0.04).unwrap_or(0.0) >= 0.5 {
         return Ok((text, None));
     }
-    // Where the uncovered layouts put the named objects, on average.
-    let mut sums: Vec<(String, [f64; 2], usize)> = task
+    // Where coverage is worst: per named object, its placement range cut into 3 x 3 cells, the
+    // cell holding the most uncovered layouts of the sample.
+    let named: Vec<(usize, &crate::spec::ObjectTemplate, crate::spec::Placement)> = task
         .file
         .objects
         .iter()
-        .filter(|o| !o.distractor)
-        .map(|o| (o.name.clone(), [0.0; 2], 0))
+        .zip(task.placements())
+        .enumerate()
+        .filter(|(_, (o, _))| !o.distractor)
+        .map(|(i, (o, place))| (i, o, *place))
         .collect();
+    let mut cells = vec![[[0usize; 2]; 9]; named.len()];
+    let cell = |v: f64, [lo, hi]: [f64; 2]| -> usize {
+        if hi > lo {
+            (((v - lo) / (hi - lo) * 3.0).floor() as i64).clamp(0, 2) as usize
+        } else {
+            0
+        }
+    };
     for seed in COVERAGE_SEEDS {
         let layout = task.layout(seed)?;
-        if nearest_m(task, &layout, &demos) <= 0.04 {
-            continue;
-        }
-        for (name, sum, n) in &mut sums {
-            if let Some(o) = layout.objects.iter().find(|o| &o.name == name) {
-                sum[0] += o.position_m[0];
-                sum[1] += o.position_m[1];
-                *n += 1;
-            }
+        let uncovered = usize::from(nearest_m(task, &layout, &demos) > 0.04);
+        for (k, (i, _, place)) in named.iter().enumerate() {
+            let p = layout.objects[*i].position_m;
+            let c = cell(p[0], place.x_m) * 3 + cell(p[1], place.y_m);
+            cells[k][c][0] += uncovered;
+            cells[k][c][1] += 1;
         }
     }
-    let places: Vec<String> = sums
+    let places: Vec<String> = named
         .iter()
-        .filter(|(_, _, n)| *n > 0)
-        .map(|(name, sum, n)| {
-            format!(
-                "{name} around x {:.0} mm, y {:.0} mm",
-                sum[0] / *n as f64 * 1e3,
-                sum[1] / *n as f64 * 1e3
-            )
+        .zip(&cells)
+        .filter_map(|((_, t, place), counts)| {
+            let (c, [bad, all]) = counts
+                .iter()
+                .copied()
+                .enumerate()
+                .max_by_key(|(_, [bad, _])| *bad)?;
+            let span = |[lo, hi]: [f64; 2], k: usize| {
+                let w = (hi - lo) / 3.0;
+                format!(
+                    "{:.0}-{:.0} mm",
+                    (lo + w * k as f64) * 1e3,
+                    (lo + w * (k + 1) as f64) * 1e3
+                )
+            };
+            Some(format!(
+                "{} at x {}, y {} ({bad} of {all} layouts there uncovered)",
+                t.name,
+                span(place.x_m, c / 3),
+                span(place.y_m, c % 3)
+            ))
         })
         .collect();
     let warning = format!(
-        "only {:.0}% of {}'s layouts lie within 40 mm of a demonstration: policies fail far from every demonstration. The uncovered layouts have {}; `fiveshot tasks plan {} --recorded {}` suggests where to record next",
+        "only {:.0}% of {}'s layouts lie within 40 mm of a demonstration: policies fail far from every demonstration. Least covered: {}; `fiveshot tasks plan {} --recorded {}` suggests where to record next",
         share(0.04),
         task.id(),
         places.join(", "),
@@ -358,7 +380,7 @@ mod tests {
         assert!(text.contains("2 demonstration layouts cover"), "{text}");
         let warning = warning.unwrap();
         assert!(
-            warning.contains("red_block around x") && warning.contains("bowl around x"),
+            warning.contains("red_block at x") && warning.contains("bowl at x"),
             "{warning}"
         );
         let seeds: Vec<u64> = plan(task, 60, 1_000_000..1_000_512, &[])

@@ -5,6 +5,8 @@
 use nalgebra::{UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
+use crate::spec::{Task, Tier};
+
 /// Wall thickness of a bowl, m.
 pub const BOWL_WALL_M: f64 = 0.006;
 /// Height of a button's housing (the cap sits on top of it), m.
@@ -206,5 +208,105 @@ pub struct WorldState {
 impl WorldState {
     pub fn object(&self, name: &str) -> Option<&ObjectState> {
         self.objects.iter().find(|o| o.name == name)
+    }
+}
+
+/// A `sim/reset` request (JSON), the one type both the simulator and its clients use: either a
+/// task and seed (the task's layout for that seed), or explicit objects (replacing the current
+/// ones), or nothing (the same scene again); optionally the arm's joints. The scene is rebuilt
+/// and time restarts at 0. Unknown fields are refused.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ResetRequest {
+    /// A task id (`fiveshot tasks list`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub task: Option<String>,
+    /// The scene seed: lays out `task`; echoed back with explicit objects.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    /// The layout tier of `task` (the simulator's `--tier` when absent).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tier: Option<Tier>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub objects: Option<Vec<ObjectSpec>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub joints: Option<[f64; 6]>,
+}
+
+impl ResetRequest {
+    /// The layout of `task` for `seed`, in the task's tier.
+    pub fn task(task: &Task, seed: u64) -> Self {
+        Self {
+            task: Some(task.id().to_owned()),
+            seed: Some(seed),
+            tier: Some(task.tier),
+            ..Self::default()
+        }
+    }
+
+    pub fn to_json(&self) -> Vec<u8> {
+        serde_json::to_vec(self).unwrap_or_default()
+    }
+
+    /// Parses a request; an empty payload is the default (the same scene again).
+    pub fn from_json(payload: &[u8]) -> Result<Self, String> {
+        if payload.is_empty() {
+            return Ok(Self::default());
+        }
+        serde_json::from_slice(payload).map_err(|e| format!("reset request: {e}"))
+    }
+}
+
+/// The simulator's reply to a `sim/reset`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ResetReply {
+    /// Simulated time after the reset (0).
+    pub time_s: f64,
+    pub task: Option<String>,
+    pub seed: Option<u64>,
+    /// The tier the task was laid out in, when the request named a task.
+    #[serde(default)]
+    pub tier: Option<Tier>,
+    /// The instruction of the task's layout, when the request named a task.
+    pub instruction: Option<String>,
+    /// Objects in the rebuilt scene.
+    pub objects: usize,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The `sim/reset` contract: what the clients send is what the simulator parses, unknown
+    /// fields are refused, an empty payload is the same scene again, and the simulator's reply
+    /// reads back as the clients' type.
+    #[test]
+    fn reset_request_and_reply_round_trip() {
+        let registry = crate::Registry::embedded().unwrap();
+        let task = registry.task("bowl_red_block").unwrap();
+        let request = ResetRequest::task(&task.in_tier(Tier::Paper), 7);
+        assert_eq!(
+            String::from_utf8(request.to_json()).unwrap(),
+            r#"{"task":"bowl_red_block","seed":7,"tier":"paper"}"#
+        );
+        assert_eq!(
+            ResetRequest::from_json(&request.to_json()).unwrap(),
+            request
+        );
+        assert_eq!(
+            ResetRequest::from_json(b"").unwrap(),
+            ResetRequest::default()
+        );
+        let err = ResetRequest::from_json(br#"{"task":"x","layout":"paper"}"#).unwrap_err();
+        assert!(err.contains("unknown field `layout`"), "{err}");
+        let reply: ResetReply = serde_json::from_str(
+            r#"{"time_s":0.0,"task":"bowl_red_block","seed":7,"instruction":"put the red block in the bowl","objects":3}"#,
+        )
+        .unwrap();
+        assert_eq!(reply.objects, 3);
+        assert_eq!(
+            reply.instruction.as_deref(),
+            Some("put the red block in the bowl")
+        );
     }
 }

@@ -36,6 +36,158 @@ pub fn seed_range(first: u64, count: u64, flag: &str) -> Result<std::ops::Range<
         })
 }
 
+/// How widely a task's seeds place its objects (docs/TASKS.md, "Layout tiers"). One task file
+/// serves both: the tier narrows the file's ranges when the task is laid out.
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Tier {
+    /// The regime of the paper's benchmarks (LIBERO's initial regions are 5 x 5 cm boxes with a
+    /// fixed yaw): each object within a [`PAPER_BOX_M`] square at the middle of its range, yaw
+    /// within [`PAPER_YAW_DEG`] of the middle of its range. A distractor whose middle square
+    /// would crowd a named object's moves to the nearest square that cannot (see
+    /// [`Task::placements`]).
+    Paper,
+    /// The task file's ranges as written.
+    #[default]
+    Wide,
+}
+
+impl Tier {
+    pub const ALL: [Self; 2] = [Self::Paper, Self::Wide];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Paper => "paper",
+            Self::Wide => "wide",
+        }
+    }
+}
+
+impl std::fmt::Display for Tier {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Tier {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::ALL
+            .into_iter()
+            .find(|t| t.name() == s)
+            .ok_or_else(|| format!("unknown layout tier {s:?} (paper, wide)"))
+    }
+}
+
+/// Side of an object's square of positions in the `paper` tier, m.
+pub const PAPER_BOX_M: f64 = 0.05;
+/// Half-width of an object's yaw range in the `paper` tier, degrees.
+pub const PAPER_YAW_DEG: f64 = 10.0;
+
+/// Where a tier lets one object be placed: ranges in base_link.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Placement {
+    pub x_m: [f64; 2],
+    pub y_m: [f64; 2],
+    pub yaw_deg: [f64; 2],
+}
+
+impl Placement {
+    fn of(t: &ObjectTemplate) -> Self {
+        Self {
+            x_m: t.x_m,
+            y_m: t.y_m,
+            yaw_deg: t.yaw_deg,
+        }
+    }
+
+    /// Distance between the two rectangles of positions, m (0 when they overlap).
+    fn gap_m(&self, other: &Self) -> f64 {
+        let gap = |a: [f64; 2], b: [f64; 2]| (a[0] - b[1]).max(b[0] - a[1]).max(0.0);
+        gap(self.x_m, other.x_m).hypot(gap(self.y_m, other.y_m))
+    }
+}
+
+fn middle([lo, hi]: [f64; 2]) -> f64 {
+    (lo + hi) / 2.0
+}
+
+/// `[centre - half, centre + half]` within `range`.
+fn around(range: [f64; 2], centre: f64, half: f64) -> [f64; 2] {
+    [(centre - half).max(range[0]), (centre + half).min(range[1])]
+}
+
+/// The placements of `tier` for a task's objects (file order).
+fn placements(file: &TaskFile, kinds: &[ObjectKind], tier: Tier) -> Vec<Placement> {
+    let as_written = file.objects.iter().map(Placement::of);
+    if tier == Tier::Wide {
+        return as_written.collect();
+    }
+    let half = PAPER_BOX_M / 2.0;
+    let square = |t: &ObjectTemplate, cx: f64, cy: f64| Placement {
+        x_m: around(t.x_m, cx, half),
+        y_m: around(t.y_m, cy, half),
+        yaw_deg: around(t.yaw_deg, middle(t.yaw_deg), PAPER_YAW_DEG),
+    };
+    // Named objects at their middles first: the distractors make way for them.
+    let mut placed: Vec<Option<Placement>> = file
+        .objects
+        .iter()
+        .map(|t| (!t.distractor).then(|| square(t, middle(t.x_m), middle(t.y_m))))
+        .collect();
+    // The square centres a distractor may take: its range's, on a 1 cm-or-finer grid.
+    let centres = |[lo, hi]: [f64; 2]| -> Vec<f64> {
+        let (a, b) = (lo + half, hi - half);
+        if b <= a {
+            return vec![middle([lo, hi])];
+        }
+        let steps = ((b - a) / 0.01).ceil().max(1.0) as usize;
+        (0..=steps)
+            .map(|k| a + (b - a) * k as f64 / steps as f64)
+            .collect()
+    };
+    for (i, t) in file.objects.iter().enumerate() {
+        if !t.distractor {
+            continue;
+        }
+        let r = kinds[i].footprint_radius_m();
+        let (mx, my) = (middle(t.x_m), middle(t.y_m));
+        // Nearest the middle among the squares from which no layout crowds another object
+        // (clearance >= 0); when there is none, the square with the most clearance.
+        let mut best: Option<((u8, f64), Placement)> = None;
+        for &cx in &centres(t.x_m) {
+            for &cy in &centres(t.y_m) {
+                let p = square(t, cx, cy);
+                let clearance = placed
+                    .iter()
+                    .zip(kinds)
+                    .filter_map(|(o, kind)| o.map(|o| (o, kind)))
+                    .map(|(o, kind)| {
+                        p.gap_m(&o) - r - kind.footprint_radius_m() - file.min_separation_m
+                    })
+                    .fold(f64::INFINITY, f64::min);
+                let key = if clearance >= 0.0 {
+                    (0, (cx - mx).hypot(cy - my))
+                } else {
+                    (1, -clearance)
+                };
+                if best.is_none_or(|(k, _)| key < k) {
+                    best = Some((key, p));
+                }
+            }
+        }
+        placed[i] = best.map(|(_, p)| p);
+    }
+    placed
+        .into_iter()
+        .zip(as_written)
+        .map(|(p, w)| p.unwrap_or(w))
+        .collect()
+}
+
 /// Which part of the family a task belongs to.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -193,6 +345,10 @@ pub struct Task {
     pub rgba: Vec<[f64; 4]>,
     /// Where the task was loaded from (a path, or `embedded:<name>`).
     pub source: String,
+    /// The layout tier its seeds are laid out in ([`Task::in_tier`]).
+    pub tier: Tier,
+    /// Where the tier lets each object stand, in file order.
+    placements: Vec<Placement>,
 }
 
 /// A task laid out for one seed: what the simulator builds and the episode's instruction.
@@ -202,6 +358,9 @@ pub struct Layout {
     pub seed: u64,
     pub instruction: String,
     pub objects: Vec<ObjectSpec>,
+    /// The tier it was laid out in.
+    #[serde(default)]
+    pub tier: Tier,
 }
 
 /// A task file that cannot be used; says which file and which field.
@@ -226,12 +385,34 @@ impl Task {
         };
         let file: TaskFile = toml::from_str(text).map_err(|e| invalid(e.to_string()))?;
         let (kinds, rgba) = validate(&file).map_err(invalid)?;
+        let placements = placements(&file, &kinds, Tier::Wide);
         Ok(Self {
             file,
             kinds,
             rgba,
             source: source.to_owned(),
+            tier: Tier::Wide,
+            placements,
         })
+    }
+
+    /// The same task laid out in `tier` (the file's ranges stay as written).
+    pub fn in_tier(&self, tier: Tier) -> Self {
+        Self {
+            tier,
+            placements: placements(&self.file, &self.kinds, tier),
+            ..self.clone()
+        }
+    }
+
+    /// Where the task's tier lets each object stand, in file order: the file's ranges in the
+    /// `wide` tier; in the `paper` tier a [`PAPER_BOX_M`] square at the middle of each range
+    /// (cut to the range where it is narrower) and yaw within [`PAPER_YAW_DEG`] of its middle,
+    /// except that a distractor takes, of the squares within its range from which no layout can
+    /// crowd an object placed before it, the one nearest its middle (the one with the most room
+    /// when none is clear).
+    pub fn placements(&self) -> &[Placement] {
+        &self.placements
     }
 
     /// A stable number for the task id, mixed into seeds so that tasks sharing a seed differ.
@@ -261,10 +442,17 @@ impl Task {
             self.file.instructions[rng.random_range(0..self.file.instructions.len())].clone();
         'attempt: for _ in 0..TRIES {
             let mut objects: Vec<ObjectSpec> = Vec::with_capacity(self.kinds.len());
-            for ((t, kind), rgba) in self.file.objects.iter().zip(&self.kinds).zip(&self.rgba) {
-                let x = uniform(&mut rng, t.x_m);
-                let y = uniform(&mut rng, t.y_m);
-                let yaw = uniform(&mut rng, t.yaw_deg).to_radians();
+            for (((t, kind), rgba), place) in self
+                .file
+                .objects
+                .iter()
+                .zip(&self.kinds)
+                .zip(&self.rgba)
+                .zip(&self.placements)
+            {
+                let x = uniform(&mut rng, place.x_m);
+                let y = uniform(&mut rng, place.y_m);
+                let yaw = uniform(&mut rng, place.yaw_deg).to_radians();
                 let r = kind.footprint_radius_m();
                 for (other, other_kind) in objects.iter().zip(&self.kinds) {
                     let d = (x - other.position_m[0]).hypot(y - other.position_m[1]);
@@ -289,6 +477,7 @@ impl Task {
                 seed,
                 instruction,
                 objects,
+                tier: self.tier,
             });
         }
         Err(TaskError::NoLayout {

@@ -4,7 +4,10 @@
 
 use std::collections::HashSet;
 
-use fiveshot_tasks::{MAX_REACH_M, MIN_REACH_M, ObjectKind, ObjectSpec, Registry, Split, Task};
+use fiveshot_tasks::{
+    MAX_REACH_M, MIN_REACH_M, ObjectKind, ObjectSpec, PAPER_BOX_M, PAPER_YAW_DEG, Registry, Split,
+    Task, Tier,
+};
 
 const GOOD: &str = r#"
 id = "my_task"
@@ -97,15 +100,10 @@ fn evaluation_scenes_are_not_in_the_pretraining_family() {
 
 #[test]
 fn layouts_are_deterministic_separated_and_reachable() {
-    // The shipped family and the diagnostic variants in `tasks/diagnostics`.
-    let mut registry = Registry::embedded().unwrap();
-    registry
-        .load_dir(std::path::Path::new(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/diagnostics"
-        )))
-        .unwrap();
-    for task in registry.tasks() {
+    // The shipped family in both layout tiers.
+    let wide = Registry::embedded().unwrap();
+    let paper = wide.clone().in_tier(Tier::Paper);
+    for task in wide.tasks().into_iter().chain(paper.tasks()) {
         let mut distinct = HashSet::new();
         for seed in 0..100 {
             let layout = task.layout(seed).unwrap();
@@ -148,6 +146,111 @@ fn layouts_are_deterministic_separated_and_reachable() {
             task.id()
         );
     }
+}
+
+#[test]
+fn the_paper_tier_keeps_each_object_in_a_small_square_at_the_middle_of_its_range() {
+    let wide = Registry::embedded().unwrap();
+    let paper = wide.clone().in_tier(Tier::Paper);
+    for task in paper.tasks() {
+        let file_task = wide.task(task.id()).unwrap();
+        assert_eq!(file_task.tier, Tier::Wide);
+        assert_eq!(task.tier, Tier::Paper);
+        let mut seen = vec![
+            [
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::INFINITY,
+                f64::NEG_INFINITY
+            ];
+            task.file.objects.len()
+        ];
+        for seed in 0..200 {
+            let layout = task.layout(seed).unwrap();
+            assert_eq!(layout.tier, Tier::Paper);
+            for (i, o) in layout.objects.iter().enumerate() {
+                let s = &mut seen[i];
+                s[0] = s[0].min(o.position_m[0]);
+                s[1] = s[1].max(o.position_m[0]);
+                s[2] = s[2].min(o.position_m[1]);
+                s[3] = s[3].max(o.position_m[1]);
+            }
+        }
+        for (((t, place), wide_place), s) in task
+            .file
+            .objects
+            .iter()
+            .zip(task.placements())
+            .zip(file_task.placements())
+            .zip(&seen)
+        {
+            let what = format!("{} {}", task.id(), t.name);
+            // The wide tier is the file as written.
+            assert_eq!(
+                (wide_place.x_m, wide_place.y_m, wide_place.yaw_deg),
+                (t.x_m, t.y_m, t.yaw_deg),
+                "{what}"
+            );
+            // Within the file's range, at most a 5 cm square, yaw within 10 degrees.
+            for (narrow, range) in [(place.x_m, t.x_m), (place.y_m, t.y_m)] {
+                assert!(
+                    narrow[0] >= range[0] - 1e-12 && narrow[1] <= range[1] + 1e-12,
+                    "{what}"
+                );
+                assert!(
+                    narrow[1] - narrow[0] <= PAPER_BOX_M + 1e-12,
+                    "{what}: {narrow:?}"
+                );
+            }
+            let yaw_mid = (t.yaw_deg[0] + t.yaw_deg[1]) / 2.0;
+            assert!(
+                place.yaw_deg[0] >= yaw_mid - PAPER_YAW_DEG - 1e-12,
+                "{what}"
+            );
+            assert!(
+                place.yaw_deg[1] <= yaw_mid + PAPER_YAW_DEG + 1e-12,
+                "{what}"
+            );
+            // Named objects sit at the middle of their ranges.
+            if !t.distractor {
+                let mid = |[lo, hi]: [f64; 2]| (lo + hi) / 2.0;
+                assert!((mid(place.x_m) - mid(t.x_m)).abs() < 1e-12, "{what}");
+                assert!((mid(place.y_m) - mid(t.y_m)).abs() < 1e-12, "{what}");
+            }
+            // The layouts stay inside the square and spread over it.
+            assert!(
+                s[0] >= place.x_m[0] && s[1] <= place.x_m[1],
+                "{what}: x {s:?}"
+            );
+            assert!(
+                s[2] >= place.y_m[0] && s[3] <= place.y_m[1],
+                "{what}: y {s:?}"
+            );
+            assert!(
+                s[1] - s[0] > 0.6 * (place.x_m[1] - place.x_m[0]),
+                "{what}: x {s:?}"
+            );
+        }
+    }
+    // The distractors of the evaluation tasks make way: the green block of bowl_red_block no
+    // longer stands at its range's middle, which the bowl's and the red block's squares crowd.
+    let bowl = paper.task("bowl_red_block").unwrap();
+    let green = bowl
+        .file
+        .objects
+        .iter()
+        .position(|o| o.name == "green_block")
+        .unwrap();
+    let g = bowl.placements()[green];
+    assert!(
+        ((g.y_m[0] + g.y_m[1]) / 2.0).abs() > 0.01
+            || ((g.x_m[0] + g.x_m[1]) / 2.0 - 0.30).abs() > 0.01,
+        "{g:?}"
+    );
+    // `tasks show` names the tier and the ranges.
+    let text = fiveshot_tasks::cli::show(bowl, 3).unwrap();
+    assert!(text.contains("paper tier"), "{text}");
+    assert!(text.contains("range x 0.275..0.325"), "{text}");
 }
 
 fn error_of(text: &str) -> String {

@@ -154,7 +154,7 @@ fn run(rate_hz: f64, events: usize) -> (Vec<f64>, Vec<f64>) {
                 spacemouse: None,
                 episodes: 1,
                 seeds: Vec::new(),
-                tasks: fiveshot_tasks::cli::TasksArgs { tasks_dir: None },
+                tasks: fiveshot_tasks::cli::TasksArgs::default(),
             };
             rt.block_on(fiveshot_teleop::run_with(
                 &BusArgs::loopback(&robot, None, &[port]),

@@ -11,7 +11,8 @@
 //!   arm when targets stop coming. Each refusal is a [`SafetyViolation`], returned and recorded
 //!   as a [`MotionEvent`] ([`MotionController::drain_events`]).
 //! - [`TargetIntake`] decides which of the targets that arrived since the last cycle a driver
-//!   applies: the newest fresh one (a STOP wins), never a stale one.
+//!   applies: the newest fresh one (a STOP wins), never a stale one; the driver hands it to
+//!   [`MotionController::apply_target`], the one path from a bus `Target` to a command.
 //! - [`MotionConfig`] holds the tunables (serde, documented defaults in `config/motion.toml`).
 //!
 //! Time is injected: `set_target(.., now_s)` and `update(now_s)` take it; nothing here reads a
@@ -65,7 +66,7 @@ pub use safety::{
     Axis, FloorPlane, JointPositionLimits, JointVelocityLimits, SafetyRule, SafetyRules,
     SafetyViolation, Watchdog, WorkspaceBox, check_finite_joints, check_pose_well_formed,
 };
-pub use target_msg::{DecodedTarget, TargetError, decode_target};
+pub use target_msg::{DecodedTarget, TargetError, TargetOutcome, decode_target};
 
 /// Errors building a [`MotionController`].
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -1,10 +1,59 @@
-//! `fiveshot_msgs/Target` from the bus into a [`Command`], shared by both drivers.
+//! `fiveshot_msgs/Target` from the bus into a [`Command`], and into the controller: the one
+//! target-application path both drivers run ([`MotionController::apply_target`]).
 
-use fiveshot_msgs::fiveshot_msgs::Target;
+use fiveshot_msgs::fiveshot_msgs::{SafetyEvent, Target};
+use fiveshot_msgs::std_msgs::Header;
 use fiveshot_robot::{JOINT_NAMES, Joints};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 
-use crate::Command;
+use crate::{Command, MotionController};
+
+/// What became of one bus target handed to [`MotionController::apply_target`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum TargetOutcome {
+    Accepted,
+    /// Refused by a safety rule: the refusal is among the controller's events
+    /// ([`MotionController::drain_events`]), published from there.
+    Refused,
+    /// Not a valid target message at all: the `safety/events` report to publish, stamped on
+    /// the controller's clock (a driver whose bus clock differs shifts the header).
+    Malformed(Box<SafetyEvent>),
+}
+
+impl MotionController {
+    /// Decodes one bus target and hands it to the controller at `now_s`: an arm command (with
+    /// its gripper opening), a gripper-only opening, or nothing for an empty gripper-only
+    /// message. The simulator and the UR3 bridge both apply every target they take through
+    /// here, so a message means the same on either.
+    pub fn apply_target(&mut self, msg: &Target, now_s: f64) -> TargetOutcome {
+        let decoded = match decode_target(msg) {
+            Ok(decoded) => decoded,
+            Err(e) => {
+                return TargetOutcome::Malformed(Box::new(SafetyEvent {
+                    header: Header::at_secs(now_s, "base_link"),
+                    rule: e.rule().into(),
+                    message: format!("target from {:?}: {e}", msg.source),
+                    action: SafetyEvent::REJECTED,
+                    value: f64::NAN,
+                    limit: f64::NAN,
+                    ..SafetyEvent::default()
+                }));
+            }
+        };
+        let result = match (decoded.command, decoded.gripper_opening_m) {
+            (Some(command), gripper) => self.set_target(command, gripper, now_s),
+            (None, Some(opening_m)) => self.set_gripper(opening_m, now_s),
+            (None, None) => Ok(()),
+        };
+        match result {
+            Ok(()) => TargetOutcome::Accepted,
+            Err(v) => {
+                tracing::debug!("target from {:?} rejected: {v}", msg.source);
+                TargetOutcome::Refused
+            }
+        }
+    }
+}
 
 /// What a driver does with one target message.
 #[derive(Debug, Clone, PartialEq)]
@@ -186,5 +235,51 @@ mod tests {
                 gripper_opening_m: Some(0.0)
             }
         );
+    }
+
+    #[test]
+    fn apply_target_accepts_refuses_and_reports_malformed_messages() {
+        use crate::{MotionConfig, MotionEventKind};
+        use fiveshot_robot::{HOME_JOINTS, RobotDescription, RobotModel};
+
+        let desc = RobotDescription::new(RobotModel::Ur3);
+        let mut motion = MotionController::new(desc, MotionConfig::default(), HOME_JOINTS, 0.085)
+            .expect("controller");
+        let mut q = HOME_JOINTS;
+        q[0] += 0.1;
+        let ok = joint_target(&[], &q);
+        assert_eq!(motion.apply_target(&ok, 0.0), TargetOutcome::Accepted);
+
+        q[1] = f64::NAN;
+        let nan = joint_target(&[], &q);
+        assert_eq!(motion.apply_target(&nan, 0.01), TargetOutcome::Refused);
+        assert!(
+            motion
+                .drain_events()
+                .iter()
+                .any(|e| matches!(e.kind, MotionEventKind::TargetRejected(_))),
+            "a refusal is among the controller's events"
+        );
+
+        let mut short = joint_target(&[], &[0.0; 5]);
+        short.source = "teleop".into();
+        match motion.apply_target(&short, 0.02) {
+            TargetOutcome::Malformed(event) => {
+                assert_eq!(event.rule, "malformed_target");
+                assert_eq!(event.action, SafetyEvent::REJECTED);
+                assert!(event.message.contains("\"teleop\""), "{}", event.message);
+                assert!(event.message.contains("5 positions"), "{}", event.message);
+                assert!((event.header.stamp.to_secs_f64() - 0.02).abs() < 1e-9);
+            }
+            other => panic!("expected a malformed-target report, got {other:?}"),
+        }
+
+        let gripper = Target {
+            mode: Target::MODE_GRIPPER_ONLY,
+            has_gripper: true,
+            gripper_opening_m: 0.02,
+            ..Target::default()
+        };
+        assert_eq!(motion.apply_target(&gripper, 0.03), TargetOutcome::Accepted);
     }
 }

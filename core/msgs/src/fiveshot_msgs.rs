@@ -100,6 +100,8 @@ pub struct EpisodeEvent {
     pub task_id: String,
     pub instruction: String,
     pub seed: u64,
+    /// Layout tier of the simulated scene (`paper`, `wide`), empty on hardware.
+    pub tier: String,
     pub operator_name: String,
     pub note: String,
 }
@@ -121,6 +123,7 @@ uint32 episode_index
 string task_id
 string instruction
 uint64 seed                       # scene seed (simulation), 0 on hardware
+string tier                       # layout tier of the simulated scene (paper, wide), empty on hardware
 string operator_name
 string note
 "

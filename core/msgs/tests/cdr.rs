@@ -222,6 +222,7 @@ fn every_type_round_trips() {
         task_id: "pick_place_bowl".into(),
         instruction: "put the red block in the bowl".into(),
         seed: 42,
+        tier: "wide".into(),
         operator_name: "ada".into(),
         note: String::new(),
     });

@@ -164,3 +164,109 @@ fn the_ros2_package_holds_the_rust_definitions() {
         }
     }
 }
+
+/// rosbags, registering our types from the package's `.msg` files alone (no fiveshot code),
+/// decodes the CDR fiveshot writes for each of them to the same values.
+#[test]
+fn rosbags_decodes_our_cdr_with_the_package_types() {
+    use fiveshot_msgs::fiveshot_msgs::{
+        ActionChunk, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, Target,
+    };
+    use fiveshot_msgs::std_msgs::Header;
+    let py = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.deps/py/bin/python3");
+    assert!(
+        py.exists(),
+        "{} missing: run .ci/setup (it installs rosbags from PyPI)",
+        py.display()
+    );
+    let header = Header::new(12_500_000_001, "base_link");
+    let mut target = Target::tcp_pose(
+        &nalgebra::Isometry3::translation(0.3, -0.1, 0.2),
+        0.04,
+        0.0,
+        "policy",
+    );
+    target.header = header.clone();
+    target.joint_names = vec!["shoulder_pan_joint".into()];
+    target.joint_positions = vec![0.5];
+    let samples: Vec<(&str, Vec<u8>, serde_json::Value)> = vec![
+        sample(&target),
+        sample(&EpisodeEvent {
+            header: header.clone(),
+            kind: EpisodeEvent::END_SUCCESS,
+            episode_index: 3,
+            task_id: "bowl_red_block".into(),
+            instruction: "put the red block in the bowl".into(),
+            seed: 1_000_017,
+            tier: "paper".into(),
+            operator_name: "ada".into(),
+            note: "clean".into(),
+        }),
+        sample(&ActionChunk {
+            header: header.clone(),
+            dt_s: 0.1,
+            horizon: 2,
+            action_dim: 1,
+            action_names: vec!["x".into()],
+            actions: vec![1.0, -2.5],
+            skill_codes: vec![3, 14],
+        }),
+        sample(&GripperState {
+            header: header.clone(),
+            opening_m: 0.02,
+            object_detected: true,
+            ..Default::default()
+        }),
+        sample(&SafetyEvent {
+            header: header.clone(),
+            rule: "floor".into(),
+            value: 0.01,
+            ..Default::default()
+        }),
+        sample(&RobotStatus {
+            header,
+            robot_model: "ur3e".into(),
+            speed_scaling: 0.5,
+            ..Default::default()
+        }),
+    ];
+    let covered: BTreeSet<&str> = samples.iter().map(|s| s.0).collect();
+    let own: BTreeSet<&str> = own_types().iter().map(|(_, d)| d.name).collect();
+    assert_eq!(covered, own, "one sample per own type");
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("samples.json");
+    let list: Vec<serde_json::Value> = samples
+        .iter()
+        .map(|(ty, cdr, _)| {
+            let hex: String = cdr.iter().map(|b| format!("{b:02x}")).collect();
+            serde_json::json!({ "type": ty, "cdr_hex": hex })
+        })
+        .collect();
+    std::fs::write(&json, serde_json::to_string(&list).unwrap()).unwrap();
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/python/rosbags_decode.py");
+    let out = std::process::Command::new(&py)
+        .arg(&script)
+        .arg(package_dir())
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let decoded: Vec<serde_json::Value> = serde_json::from_slice(&out.stdout).unwrap();
+    for ((ty, _, ours), theirs) in samples.iter().zip(&decoded) {
+        assert_eq!(ours, theirs, "{ty}");
+    }
+}
+
+fn sample<M: fiveshot_msgs::Message + serde::Serialize>(
+    msg: &M,
+) -> (&'static str, Vec<u8>, serde_json::Value) {
+    (
+        M::DEF.name,
+        fiveshot_msgs::encode(msg).unwrap(),
+        serde_json::to_value(msg).unwrap(),
+    )
+}

@@ -13,11 +13,12 @@ use fiveshot_msgs::sensor_msgs::{CameraInfo, Image, JointState};
 use fiveshot_msgs::tf2_msgs::TfMessage;
 use fiveshot_robot::RobotModel;
 
-use fiveshot_tasks::{ObjectSpec, Registry, TaskError};
+use fiveshot_tasks::{Registry, ResetReply, ResetRequest, TaskError, Tier};
 
 use crate::messages;
 use crate::scene::Quality;
-use crate::sim::{Frame, RobotState, Sim, SimConfig, SimError, TargetOutcome};
+use crate::sim::{Frame, RobotState, Sim, SimConfig, SimError};
+use fiveshot_motion::TargetOutcome;
 
 /// Flags of `fiveshot sim`.
 #[derive(Clone, Debug, clap::Args)]
@@ -66,6 +67,10 @@ pub struct SimArgs {
     /// Also load the task files in this folder (ids must not clash with the shipped ones).
     #[arg(long)]
     pub tasks_dir: Option<PathBuf>,
+    /// Layout tier of `--task` and of resets that do not name one: `wide` (the task files'
+    /// ranges) or `paper` (5 x 5 cm squares, yaw within 10 degrees; docs/TASKS.md).
+    #[arg(long, default_value_t = Tier::Wide)]
+    pub tier: Tier,
 }
 
 fn positive(s: &str) -> Result<f64, String> {
@@ -76,13 +81,13 @@ fn positive(s: &str) -> Result<f64, String> {
 }
 
 impl SimArgs {
-    /// The shipped tasks plus `--tasks-dir`.
+    /// The shipped tasks plus `--tasks-dir`, in `--tier`.
     pub fn registry(&self) -> Result<Registry, DriverError> {
         let mut registry = Registry::embedded()?;
         if let Some(dir) = &self.tasks_dir {
             registry.load_dir(dir)?;
         }
-        Ok(registry)
+        Ok(registry.in_tier(self.tier))
     }
 
     /// The simulator configuration these flags describe.
@@ -405,28 +410,13 @@ impl Viewer {
     }
 }
 
-/// A `sim/reset` request (JSON). Either a task and seed (the task's layout for that seed), or
-/// explicit objects (replacing the current ones), or nothing (the same scene again); optionally
-/// the arm's joints. The scene is rebuilt and time restarts at 0.
-#[derive(Debug, Clone, Default, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ResetRequest {
-    /// A task id (`fiveshot tasks list`).
-    pub task: Option<String>,
-    /// The scene seed: lays out `task`; echoed back with explicit objects.
-    pub seed: Option<u64>,
-    pub objects: Option<Vec<ObjectSpec>>,
-    pub joints: Option<[f64; 6]>,
-}
-
+/// Serves a `sim/reset` ([`ResetRequest`], the contract the clients use too): the scene is
+/// rebuilt and time restarts at 0; the reply is a [`ResetReply`].
 fn reset(sim: &mut Sim, registry: &Registry, payload: &[u8]) -> Result<Vec<u8>, String> {
-    let request: ResetRequest = if payload.is_empty() {
-        ResetRequest::default()
-    } else {
-        serde_json::from_slice(payload).map_err(|e| format!("reset request: {e}"))?
-    };
+    let request = ResetRequest::from_json(payload)?;
     let mut config = sim.config().clone();
     let mut instruction = None;
+    let mut tier = None;
     match (&request.task, request.objects) {
         (Some(_), Some(_)) => {
             return Err("reset request: give either task (+ seed) or objects, not both".into());
@@ -434,9 +424,15 @@ fn reset(sim: &mut Sim, registry: &Registry, payload: &[u8]) -> Result<Vec<u8>, 
         (Some(id), None) => {
             let layout = registry
                 .task(id)
-                .and_then(|t| t.layout(request.seed.unwrap_or(0)))
+                .and_then(|t| match request.tier {
+                    Some(asked) if asked != t.tier => {
+                        t.in_tier(asked).layout(request.seed.unwrap_or(0))
+                    }
+                    _ => t.layout(request.seed.unwrap_or(0)),
+                })
                 .map_err(|e| format!("reset request: {e}"))?;
             instruction = Some(layout.instruction);
+            tier = Some(layout.tier);
             config.objects = layout.objects;
         }
         (None, Some(objects)) => config.objects = objects,
@@ -446,14 +442,15 @@ fn reset(sim: &mut Sim, registry: &Registry, payload: &[u8]) -> Result<Vec<u8>, 
         config.initial_joints = q;
     }
     *sim = Sim::new(config).map_err(|e| e.to_string())?;
-    let reply = serde_json::json!({
-        "time_s": sim.time_s(),
-        "task": request.task,
-        "seed": request.seed,
-        "instruction": instruction,
-        "objects": sim.config().objects.len(),
-    });
-    Ok(reply.to_string().into_bytes())
+    let reply = ResetReply {
+        time_s: sim.time_s(),
+        task: request.task,
+        seed: request.seed,
+        tier,
+        instruction,
+        objects: sim.config().objects.len(),
+    };
+    serde_json::to_vec(&reply).map_err(|e| e.to_string())
 }
 
 fn objects_json(sim: &Sim) -> Vec<u8> {

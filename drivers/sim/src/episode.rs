@@ -9,7 +9,8 @@ use fiveshot_tasks::{
     EXPERT_RATE_HZ, Expert, Gripper, Layout, Observation, Step, SuccessTracker, Task,
 };
 
-use crate::sim::{Frame, Sim, SimConfig, SimError, TargetOutcome};
+use crate::sim::{Frame, Sim, SimConfig, SimError};
+use fiveshot_motion::TargetOutcome;
 
 /// Sees an expert episode as the driver's outputs would show it: every target as it is handed
 /// to the simulator, and every controller cycle with the frames that came due and the motion

@@ -19,4 +19,5 @@ mod sim;
 
 pub use driver::{DriverError, RunReport, SimArgs, run};
 pub use episode::{EpisodeLimits, EpisodeObserver, EpisodeOutcome, run_expert_episode};
-pub use sim::{Frame, RobotState, Sim, SimConfig, SimError, TargetOutcome};
+pub use fiveshot_motion::TargetOutcome;
+pub use sim::{Frame, RobotState, Sim, SimConfig, SimError};

@@ -4,10 +4,9 @@
 use std::rc::Rc;
 
 use fiveshot_motion::{
-    Command, MotionConfig, MotionController, MotionEvent, Setpoint, decode_target,
+    Command, MotionConfig, MotionController, MotionEvent, Setpoint, TargetOutcome,
 };
-use fiveshot_msgs::fiveshot_msgs::{SafetyEvent, Target};
-use fiveshot_msgs::std_msgs::Header;
+use fiveshot_msgs::fiveshot_msgs::Target;
 use fiveshot_robot::{
     GRIPPER_MIMIC_JOINT, HOME_JOINTS, JOINT_NAMES, Joints, MJCF_GRIPPER_ACTUATOR,
     MJCF_WRIST_CAMERA, RobotDescription, RobotModel,
@@ -92,16 +91,6 @@ pub struct RobotState {
     pub gripper_opening_m: f64,
     pub gripper_velocity_m_s: f64,
     pub base_link_from_tcp: Isometry3<f64>,
-}
-
-/// What became of one bus target.
-#[derive(Debug, Clone, PartialEq)]
-pub enum TargetOutcome {
-    Accepted,
-    /// Refused by the motion layer (published from its events).
-    Refused,
-    /// Not a valid target message at all.
-    Malformed(Box<SafetyEvent>),
 }
 
 /// The simulated UR3: physics, motion layer, cameras. Not `Send` (MuJoCo's GL context and the
@@ -271,37 +260,13 @@ impl Sim {
         self.motion.set_target(command, gripper_opening_m, now)
     }
 
-    /// Hands one bus target to the motion layer, as the driver does with each one received. A target that cannot even be decoded comes back as
-    /// the event to publish (motion-layer refusals are published from the motion events).
+    /// Hands one bus target to the motion layer ([`MotionController::apply_target`], the UR3
+    /// bridge's path too), as the driver does with each one it takes. A target that cannot
+    /// even be decoded comes back as the event to publish (motion-layer refusals are published
+    /// from the motion events).
     pub fn apply_target(&mut self, msg: &Target) -> TargetOutcome {
         let now_s = self.time_s();
-        let decoded = match decode_target(msg) {
-            Ok(decoded) => decoded,
-            Err(e) => {
-                return TargetOutcome::Malformed(Box::new(SafetyEvent {
-                    header: Header::at_secs(now_s, "base_link"),
-                    rule: e.rule().into(),
-                    message: format!("target from {:?}: {e}", msg.source),
-                    action: SafetyEvent::REJECTED,
-                    value: f64::NAN,
-                    limit: f64::NAN,
-                    ..SafetyEvent::default()
-                }));
-            }
-        };
-        // Motion-layer refusals are recorded as motion events and published from there.
-        let result = match (decoded.command, decoded.gripper_opening_m) {
-            (Some(command), gripper) => self.set_target(command, gripper),
-            (None, Some(opening_m)) => self.set_gripper(opening_m),
-            (None, None) => Ok(()),
-        };
-        match result {
-            Ok(()) => TargetOutcome::Accepted,
-            Err(v) => {
-                tracing::debug!("target from {:?} rejected: {v}", msg.source);
-                TargetOutcome::Refused
-            }
-        }
+        self.motion.apply_target(msg, now_s)
     }
 
     /// Only the gripper.

@@ -41,6 +41,7 @@ fn real_time_sim(duration_s: f64) -> SimArgs {
         seed: 0,
         viewer: false,
         tasks_dir: None,
+        tier: fiveshot_tasks::Tier::Wide,
     }
 }
 

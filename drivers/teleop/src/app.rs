@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use fiveshot_bus::{Bus, BusArgs, BusError, Camera, Publisher, control, topics};
+use fiveshot_bus::{Bus, BusArgs, BusError, Camera, Publisher, topics};
 use fiveshot_msgs::fiveshot_msgs::{EpisodeEvent, Target};
 use fiveshot_msgs::std_msgs::Header;
 use fiveshot_tasks::cli::TasksArgs;
@@ -91,6 +91,8 @@ struct Session<'a> {
     episodes: Publisher<EpisodeEvent>,
     task: Option<&'a Task>,
     seed: u64,
+    /// The layout tier the simulator last reset the scene to; empty on a real robot.
+    tier: String,
     operator: String,
     device_name: String,
     report: TeleopReport,
@@ -111,6 +113,7 @@ impl Session<'_> {
                 task_id: self.task.map(|t| t.id().to_owned()).unwrap_or_default(),
                 instruction,
                 seed: self.seed,
+                tier: self.tier.clone(),
                 operator_name: self.operator.clone(),
                 note: self.device_name.clone(),
             })
@@ -121,24 +124,19 @@ impl Session<'_> {
 
     /// Resets a simulator to the task and the current seed; a real robot has no `sim/reset` and
     /// is left as it is.
-    async fn reset_scene(&self) -> Result<bool, BusError> {
+    async fn reset_scene(&mut self) -> Result<bool, fiveshot_tasks::DeviceError> {
         let Some(task) = self.task else {
             return Ok(false);
         };
-        let request = serde_json::json!({ "task": task.id(), "seed": self.seed });
-        match self
-            .bus
-            .request(
-                control::SIM_RESET,
-                request.to_string().into_bytes(),
-                Duration::from_secs(10),
-            )
-            .await
-        {
-            Ok(_) => Ok(true),
-            Err(BusError::NoReply { .. }) => Ok(false),
-            Err(e) => Err(e),
-        }
+        let request = fiveshot_tasks::ResetRequest::task(task, self.seed);
+        let reply =
+            fiveshot_tasks::reset_scene(self.bus, &request, Duration::from_secs(10)).await?;
+        self.tier = reply
+            .as_ref()
+            .and_then(|r| r.tier)
+            .map(|t| t.to_string())
+            .unwrap_or_default();
+        Ok(reply.is_some())
     }
 }
 
@@ -221,6 +219,7 @@ pub async fn run_with(
         episodes: bus.publisher(&topics::episode_events()).await?,
         task,
         seed: args.seed,
+        tier: String::new(),
         operator: args
             .operator
             .clone()

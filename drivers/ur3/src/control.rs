@@ -12,8 +12,7 @@
 //! again it restarts from the measured joints, at rest, and waits for fresh targets.
 
 use fiveshot_motion::{
-    MotionConfig, MotionController, MotionState, RateLimited, SafetyViolation, TargetIntake,
-    decode_target,
+    MotionConfig, MotionController, MotionState, RateLimited, TargetIntake, TargetOutcome,
 };
 use fiveshot_msgs::fiveshot_msgs::{SafetyEvent, Target};
 use fiveshot_msgs::std_msgs::Header;
@@ -353,10 +352,15 @@ impl Control {
             }
         }
         for target in chosen.to_apply() {
-            if apply_target(motion, target, now_s, &mut events, self.cfg.epoch_s) {
-                self.counters.targets_accepted += 1;
-            } else {
-                self.counters.targets_rejected += 1;
+            // The same path as the simulator's (refusals come back as motion events).
+            match motion.apply_target(target, now_s) {
+                TargetOutcome::Accepted => self.counters.targets_accepted += 1,
+                TargetOutcome::Refused => self.counters.targets_rejected += 1,
+                TargetOutcome::Malformed(mut event) => {
+                    event.header = Header::at_secs(self.cfg.epoch_s + now_s, "base_link");
+                    events.push(*event);
+                    self.counters.targets_rejected += 1;
+                }
             }
         }
         let setpoint = motion.update(now_s);
@@ -510,41 +514,6 @@ impl Control {
             events,
         }
     }
-}
-
-/// Hands one bus target to the motion layer, as the simulator does; `false` if refused.
-fn apply_target(
-    motion: &mut MotionController,
-    msg: &Target,
-    now_s: f64,
-    events: &mut Vec<SafetyEvent>,
-    epoch_s: f64,
-) -> bool {
-    let decoded = match decode_target(msg) {
-        Ok(decoded) => decoded,
-        Err(e) => {
-            events.push(SafetyEvent {
-                header: Header::at_secs(epoch_s + now_s, "base_link"),
-                rule: e.rule().into(),
-                message: format!("target from {:?}: {e}", msg.source),
-                action: SafetyEvent::REJECTED,
-                value: f64::NAN,
-                limit: f64::NAN,
-                ..SafetyEvent::default()
-            });
-            return false;
-        }
-    };
-    // Motion-layer refusals come back as motion events.
-    let result: Result<(), SafetyViolation> = match (decoded.command, decoded.gripper_opening_m) {
-        (Some(command), gripper) => motion.set_target(command, gripper, now_s),
-        (None, Some(opening_m)) => motion.set_gripper(opening_m, now_s),
-        (None, None) => Ok(()),
-    };
-    if let Err(v) = &result {
-        tracing::debug!("target from {:?} rejected: {v}", msg.source);
-    }
-    result.is_ok()
 }
 
 /// A joint target message stamped `stamp_s` on the robot's clock (the latest joint state's

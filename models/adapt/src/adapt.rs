@@ -7,6 +7,11 @@
 //! `policy.json` (backbone, normalisation statistics, the instruction and its embedding, rates)
 //! and the training curve `train.jsonl`. `--bc` trains the same policy network without skills
 //! (the behaviour-cloning baseline).
+//!
+//! Demonstrations of several tasks train one multi-task policy, conditioned on each sample's
+//! instruction as in the paper's real-robot study; `policy.json` then lists every (task,
+//! instruction) it saw ([`PolicyInfo::instructions`]) and execution picks the instruction of
+//! the task it is told to do ([`PolicyInfo::conditioning`]).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -101,6 +106,12 @@ pub struct AdaptArgs {
     /// they read, saying for each how much that is; without it they are refused.
     #[arg(long)]
     pub allow_damaged: bool,
+    /// Fine-tune this policy folder (a Stage II trained by `fiveshot adapt`, e.g. on a corpus
+    /// of many tasks) instead of starting from random weights: its weights, its action and
+    /// proprioception normalisation and its Stage I skills are kept; the method flags must be
+    /// the ones it was trained with (a differing config field is named).
+    #[arg(long)]
+    pub init: Option<PathBuf>,
 }
 
 /// At most this many data-parallel shards by default: batches of 32 split further only add
@@ -128,9 +139,15 @@ pub struct PolicyInfo {
     /// The axes of the predicted position offsets (policies from before: the base's).
     #[serde(default)]
     pub action_frame: ActionFrame,
+    /// The first demonstration's task, instruction and its embedding: what a policy runs on
+    /// when it is told nothing else (and all a policy from before multi-task adaptation has).
     pub instruction: String,
     pub instruction_embedding: Vec<f32>,
     pub task_id: String,
+    /// Every (task, instruction) of the demonstrations, in the order first seen (policies
+    /// from before: empty, meaning the three fields above).
+    #[serde(default)]
+    pub instructions: Vec<TrainedInstruction>,
     pub sample_rate_hz: f64,
     /// Camera frame size of the demonstrations: execution and evaluation render at it, so the
     /// backbone sees frames resized the same way as in training.
@@ -146,6 +163,10 @@ pub struct PolicyInfo {
     /// Scene seeds of the demonstrations (evaluation refuses them).
     #[serde(default)]
     pub demo_seeds: Vec<u64>,
+    /// The task of each demonstration, beside `demo_seeds` (policies from before: empty, all
+    /// of `task_id`).
+    #[serde(default)]
+    pub demo_task_ids: Vec<String>,
     /// Augmented views per frame it trained on (`--views`).
     #[serde(default)]
     pub augment_views: usize,
@@ -167,9 +188,22 @@ pub struct PolicyInfo {
     /// The Hugging Face CLIP folder when `backbone` is `clip` (execution loads it from there).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clip_dir: Option<PathBuf>,
+    /// The policy it was fine-tuned from (`--init`), if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<PathBuf>,
 }
 
 pub const POLICY_INFO_FILE: &str = "policy.json";
+
+/// One instruction a policy was trained on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainedInstruction {
+    pub task_id: String,
+    pub instruction: String,
+    /// The frozen text encoder's embedding of `instruction`.
+    pub embedding: Vec<f32>,
+}
 
 /// Sub-folder of a policy with the frozen Stage I checkpoint its task tokens come from.
 pub const TASK_ENCODER_DIR: &str = "skills";
@@ -357,6 +391,107 @@ impl PolicyInfo {
             .with_context(|| format!("reading {}", path.display()))?;
         serde_json::from_str(&text).with_context(|| format!("{}", path.display()))
     }
+
+    /// Every (task, instruction) it was trained on (one for a policy from before multi-task
+    /// adaptation).
+    pub fn trained_instructions(&self) -> Vec<TrainedInstruction> {
+        if self.instructions.is_empty() {
+            vec![TrainedInstruction {
+                task_id: self.task_id.clone(),
+                instruction: self.instruction.clone(),
+                embedding: self.instruction_embedding.clone(),
+            }]
+        } else {
+            self.instructions.clone()
+        }
+    }
+
+    /// The tasks it was trained on, in the order of their first demonstration.
+    pub fn task_ids(&self) -> Vec<String> {
+        let mut ids: Vec<String> = Vec::new();
+        for i in self.trained_instructions() {
+            if !ids.contains(&i.task_id) {
+                ids.push(i.task_id);
+            }
+        }
+        ids
+    }
+
+    /// The scene seeds of `task_id`'s demonstrations.
+    pub fn demo_seeds_of(&self, task_id: &str) -> Vec<u64> {
+        if self.demo_task_ids.len() == self.demo_seeds.len() && !self.demo_task_ids.is_empty() {
+            self.demo_seeds
+                .iter()
+                .zip(&self.demo_task_ids)
+                .filter(|(_, t)| *t == task_id)
+                .map(|(s, _)| *s)
+                .collect()
+        } else if task_id == self.task_id {
+            self.demo_seeds.clone()
+        } else {
+            Vec::new()
+        }
+    }
+
+    /// What to condition on for `task_id` when the scene says `instruction`: that sentence's
+    /// embedding if the policy was trained on it for this task, else the task's first
+    /// instruction. A single-task policy runs its own instruction whatever the task (a
+    /// cross-task check); a multi-task policy refuses a task it was not trained on, naming the
+    /// ones it was.
+    pub fn conditioning(
+        &self,
+        task_id: &str,
+        instruction: Option<&str>,
+    ) -> anyhow::Result<TrainedInstruction> {
+        let all = self.trained_instructions();
+        let of_task = || all.iter().filter(|i| i.task_id == task_id);
+        if let Some(sentence) = instruction
+            && let Some(exact) = of_task().find(|i| i.instruction == sentence)
+        {
+            return Ok(exact.clone());
+        }
+        if let Some(first) = of_task().next() {
+            return Ok(first.clone());
+        }
+        let tasks = self.task_ids();
+        if tasks.len() == 1 {
+            return Ok(all[0].clone());
+        }
+        bail!(
+            "the policy was trained on tasks {}, not on {task_id:?}",
+            tasks.join(", ")
+        )
+    }
+}
+
+/// Every distinct (task, instruction) of `episodes`, in the order first seen, with its
+/// embedding from `text`.
+pub fn trained_instructions(
+    episodes: &[crate::features::EpisodeFeatures],
+    text: &std::collections::HashMap<String, Vec<f32>>,
+) -> anyhow::Result<Vec<TrainedInstruction>> {
+    let mut out: Vec<TrainedInstruction> = Vec::new();
+    for e in episodes {
+        if out
+            .iter()
+            .any(|i| i.task_id == e.task_id && i.instruction == e.instruction)
+        {
+            continue;
+        }
+        let embedding = text.get(&e.instruction).with_context(|| {
+            format!(
+                "internal: no embedding of {:?} ({})",
+                e.instruction,
+                e.path.display()
+            )
+        })?;
+        out.push(TrainedInstruction {
+            task_id: e.task_id.clone(),
+            instruction: e.instruction.clone(),
+            embedding: embedding.clone(),
+        });
+    }
+    Ok(out)
 }
 
 /// What an adaptation run did.
@@ -403,6 +538,58 @@ fn print_coverage(dataset: &fiveshot_recordings::dataset::Dataset) {
     }
 }
 
+/// Refuses to fine-tune `dir` (`--init`) with another method or other skills than it was
+/// trained with; the Stage II config itself is compared field by field when its weights load.
+fn check_init(
+    dir: &Path,
+    info: &PolicyInfo,
+    args: &AdaptArgs,
+    skills: &Path,
+) -> anyhow::Result<()> {
+    let what = format!("--init {}", dir.display());
+    if info.skills.is_none() != args.bc {
+        bail!(
+            "{what} is {}, this run {}: fine-tune with the same method",
+            if info.skills.is_none() {
+                "behaviour cloning"
+            } else {
+                "BooST"
+            },
+            if args.bc {
+                "behaviour cloning (--bc)"
+            } else {
+                "BooST"
+            }
+        );
+    }
+    if (info.backbone == BackboneKind::Scratch) != (args.backbone == Some(BackboneKind::Scratch)) {
+        bail!(
+            "{what}: its backbone is {}; pass the same --backbone",
+            info.backbone
+        );
+    }
+    // Same Stage I checkpoint: the codes, task tokens and decoder the weights learned with.
+    if !args.bc {
+        let theirs = dir.join(TASK_ENCODER_DIR).join("weights.safetensors");
+        let ours = skills.join("weights.safetensors");
+        let same = match (std::fs::read(&theirs), std::fs::read(&ours)) {
+            (Ok(a), Ok(b)) => a == b,
+            // No copy in the policy (no task tokens): the path it names.
+            _ => info.skills.as_deref() == Some(skills),
+        };
+        if !same {
+            bail!(
+                "{what} was trained with the Stage I skills {}, not {}: fine-tune with the same skills (or leave --skills out)",
+                info.skills
+                    .as_deref()
+                    .map_or_else(|| "?".into(), |p| p.display().to_string()),
+                skills.display()
+            );
+        }
+    }
+    Ok(())
+}
+
 pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     let start = Instant::now();
     let device = Device::Cpu;
@@ -414,10 +601,40 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         .map(|e| e.meta.task_id.as_str())
         .collect();
     if tasks.len() > 1 {
-        bail!("the demonstrations mix tasks {tasks:?}: adapt one task at a time");
+        let counts: Vec<String> = tasks
+            .iter()
+            .map(|t| {
+                let n = dataset
+                    .episodes
+                    .iter()
+                    .filter(|e| e.meta.task_id == *t)
+                    .count();
+                format!("{t} ({n})")
+            })
+            .collect();
+        println!(
+            "one multi-task policy for {} tasks, conditioned on each demonstration's instruction: {}",
+            tasks.len(),
+            counts.join(", ")
+        );
     }
     print_coverage(&dataset);
-    let skills = args.skills.clone().unwrap_or_else(shipped_skills);
+    // The policy to fine-tune: read first, so a wrong folder costs nothing.
+    let init = match &args.init {
+        Some(dir) => Some(
+            PolicyInfo::load(dir)
+                .with_context(|| format!("--init {}: not a policy folder", dir.display()))?,
+        ),
+        None => None,
+    };
+    let skills = args
+        .skills
+        .clone()
+        .or_else(|| init.as_ref().and_then(|i| i.skills.clone()))
+        .unwrap_or_else(shipped_skills);
+    if let (Some(dir), Some(info)) = (&args.init, &init) {
+        check_init(dir, info, args, &skills)?;
+    }
     // The frozen backbone: the skills' own (behaviour cloning uses the same, so the two
     // compare on the same features).
     let frozen_kind = SkillBackbone::read(&skills)?;
@@ -510,10 +727,16 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         .iter()
         .find_map(|e| e.samples.first())
         .map_or((0, 0), |s| s.front.dimensions());
-    // Seeds vary the wording; execution gets the first demo's instruction and its embedding.
+    // Seeds vary the wording and demonstrations may be of several tasks: the policy keeps
+    // every (task, instruction) and, as its default, the first demo's.
+    let instructions = trained_instructions(&corpus.episodes, &corpus.text)?;
     let instruction = corpus.episodes[0].instruction.clone();
     let embedding = corpus.text[&instruction].clone();
-    let (action_norm, proprio_norm) = corpus.fit_normalizers().map_err(anyhow::Error::msg)?;
+    // Fine-tuning keeps the normalisation the weights were trained in.
+    let (action_norm, proprio_norm) = match &init {
+        Some(info) => (info.actions.clone(), info.proprio.clone()),
+        None => corpus.fit_normalizers().map_err(anyhow::Error::msg)?,
+    };
     let code_dim = encoder.as_ref().map_or(64, |e| e.config().rvq.dim);
     let mut config = Stage2Config::new(
         obs_tokens,
@@ -614,6 +837,12 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         let (decoder, scale, shift) = stage1_decoder(&skills, stage1, &action_norm, &device)?;
         trainer.set_decoder(&decoder, &scale, &shift)?;
     }
+    if let Some(dir) = &args.init {
+        trainer
+            .init_from(dir, &device)
+            .with_context(|| format!("--init {}", dir.display()))?;
+        println!("fine-tuning {} ({} steps)", dir.display(), args.max_steps);
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let log_path = args.out.join("train.jsonl");
@@ -662,6 +891,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         instruction,
         instruction_embedding: embedding,
         task_id: corpus.episodes[0].task_id.clone(),
+        instructions,
         sample_rate_hz: dataset_cfg.rate_hz,
         image_width,
         image_height,
@@ -674,6 +904,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
             .map(|e| e.path.display().to_string())
             .collect(),
         demo_seeds: corpus.episodes.iter().map(|e| e.seed).collect(),
+        demo_task_ids: corpus.episodes.iter().map(|e| e.task_id.clone()).collect(),
         augment_views: args.views,
         proprio_noise: args.proprio_noise,
         train_steps: steps,
@@ -686,6 +917,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
             None
         },
         scratch_cnn: scratch,
+        init: args.init.clone(),
     };
     fiveshot_models::checkpoint::write_atomic(
         &args.out.join(POLICY_INFO_FILE),

@@ -110,13 +110,17 @@ impl PolicyRunner {
                 vision.token_dim()
             );
         }
-        if info.instruction_embedding.len() != c.text_dim {
-            bail!(
-                "{}: instruction_embedding has {} values, the policy expects {}",
-                dir.join(crate::adapt::POLICY_INFO_FILE).display(),
-                info.instruction_embedding.len(),
-                c.text_dim
-            );
+        for i in info.trained_instructions() {
+            if i.embedding.len() != c.text_dim {
+                bail!(
+                    "{}: the embedding of {:?} ({}) has {} values, the policy expects {}",
+                    dir.join(crate::adapt::POLICY_INFO_FILE).display(),
+                    i.instruction,
+                    i.task_id,
+                    i.embedding.len(),
+                    c.text_dim
+                );
+            }
         }
         let task_encoder = if c.task_tokens > 0 {
             let skills = dir.join(crate::adapt::TASK_ENCODER_DIR);
@@ -157,6 +161,20 @@ impl PolicyRunner {
 
     pub fn info(&self) -> &PolicyInfo {
         &self.info
+    }
+
+    /// Conditions the next steps on `task_id` with the scene's `instruction`
+    /// ([`PolicyInfo::conditioning`]: a sentence it was trained on for the task, else the task's
+    /// first); returns the instruction used. Until called, a policy runs its first
+    /// demonstration's instruction.
+    pub fn condition(
+        &mut self,
+        task_id: &str,
+        instruction: Option<&str>,
+    ) -> anyhow::Result<String> {
+        let chosen = self.info.conditioning(task_id, instruction)?;
+        self.text = Tensor::new(chosen.embedding.as_slice(), &self.device)?.unsqueeze(0)?;
+        Ok(chosen.instruction)
     }
 
     /// Seconds between the samples the policy was trained on (its step period).

@@ -252,6 +252,7 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         threads: None,
         backbone: None,
         allow_damaged: false,
+        init: None,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt).unwrap();
     assert_eq!(summary.steps, 4);
@@ -278,6 +279,93 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     assert_eq!(info.task_id, "press_green_button");
     assert_eq!(info.instruction_embedding.len(), 384);
     assert_eq!(info.skills.as_deref(), Some(skills.as_path()));
+    assert_eq!(info.task_ids(), ["press_green_button"]);
+
+    // Demonstrations of two tasks train one policy that follows each task's instruction, and
+    // refuses a task it never saw.
+    let other = dir.path().join("corpus-blue");
+    let other_args = CorpusArgs {
+        tasks: vec!["press_blue_button".into()],
+        ..CorpusArgs::new(&other)
+    };
+    generate(
+        &CorpusArgs {
+            episodes_per_task: 1,
+            image_size: 64,
+            jobs: Some(1),
+            ..other_args
+        }
+        .config()
+        .unwrap(),
+        &AtomicBool::new(false),
+    )
+    .unwrap();
+    let multi = AdaptArgs {
+        demos: vec![corpus.clone(), other.clone()],
+        out: dir.path().join("multi"),
+        ..adapt.clone()
+    };
+    fiveshot_adapt::adapt::run(&multi).unwrap();
+    let info = PolicyInfo::load(&multi.out).unwrap();
+    let mut tasks = info.task_ids();
+    tasks.sort();
+    assert_eq!(tasks, ["press_blue_button", "press_green_button"]);
+    assert_eq!(info.demo_task_ids.len(), 2);
+    for task in &tasks {
+        assert_eq!(info.demo_seeds_of(task).len(), 1, "{task}");
+    }
+    let mut runner = fiveshot_adapt::runtime::PolicyRunner::load(&multi.out, None, 0).unwrap();
+    let blue = runner.condition("press_blue_button", None).unwrap();
+    let green = runner.condition("press_green_button", None).unwrap();
+    assert!(
+        blue.contains("blue") && green.contains("green"),
+        "{blue} / {green}"
+    );
+    // The exact sentence it was trained on is kept; an unseen one falls back to the task's.
+    let trained = &info.instructions[0];
+    assert_eq!(
+        runner
+            .condition(&trained.task_id, Some(&trained.instruction))
+            .unwrap(),
+        trained.instruction
+    );
+    let err = format!(
+        "{:#}",
+        runner.condition("bowl_red_block", None).unwrap_err()
+    );
+    assert!(
+        err.contains("press_blue_button") && err.contains("press_green_button"),
+        "{err}"
+    );
+    let chunk = step_on_grey_frames(&mut runner, 64);
+    assert!(chunk.actions.iter().flatten().all(|v| v.is_finite()));
+
+    // Fine-tuning the multi-task policy on one task's demonstrations keeps its normalisation
+    // and records where it came from; another method is refused before anything is encoded.
+    let tuned = AdaptArgs {
+        demos: vec![other.clone()],
+        out: dir.path().join("tuned"),
+        init: Some(multi.out.clone()),
+        skills: None,
+        max_steps: 2,
+        ..adapt.clone()
+    };
+    fiveshot_adapt::adapt::run(&tuned).unwrap();
+    let tuned_info = PolicyInfo::load(&tuned.out).unwrap();
+    assert_eq!(tuned_info.init.as_deref(), Some(multi.out.as_path()));
+    assert_eq!(tuned_info.actions, info.actions);
+    assert_eq!(tuned_info.proprio, info.proprio);
+    assert_eq!(tuned_info.skills.as_deref(), Some(skills.as_path()));
+    let err = format!(
+        "{:#}",
+        fiveshot_adapt::adapt::run(&AdaptArgs {
+            bc: true,
+            out: dir.path().join("tuned-bc"),
+            ..tuned.clone()
+        })
+        .unwrap_err()
+    );
+    assert!(err.contains("same method"), "{err}");
 
     adapt.bc = true;
     adapt.skills = None;

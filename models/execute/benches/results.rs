@@ -5,7 +5,11 @@
 //!
 //!     cargo bench --profile dev -p fiveshot-execute --bench results -- \
 //!         [--tasks bowl_red_block,...] [--seeds 3] [--rollouts 20] [--steps 600] [--methods boost,bc] \
-//!         [--jobs 2] [--first-seed 0]
+//!         [--jobs 2] [--first-seed 0] [--tier wide|paper]
+//!
+//! `--tier` lays out the demonstrations and the evaluation scenes in that layout tier
+//! (docs/TASKS.md, "Layout tiers"; default `wide`); each tier has its own folder of runs and its
+//! own section.
 //!
 //! Training seeds `--first-seed` .. `--seeds` (exclusive) run; `--first-seed 1 --seeds 3` adds
 //! seeds 1 and 2 to a seed 0 measured before (the section then covers those seeds only).
@@ -21,12 +25,20 @@
 //! `boost-no-task-tokens` (`--no-task-tokens`, the ablation, which has no decoder either) and
 //! `boost-scratch` (`--backbone scratch`, the paper's scratch-backbone ablation: a CNN trained
 //! from the demonstrations with the prior and the policy, no task tokens, no decoder).
+//! `boost-multitask` and `bc-multitask` train one policy per training seed on the five
+//! demonstrations of every `--tasks` task together and evaluate it on each task, conditioned on
+//! the task's instruction (`fiveshot adapt` with demonstrations of several tasks).
 //!
 //! Demonstrations: `fiveshot corpus --split eval --episodes-per-task 5` (corpus seeds from
 //! 1,000,000; the expert as `fiveshot teleop --device expert` would record them). Writes the
-//! `results-<tasks>` section of docs/RESULTS.md and every report as JSON under
-//! `$CARGO_TARGET_DIR/fiveshot-results/`. Under `cargo test --all-targets` (no `--bench`) it
-//! does nothing.
+//! `results-<tasks>` section of docs/RESULTS.md (stamped with the commit), one row per (task,
+//! tier, method, training seed) under `success_rates` in docs/results.json, and every report as
+//! JSON under `$CARGO_TARGET_DIR/fiveshot-results/`. Under `cargo test --all-targets` (no
+//! `--bench`) it does nothing.
+//!
+//! A finished run is reused only when its `run.json` names the same commit (with `+dirty` when
+//! the checkout has uncommitted changes to tracked files outside docs/), step budget, tier and demonstrations,
+//! and its evaluation only with the same rollout count: results never mix code versions.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stdout)]
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
@@ -45,13 +57,21 @@ use fiveshot_models::stage2::SkillSource;
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-const METHODS: [&str; 5] = [
+const METHODS: [&str; 7] = [
     "boost",
     "boost-no-decoder",
     "bc",
     "boost-no-task-tokens",
     "boost-scratch",
+    "boost-multitask",
+    "bc-multitask",
 ];
+
+/// A method that trains one policy on the demonstrations of every `--tasks` task (the paper's
+/// real-robot study) and evaluates it on each, following that task's instruction.
+fn is_multitask(method: &str) -> bool {
+    method.ends_with("-multitask")
+}
 
 struct Options {
     tasks: Vec<String>,
@@ -62,6 +82,7 @@ struct Options {
     steps: usize,
     methods: Vec<String>,
     jobs: usize,
+    tier: fiveshot_tasks::Tier,
 }
 
 fn options() -> Options {
@@ -90,21 +111,37 @@ fn options() -> Options {
         steps: value("--steps").map_or(600, |s| s.parse().unwrap()),
         methods: list("--methods", "boost,bc"),
         jobs: value("--jobs").map_or(1, |v| v.parse().expect("--jobs: a number")),
+        tier: value("--tier").map_or(fiveshot_tasks::Tier::Wide, |v| {
+            v.parse().unwrap_or_else(|e| panic!("--tier: {e}"))
+        }),
     }
 }
 
-fn target_dir() -> PathBuf {
-    std::env::var_os("CARGO_TARGET_DIR")
+/// The runs of one tier (the wide tier's where they were before tiers).
+fn target_dir(tier: fiveshot_tasks::Tier) -> PathBuf {
+    let dir = std::env::var_os("CARGO_TARGET_DIR")
         .map_or_else(|| PathBuf::from("target"), PathBuf::from)
-        .join("fiveshot-results")
+        .join("fiveshot-results");
+    match tier {
+        fiveshot_tasks::Tier::Wide => dir,
+        tier => dir.join(tier.name()),
+    }
 }
 
-fn demos(dir: &Path, task: &str) -> Vec<PathBuf> {
+fn tasks_args(tier: fiveshot_tasks::Tier) -> fiveshot_tasks::cli::TasksArgs {
+    fiveshot_tasks::cli::TasksArgs {
+        tasks_dir: None,
+        tier,
+    }
+}
+
+fn demos(dir: &Path, task: &str, tier: fiveshot_tasks::Tier) -> Vec<PathBuf> {
     let out = dir.join("demos");
     let args = CorpusArgs {
         tasks: vec![task.to_owned()],
         episodes_per_task: 5,
         jobs: Some(1),
+        tier,
         // Demonstrations of an evaluation task look like its evaluation scenes.
         plain: true,
         ..CorpusArgs::new(&out)
@@ -140,7 +177,7 @@ fn main() -> anyhow::Result<()> {
         let [task, method, seed] = args.as_slice() else {
             anyhow::bail!("--child-run TASK METHOD SEED");
         };
-        let dir = target_dir();
+        let dir = target_dir(o.tier);
         let files = demo_files(&dir.join("demos"), task);
         run_one(&o, &dir, &files, task, method, seed.parse()?)?;
         return Ok(());
@@ -154,15 +191,20 @@ fn main() -> anyhow::Result<()> {
         o.first_seed,
         o.seeds
     );
-    let dir = target_dir();
+    let dir = target_dir(o.tier);
     std::fs::create_dir_all(&dir)?;
+    // Every task's demonstrations first: a multi-task policy trains on all of them.
+    for task in &o.tasks {
+        demos(&dir, task, o.tier);
+    }
     let start = Instant::now();
     let mut rows = Vec::new();
     let mut coverage: Vec<String> = Vec::new();
     let mut adapt_s = Vec::new();
     let mut inference_ms = Vec::new();
+    let mut rates: Vec<RateRow> = Vec::new();
     for task in &o.tasks {
-        let files = demos(&dir, task);
+        let files = demos(&dir, task, o.tier);
         // Seed-major, so an interrupted run still has every method for the seeds it finished;
         // finished runs (same step budget) are reused, so running the same command again
         // continues where it stopped. The section is rewritten whenever a seed completes.
@@ -200,7 +242,7 @@ fn main() -> anyhow::Result<()> {
                             let newly_complete =
                                 done.record((seed, m), (report, times), &o, o.methods.len());
                             if let Some(complete) = newly_complete {
-                                let (current, times, inference) = done.summary(
+                                let (current, times, inference, task_rates) = done.summary(
                                     task,
                                     &o.methods,
                                     complete,
@@ -208,8 +250,10 @@ fn main() -> anyhow::Result<()> {
                                     &adapt_s,
                                     &inference_ms,
                                 );
+                                let mut all_rates = rates.clone();
+                                all_rates.extend(task_rates);
                                 let mut cov = coverage.clone();
-                                cov.extend(done.coverage(task, &o.methods, complete)?);
+                                cov.extend(done.coverage(task, o.tier, &o.methods, complete)?);
                                 write_results(
                                     &o,
                                     &Progress {
@@ -219,6 +263,7 @@ fn main() -> anyhow::Result<()> {
                                         seeds_done: complete,
                                         adapt_s: &times,
                                         inference_ms: &inference,
+                                        rates: &all_rates,
                                         minutes: start.elapsed().as_secs_f64() / 60.0,
                                     },
                                 )?;
@@ -234,10 +279,11 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         })?;
         let done = done.into_inner().unwrap();
-        let (current, times, inference) =
+        let (current, times, inference, task_rates) =
             done.summary(task, &o.methods, o.seeds, &rows, &adapt_s, &inference_ms);
         rows = current;
-        coverage.extend(done.coverage(task, &o.methods, o.seeds)?);
+        rates.extend(task_rates);
+        coverage.extend(done.coverage(task, o.tier, &o.methods, o.seeds)?);
         adapt_s = times;
         inference_ms = inference;
     }
@@ -250,6 +296,9 @@ fn run_in_child(o: &Options, task: &str, method: &str, seed: u64) -> anyhow::Res
         .args(["--bench", "--steps", &o.steps.to_string()])
         .args(["--rollouts", &o.rollouts.to_string()])
         .args(["--jobs", &o.jobs.to_string()])
+        .args(["--tier", o.tier.name()])
+        // A multi-task run trains on the demonstrations of these tasks.
+        .args(["--tasks", &o.tasks.join(",")])
         .args(["--child-run", task, method, &seed.to_string()])
         .env("RAYON_NUM_THREADS", "1")
         .status()?;
@@ -262,6 +311,85 @@ fn run_in_child(o: &Options, task: &str, method: &str, seed: u64) -> anyhow::Res
 
 /// (method, training, whole adapt) wall time of one run, s.
 type AdaptTimes = (String, f64, f64);
+
+/// One row of `success_rates` in docs/results.json: one training seed of one method.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+struct RateRow {
+    task: String,
+    tier: fiveshot_tasks::Tier,
+    method: String,
+    training_seed: u64,
+    successes: usize,
+    rollouts: usize,
+    /// Wilson 95% interval of this seed's rollouts.
+    ci_low: f64,
+    ci_high: f64,
+    /// The whole `fiveshot adapt`, encoding included, s.
+    adapt_s: f64,
+    /// Policy steps per second the inference allows (median of the rollouts' medians).
+    policy_hz: f64,
+    commit: String,
+}
+
+impl RateRow {
+    fn of(r: &EvalReport, method: &str, training_seed: u64, adapt_s: f64) -> Self {
+        let ci = wilson95(r.successes, r.rollouts.len());
+        Self {
+            task: r.task.clone(),
+            tier: r.tier,
+            method: method.to_owned(),
+            training_seed,
+            successes: r.successes,
+            rollouts: r.rollouts.len(),
+            ci_low: ci[0],
+            ci_high: ci[1],
+            adapt_s,
+            policy_hz: r.inference_hz_p50,
+            commit: commit(),
+        }
+    }
+
+    fn key(&self) -> (&str, fiveshot_tasks::Tier, &str, u64) {
+        (&self.task, self.tier, &self.method, self.training_seed)
+    }
+}
+
+/// Puts `rows` into `success_rates` of docs/results.json, replacing the rows of the same
+/// (task, tier, method, training seed) and keeping the rest.
+fn write_rates(rows: &[RateRow], command: &str) -> anyhow::Result<()> {
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/results.json");
+    let text = std::fs::read_to_string(&file).unwrap_or_else(|_| "{}".into());
+    let mut doc: serde_json::Map<String, serde_json::Value> = serde_json::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("{}: not a JSON object: {e}", file.display()))?;
+    let mut kept: Vec<RateRow> = match doc.get("success_rates").and_then(|v| v.get("rows")) {
+        Some(v) => serde_json::from_value(v.clone())
+            .map_err(|e| anyhow::anyhow!("{}: success_rates.rows: {e}", file.display()))?,
+        None => Vec::new(),
+    };
+    kept.retain(|old| rows.iter().all(|new| new.key() != old.key()));
+    kept.extend(rows.iter().cloned());
+    kept.sort_by(|a, b| {
+        (a.tier.name(), &a.task, &a.method, a.training_seed).cmp(&(
+            b.tier.name(),
+            &b.task,
+            &b.method,
+            b.training_seed,
+        ))
+    });
+    doc.insert(
+        "success_rates".into(),
+        serde_json::json!({
+            "what": "Five-shot success per (task, layout tier, method, training seed): five \
+                     expert demonstrations (corpus seeds 1,000,000-1,000,004), evaluation \
+                     rollouts from seed 100,000, Wilson 95% interval of the seed's rollouts; \
+                     written by the results bench, each row with the commit that produced it.",
+            "command": command,
+            "rows": kept,
+        }),
+    );
+    std::fs::write(&file, serde_json::to_string_pretty(&doc)? + "\n")
+        .map_err(|e| anyhow::anyhow!("writing {}: {e}", file.display()))
+}
 
 /// The finished runs of one task, by (training seed, method index).
 #[derive(Default)]
@@ -303,31 +431,39 @@ impl TaskRuns {
         rows: &[String],
         adapt_s: &[AdaptTimes],
         inference_ms: &[f64],
-    ) -> (Vec<String>, Vec<AdaptTimes>, Vec<f64>) {
+    ) -> (Vec<String>, Vec<AdaptTimes>, Vec<f64>, Vec<RateRow>) {
         let mut reports: Vec<Vec<EvalReport>> = vec![Vec::new(); methods.len()];
         let mut times = adapt_s.to_vec();
         let mut inference = inference_ms.to_vec();
+        let mut rates = Vec::new();
         for ((seed, m), (report, t)) in &self.runs {
             if *seed < seeds {
                 reports[*m].push(report.clone());
                 times.push(t.clone());
                 inference.push(report.inference_ms_p50);
+                rates.push(RateRow::of(report, &methods[*m], *seed, t.2));
             }
         }
         let mut current = rows.to_vec();
         current.extend(task_rows(task, methods, &reports));
-        (current, times, inference)
+        (current, times, inference, rates)
     }
 
     /// The success of every method by how far each evaluation layout is from the nearest
     /// demonstration layout (rows of the coverage table).
-    fn coverage(&self, task: &str, methods: &[String], seeds: u64) -> anyhow::Result<Vec<String>> {
+    fn coverage(
+        &self,
+        task: &str,
+        tier: fiveshot_tasks::Tier,
+        methods: &[String],
+        seeds: u64,
+    ) -> anyhow::Result<Vec<String>> {
         let eval_seeds: BTreeSet<u64> = self
             .runs
             .values()
             .flat_map(|(r, _)| r.rollouts.iter().map(|ro| ro.seed))
             .collect();
-        let distance = nearest_demo_mm(task, &eval_seeds)?;
+        let distance = nearest_demo_mm(task, tier, &eval_seeds)?;
         // (successes, rollouts) per (bucket, method), and the layouts in each bucket.
         let mut cells = vec![vec![(0usize, 0usize); methods.len()]; COVERAGE_MM.len() + 1];
         let mut layouts = vec![BTreeSet::new(); COVERAGE_MM.len() + 1];
@@ -373,8 +509,12 @@ const COVERAGE_MM: [f64; 4] = [40.0, 60.0, 80.0, 100.0];
 /// For every evaluation seed, the distance (mm) from its layout to the nearest of the five
 /// demonstration layouts: against one demonstration, the largest planar displacement of the
 /// task's objects (distractors left out); then the smallest over the demonstrations.
-fn nearest_demo_mm(task: &str, eval_seeds: &BTreeSet<u64>) -> anyhow::Result<BTreeMap<u64, f64>> {
-    let registry = fiveshot_tasks::Registry::embedded()?;
+fn nearest_demo_mm(
+    task: &str,
+    tier: fiveshot_tasks::Tier,
+    eval_seeds: &BTreeSet<u64>,
+) -> anyhow::Result<BTreeMap<u64, f64>> {
+    let registry = fiveshot_tasks::Registry::embedded()?.in_tier(tier);
     let task = registry.task(task)?;
     let named: Vec<&str> = task
         .file
@@ -415,7 +555,47 @@ fn nearest_demo_mm(task: &str, eval_seeds: &BTreeSet<u64>) -> anyhow::Result<BTr
     Ok(out)
 }
 
-/// Adapts (unless a finished run with the same budget exists) and evaluates one run.
+/// The checkout's commit, `+dirty` when tracked files outside docs/ (which this bench writes)
+/// differ from it.
+fn commit() -> String {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let git = |args: &[&str]| {
+        std::process::Command::new("git")
+            .args(args)
+            .current_dir(&root)
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_owned())
+    };
+    let Some(head) = git(&["rev-parse", "HEAD"]) else {
+        return "unknown".into();
+    };
+    let dirty = git(&[
+        "status",
+        "--porcelain",
+        "--untracked-files=no",
+        "--",
+        ".",
+        ":!docs",
+    ])
+    .is_none_or(|s| !s.is_empty());
+    if dirty { format!("{head}+dirty") } else { head }
+}
+
+/// What made a finished run: it is reused only by a run with the same key.
+#[derive(Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+struct RunKey {
+    commit: String,
+    task: String,
+    tier: fiveshot_tasks::Tier,
+    method: String,
+    training_seed: u64,
+    steps: usize,
+    demos: Vec<String>,
+}
+
+/// Adapts (unless a finished run with the same key exists) and evaluates one run.
 fn run_one(
     o: &Options,
     dir: &Path,
@@ -424,21 +604,56 @@ fn run_one(
     method: &str,
     seed: u64,
 ) -> anyhow::Result<(EvalReport, AdaptTimes)> {
-    let policy = dir.join(format!("policy-{task}-{method}-{seed}"));
     let eval_json = dir.join(format!("eval-{task}-{method}-{seed}.json"));
+    // A multi-task policy is one folder for all the tasks, trained on all their demonstrations.
+    let (trained_on, files): (String, Vec<PathBuf>) = if is_multitask(method) {
+        let all = o
+            .tasks
+            .iter()
+            .flat_map(|t| demo_files(&dir.join("demos"), t))
+            .collect();
+        (o.tasks.join("+"), all)
+    } else {
+        (task.to_owned(), files.to_vec())
+    };
+    let files = files.as_slice();
+    let policy = dir.join(format!("policy-{trained_on}-{method}-{seed}"));
+    let key = RunKey {
+        commit: commit(),
+        task: trained_on.clone(),
+        tier: o.tier,
+        method: method.to_owned(),
+        training_seed: seed,
+        steps: o.steps,
+        demos: files
+            .iter()
+            .map(|f| {
+                f.file_name()
+                    .unwrap_or_default()
+                    .to_string_lossy()
+                    .into_owned()
+            })
+            .collect(),
+    };
+    let key_file = policy.join("run.json");
+    let same_key = std::fs::read_to_string(&key_file)
+        .ok()
+        .and_then(|t| serde_json::from_str::<RunKey>(&t).ok())
+        .is_some_and(|k| k == key);
     let finished = fiveshot_adapt::adapt::PolicyInfo::load(&policy)
         .ok()
-        .filter(|info| info.train_steps == o.steps);
+        .filter(|info| same_key && info.train_steps == o.steps);
     let info = if let Some(info) = finished {
         info
     } else {
         let _ = std::fs::remove_file(&eval_json);
+        let _ = std::fs::remove_file(&key_file);
         let t = Instant::now();
         fiveshot_adapt::adapt::run(&AdaptArgs {
             demos: files.to_vec(),
             out: policy.clone(),
             skills: None,
-            bc: method == "bc",
+            bc: method.starts_with("bc"),
             minutes: 120.0,
             max_steps: o.steps,
             batch: 32,
@@ -455,17 +670,21 @@ fn run_one(
             backbone: (method == "boost-scratch")
                 .then_some(fiveshot_backbones::BackboneKind::Scratch),
             allow_damaged: false,
+            init: None,
         })?;
         println!(
-            "{task} {method} seed {seed}: adapted in {:.0} s",
+            "{trained_on} {method} seed {seed}: adapted in {:.0} s",
             t.elapsed().as_secs_f64()
         );
+        std::fs::write(&key_file, serde_json::to_string_pretty(&key)?)?;
         fiveshot_adapt::adapt::PolicyInfo::load(&policy)?
     };
     let times = (method.to_owned(), info.train_wall_s, info.adapt_wall_s);
+    // A cached evaluation counts only if it is of this policy, rollout count and tier.
     let r: EvalReport = match std::fs::read_to_string(&eval_json)
         .ok()
-        .and_then(|t| serde_json::from_str(&t).ok())
+        .and_then(|t| serde_json::from_str::<EvalReport>(&t).ok())
+        .filter(|r| r.rollouts.len() as u64 == o.rollouts && r.tier == o.tier)
     {
         Some(r) => r,
         None => {
@@ -478,7 +697,7 @@ fn run_one(
                 on_demo_seeds: false,
                 json: true,
                 out: None,
-                tasks: Default::default(),
+                tasks: tasks_args(o.tier),
             };
             let r = fiveshot_execute::eval::evaluate(&eval, |_| {})?;
             std::fs::write(&eval_json, serde_json::to_string_pretty(&r)?)?;
@@ -528,6 +747,8 @@ struct Progress<'a> {
     /// (method, training, whole adapt) wall time of every run, s.
     adapt_s: &'a [AdaptTimes],
     inference_ms: &'a [f64],
+    /// The `success_rates` rows of every finished run so far.
+    rates: &'a [RateRow],
     minutes: f64,
 }
 
@@ -570,9 +791,13 @@ fn write_results(o: &Options, p: &Progress<'_>) -> anyhow::Result<()> {
             p.task
         )
     };
+    let command = format!(
+        "cargo bench --profile dev -p fiveshot-execute --bench results -- {}",
+        args.join(" ")
+    );
     let body = format!(
-        "Command: `cargo bench --profile dev -p fiveshot-execute --bench results -- {}`\n\n\
-         Machine: {}. Five demonstrations per task (corpus seeds 1,000,000-1,000,004), \
+        "Command: `{command}`\n\n\
+         Commit: `{}`. Machine: {}. Layout tier `{}`. Five demonstrations per task (corpus seeds 1,000,000-1,000,004), \
          {} x {} evaluation rollouts (seeds {EVAL_SEED_BASE}-{}), {} Stage II \
          steps (batch 32) for every method; {:.0} min this invocation (runs already finished are reused).{progress}\n\n\
          | task | method | success | 95% CI (Wilson, pooled) | per training seed |\n|---|---|---|---|---|\n{}\n\n\
@@ -581,8 +806,9 @@ fn write_results(o: &Options, p: &Progress<'_>) -> anyhow::Result<()> {
          Policy inference per step (backbone on both cameras + task tokens + prior + policy, \
          median of rollout medians; the evaluation simulates and renders in the same process): \
          {:.1} ms = {:.0} Hz.",
-        args.join(" "),
+        commit(),
         report::machine(),
+        o.tier,
         match o.seeds - o.first_seed {
             1 => format!("training seed {}", o.first_seed),
             n if o.first_seed == 0 => format!("{n} training seeds"),
@@ -622,7 +848,11 @@ fn write_results(o: &Options, p: &Progress<'_>) -> anyhow::Result<()> {
     if o.methods.join(",") != "boost,bc" {
         section = format!("{section}-{}", o.methods.join("+"));
     }
+    if o.tier != fiveshot_tasks::Tier::Wide {
+        section = format!("{section}-{}", o.tier);
+    }
     report::write_section(&file, &section, &body)?;
+    write_rates(p.rates, &command)?;
     println!("{body}");
     Ok(())
 }

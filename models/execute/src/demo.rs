@@ -21,6 +21,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use fiveshot_bus::BusArgs;
+use fiveshot_tasks::Tier;
 
 use crate::eval::{EVAL_SEED_BASE, EvalArgs};
 use crate::execute::ExecuteArgs;
@@ -40,6 +41,11 @@ pub struct DemoArgs {
     /// `fiveshot tasks plan`'s layouts covering the task's layout space (`planned`).
     #[arg(long, value_enum, default_value_t = DemoLayouts::Random)]
     pub demo_layouts: DemoLayouts,
+    /// Layout tier of every scene (demonstrations, rollouts, evaluation): `paper` (each object
+    /// within a 5 x 5 cm square, yaw within 10 degrees: the regime of the paper's benchmarks) or
+    /// `wide` (the task file's ranges; docs/TASKS.md).
+    #[arg(long, value_enum, default_value_t = Tier::Paper)]
+    pub tier: Tier,
     /// Stage I checkpoint (default: the shipped one).
     #[arg(long)]
     pub skills: Option<PathBuf>,
@@ -69,11 +75,11 @@ pub enum DemoLayouts {
 }
 
 /// The demonstrations' scene seeds: `0..n`, or `n` planned among the candidates `0..512`.
-fn demo_seeds(task: &str, n: u64, layouts: DemoLayouts) -> anyhow::Result<Vec<u64>> {
+fn demo_seeds(task: &str, n: u64, layouts: DemoLayouts, tier: Tier) -> anyhow::Result<Vec<u64>> {
     match layouts {
         DemoLayouts::Random => Ok((0..n).collect()),
         DemoLayouts::Planned => {
-            let registry = fiveshot_tasks::Registry::embedded()?;
+            let registry = fiveshot_tasks::Registry::embedded()?.in_tier(tier);
             let task = registry.task(task)?;
             let count = usize::try_from(n)?;
             Ok(fiveshot_tasks::plan::plan(
@@ -158,6 +164,11 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         .with_context(|| format!("creating {}", out.display()))?;
     let logs = out.join("logs");
     let robot = args.robot.as_str();
+    let tier = args.tier.name();
+    let tasks = fiveshot_tasks::cli::TasksArgs {
+        tasks_dir: None,
+        tier: args.tier,
+    };
     let size = args.image_size.to_string();
     let skills = args
         .skills
@@ -180,7 +191,8 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
     let mut sim = Proc::spawn(
         "sim",
         &strings(&[
-            "sim", "--robot", robot, "--width", &size, "--height", &size, "--fps", "10",
+            "sim", "--robot", robot, "--width", &size, "--height", &size, "--fps", "10", "--tier",
+            tier,
         ]),
         &logs.join("sim.log"),
     )?;
@@ -215,17 +227,24 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         2,
         &format!("{} expert demonstrations of {}", args.demos, args.task),
     );
-    let seeds = demo_seeds(&args.task, args.demos, args.demo_layouts)?
+    let seeds = demo_seeds(&args.task, args.demos, args.demo_layouts, args.tier)?
         .iter()
         .map(u64::to_string)
         .collect::<Vec<_>>()
         .join(",");
-    println!("         layouts ({:?}): seeds {seeds}", args.demo_layouts);
+    let kind = match args.demo_layouts {
+        DemoLayouts::Random => "consecutive seeds",
+        DemoLayouts::Planned => "planned (fiveshot tasks plan)",
+    };
+    println!(
+        "         layouts: {} tier, {kind}: seeds {seeds}",
+        args.tier
+    );
     let mut teleop = Proc::spawn(
         "teleop",
         &strings(&[
-            "teleop", "--robot", robot, "--device", "expert", "--task", &args.task, "--seeds",
-            &seeds,
+            "teleop", "--robot", robot, "--device", "expert", "--task", &args.task, "--tier", tier,
+            "--seeds", &seeds,
         ]),
         &logs.join("teleop.log"),
     )?;
@@ -268,6 +287,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         threads: None,
         backbone: None,
         allow_damaged: false,
+        init: None,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt)?;
     println!(
@@ -296,7 +316,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         record: Some(out.join("rollouts")),
         no_keys: true,
         motion_config: None,
-        tasks: fiveshot_tasks::cli::TasksArgs::default(),
+        tasks: tasks.clone(),
     };
     let stop = Arc::new(AtomicBool::new(false));
     let executed = crate::execute::run(&bus, &execute, &stop)?;
@@ -320,17 +340,20 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         on_demo_seeds: false,
         json: false,
         out: Some(out.join("eval.json")),
-        tasks: fiveshot_tasks::cli::TasksArgs::default(),
+        tasks,
     };
     let report = crate::eval::run(&eval)?;
     let ok = executed.iter().filter(|r| r.success == Some(true)).count();
     println!(
-        "demo done in {:.1} min: executed {ok}/{} on the bus, eval {}/{} ({:.0}%), policy {}, session {}",
+        "demo done in {:.1} min: executed {ok}/{} on the bus, eval {}/{} on the {} tier ({:.0}%, 95% CI {:.0}-{:.0}%), policy {}, session {}",
         start.elapsed().as_secs_f64() / 60.0,
         executed.len(),
         report.successes,
         report.rollouts.len(),
+        report.tier,
         100.0 * report.success_rate,
+        100.0 * report.ci95[0],
+        100.0 * report.ci95[1],
         policy.display(),
         session_rrd.display()
     );

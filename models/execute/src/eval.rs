@@ -35,7 +35,8 @@ pub struct EvalArgs {
     /// A policy folder (`fiveshot adapt` output).
     #[arg(long)]
     pub policy: PathBuf,
-    /// The task (default: the one the policy was adapted to).
+    /// The task (default: the one the policy was adapted to; a multi-task policy's first).
+    /// The policy follows the scene's instruction for it.
     #[arg(long)]
     pub task: Option<String>,
     #[arg(long, default_value_t = 20)]
@@ -88,6 +89,9 @@ pub struct Rollout {
 pub struct EvalReport {
     pub policy: PathBuf,
     pub task: String,
+    /// The layout tier the rollouts' scenes were laid out in.
+    #[serde(default)]
+    pub tier: fiveshot_tasks::Tier,
     pub method: String,
     /// Rolled out on the demonstrations' own seeds (a diagnostic, not a result).
     pub on_demo_seeds: bool,
@@ -178,8 +182,8 @@ pub fn keep_in_gripper_range(opening_m: f64, stroke_m: f64) -> f64 {
 
 /// What drives a rollout: a policy, or (for checking the execution path) recorded chunks.
 pub trait ChunkSource {
-    /// A new episode starts.
-    fn reset(&mut self);
+    /// A new episode of `task_id` starts; its scene says `instruction`.
+    fn reset(&mut self, task_id: &str, instruction: &str) -> anyhow::Result<()>;
     /// Seconds between steps.
     fn period_s(&self) -> f64;
     /// The chunk for the observation at `stamp_s`.
@@ -187,8 +191,12 @@ pub trait ChunkSource {
 }
 
 impl ChunkSource for PolicyRunner {
-    fn reset(&mut self) {
+    /// Forgets the history and conditions on the scene's task and instruction (a multi-task
+    /// policy on that task's; see [`PolicyRunner::condition`]).
+    fn reset(&mut self, task_id: &str, instruction: &str) -> anyhow::Result<()> {
         PolicyRunner::reset(self);
+        self.condition(task_id, Some(instruction))?;
+        Ok(())
     }
 
     fn period_s(&self) -> f64 {
@@ -231,8 +239,9 @@ impl Replay {
 }
 
 impl ChunkSource for Replay {
-    fn reset(&mut self) {
+    fn reset(&mut self, _task_id: &str, _instruction: &str) -> anyhow::Result<()> {
         self.next = 0;
+        Ok(())
     }
 
     fn period_s(&self) -> f64 {
@@ -279,7 +288,7 @@ pub fn rollout(
         ..base.clone()
     })
     .with_context(|| format!("{} seed {seed}: starting the simulator", task.id()))?;
-    runner.reset();
+    runner.reset(task.id(), &layout.instruction)?;
     let mut agg = Aggregator::new(aggregation);
     let mut tracker = SuccessTracker::new();
     let send_period = 1.0 / TARGET_RATE_HZ;
@@ -402,9 +411,13 @@ fn rgb(frame: &Frame) -> RgbFrame<'_> {
 /// The method a policy folder holds, for reports.
 pub fn method_of(runner: &PolicyRunner) -> String {
     let info = runner.info();
-    match &info.skills {
+    let method = match &info.skills {
         Some(_) => format!("boost ({})", info.backbone),
         None => format!("bc ({})", info.backbone),
+    };
+    match info.task_ids().len() {
+        1 => method,
+        n => format!("{method}, multi-task ({n} tasks)"),
     }
 }
 
@@ -422,21 +435,22 @@ pub fn evaluate(args: &EvalArgs, mut progress: impl FnMut(&Rollout)) -> anyhow::
         bail!("--rollouts is 0");
     }
     let seeds: Vec<u64> = if args.on_demo_seeds {
-        runner.info().demo_seeds.clone()
+        runner.info().demo_seeds_of(&task_id)
     } else {
         fiveshot_tasks::seed_range(args.seed, args.rollouts, "--seed")
             .map_err(anyhow::Error::msg)?
             .collect()
     };
+    let demo_seeds = runner.info().demo_seeds_of(&task_id);
     if !args.on_demo_seeds
-        && task_id == runner.info().task_id
-        && let Some(s) = seeds.iter().find(|s| runner.info().demo_seeds.contains(s))
+        && let Some(s) = seeds.iter().find(|s| demo_seeds.contains(s))
     {
         bail!(
-            "seed {s} is one of the policy's demonstration seeds {:?}: evaluate on seeds it never saw (--seed, default {EVAL_SEED_BASE})",
-            runner.info().demo_seeds
+            "seed {s} is one of the policy's demonstration seeds of {task_id} {demo_seeds:?}: evaluate on seeds it never saw (--seed, default {EVAL_SEED_BASE})"
         );
     }
+    // A multi-task policy refuses a task it was not trained on before any rollout.
+    runner.condition(&task_id, None)?;
     let base = sim_config_for(&runner);
     let mut rollouts = Vec::with_capacity(seeds.len());
     for seed in seeds {
@@ -454,6 +468,7 @@ pub fn evaluate(args: &EvalArgs, mut progress: impl FnMut(&Rollout)) -> anyhow::
     Ok(EvalReport {
         policy: args.policy.clone(),
         task: task_id,
+        tier: task.tier,
         method: method_of(&runner),
         on_demo_seeds: args.on_demo_seeds,
         successes,
@@ -470,9 +485,10 @@ pub fn evaluate(args: &EvalArgs, mut progress: impl FnMut(&Rollout)) -> anyhow::
 /// The report as a table.
 pub fn format_report(r: &EvalReport) -> String {
     let mut s = format!(
-        "{} on {} ({}): {}/{} successes = {:.0}% (95% CI {:.0}-{:.0}%), inference p50 {:.1} ms ({:.0} Hz), {:.0} s\n",
+        "{} on {} ({} tier, {}): {}/{} successes = {:.0}% (95% CI {:.0}-{:.0}%), inference p50 {:.1} ms ({:.0} Hz), {:.0} s\n",
         r.policy.display(),
         r.task,
+        r.tier,
         r.method,
         r.successes,
         r.rollouts.len(),

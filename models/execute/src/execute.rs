@@ -25,7 +25,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use fiveshot_adapt::runtime::{Aggregator, Chunk, LiveObservation, PolicyRunner};
 use fiveshot_backbones::RgbFrame;
-use fiveshot_bus::{Bus, BusArgs, BusError, Camera, control, topics};
+use fiveshot_bus::{Bus, BusArgs, Camera, control, topics};
 use fiveshot_msgs::fiveshot_msgs::{ActionChunk, EpisodeEvent, SafetyEvent, Target};
 use fiveshot_msgs::sensor_msgs::Image;
 use fiveshot_msgs::std_msgs::Header;
@@ -84,7 +84,9 @@ pub struct ExecuteArgs {
     #[arg(long)]
     pub policy: PathBuf,
     /// Reset a simulator to this task (default: the policy's task when the robot is simulated)
-    /// and check success against its ground truth.
+    /// and check success against its ground truth. A multi-task policy follows this task's
+    /// instruction (the scene's sentence when it was trained on it); on a real robot it names
+    /// which of the policy's tasks to do.
     #[arg(long)]
     pub task: Option<String>,
     /// Scene seed of the first rollout; the next ones use seed+1, ...
@@ -250,36 +252,34 @@ impl Session<'_> {
                 bus.robot()
             );
         }
+        let task_id = match self.task {
+            Some(t) => t.id().to_owned(),
+            None => self.lock()?.info().task_id.clone(),
+        };
+        // The policy's own instruction for the task, unless the simulator's scene says one.
         let (mut instruction, period) = {
             let runner = self.lock()?;
-            (runner.info().instruction.clone(), runner.period_s())
+            let trained = runner.info().conditioning(&task_id, None)?;
+            (trained.instruction, runner.period_s())
         };
         let mut simulated = false;
+        let mut scene_tier = String::new();
         if let Some(task) = self.task {
-            let request = serde_json::json!({ "task": task.id(), "seed": seed });
-            match bus
-                .request(
-                    control::SIM_RESET,
-                    request.to_string().into_bytes(),
-                    Duration::from_secs(10),
-                )
-                .await
-            {
-                Ok(reply) => {
+            let request = fiveshot_tasks::ResetRequest::task(task, seed);
+            match fiveshot_tasks::reset_scene(bus, &request, Duration::from_secs(10)).await? {
+                Some(reply) => {
                     simulated = true;
-                    if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&reply)
-                        && let Some(s) = v["instruction"].as_str()
-                    {
-                        instruction = s.to_owned();
+                    scene_tier = reply.tier.map(|t| t.to_string()).unwrap_or_default();
+                    if let Some(s) = reply.instruction {
+                        instruction = s;
                     }
                 }
-                Err(BusError::NoReply { .. }) => {
+                None => {
                     tracing::warn!(
                         "robot {:?} does not answer sim/reset: a real robot, no reset and no success check",
                         bus.robot()
                     );
                 }
-                Err(e) => return Err(e.into()),
             }
         }
         for s in [
@@ -292,10 +292,6 @@ impl Session<'_> {
         ] {
             s.clear();
         }
-        let task_id = match self.task {
-            Some(t) => t.id().to_owned(),
-            None => self.lock()?.info().task_id.clone(),
-        };
         let event = |kind: u8, stamp_s: f64, note: &str| EpisodeEvent {
             header: Header::at_secs(stamp_s, "base_link"),
             kind,
@@ -303,6 +299,7 @@ impl Session<'_> {
             task_id: task_id.clone(),
             instruction: instruction.clone(),
             seed,
+            tier: scene_tier.clone(),
             operator_name: "policy".into(),
             note: note.to_owned(),
         };
@@ -311,7 +308,11 @@ impl Session<'_> {
             .timeout_s
             .or(self.task.map(|t| t.file.time_limit_s))
             .unwrap_or(60.0);
-        self.lock()?.reset();
+        {
+            let mut runner = self.lock()?;
+            runner.reset();
+            runner.condition(&task_id, Some(&instruction))?;
+        }
         // A key pressed between rollouts does not end the next one.
         let _ = self.keys.take_end_rollout();
         // The target stream runs as its own task, so neither inference nor the success query
@@ -767,12 +768,14 @@ pub fn run_with_keys(
     if args.task.is_some() && task.is_none() {
         registry.task(&task_id)?;
     }
+    // A multi-task policy refuses a task it was not trained on before the robot moves.
+    let trained = runner.info().conditioning(&task_id, None)?;
     let recorder = args.record.as_ref().map(|dir| {
         let rec_args = fiveshot_recordings::RecordArgs {
             bus: bus_args.clone(),
             out: dir.clone(),
             task: task_id.clone(),
-            instruction: runner.info().instruction.clone(),
+            instruction: trained.instruction.clone(),
             operator: "policy".into(),
             no_keys: true,
             ..fiveshot_recordings::RecordArgs::default()

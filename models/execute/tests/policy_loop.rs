@@ -81,6 +81,7 @@ fn policy(dir: &Path) -> PathBuf {
         threads: None,
         backbone: None,
         allow_damaged: false,
+        init: None,
     })
     .unwrap();
     policy
@@ -163,6 +164,7 @@ fn execute_drives_the_simulator_over_the_bus_and_records() {
         seed: 0,
         viewer: false,
         tasks_dir: None,
+        tier: fiveshot_tasks::Tier::Wide,
     };
     let sim_stop = Arc::new(AtomicBool::new(false));
     let driver = {

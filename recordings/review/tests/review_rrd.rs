@@ -37,6 +37,7 @@ fn meta() -> EpisodeMeta {
         driver: "sim".into(),
         operator: "ada".into(),
         seed: 7,
+        tier: String::new(),
         software_version: "fiveshot test".into(),
         start_time_ns: T0,
         image_formats: BTreeMap::from([

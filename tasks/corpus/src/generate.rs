@@ -29,6 +29,8 @@ pub struct CorpusConfig {
     pub tasks: Vec<Task>,
     pub episodes_per_task: u32,
     pub seed_offset: u32,
+    /// The layout tier of `tasks`.
+    pub tier: fiveshot_tasks::Tier,
     /// Parallel workers (one simulator each).
     pub jobs: usize,
     pub episode: EpisodeSettings,
@@ -86,6 +88,7 @@ pub struct ManifestSettings {
     pub episodes_per_task: u32,
     pub seed_base: u64,
     pub seed_offset: u32,
+    pub tier: fiveshot_tasks::Tier,
     pub robot_model: String,
     pub image_width: u32,
     pub image_height: u32,
@@ -142,7 +145,7 @@ pub fn generate(config: &CorpusConfig, stop: &AtomicBool) -> Result<Manifest, Co
             dart_sigma_m: None,
         })
         .collect();
-    let todo = resume(out, &jobs, &mut entries)?;
+    let todo = resume(out, &jobs, &mut entries, config.tier)?;
     let existing = jobs.len() - todo.len();
     if existing > 0 {
         tracing::info!(
@@ -266,6 +269,7 @@ fn settings_of(config: &CorpusConfig) -> ManifestSettings {
         episodes_per_task: config.episodes_per_task,
         seed_base: CORPUS_SEED_BASE,
         seed_offset: config.seed_offset,
+        tier: config.tier,
         robot_model: sim.model.name().to_owned(),
         image_width: sim.image_width,
         image_height: sim.image_height,
@@ -325,6 +329,7 @@ fn resume(
     out: &Path,
     jobs: &[Job],
     entries: &mut [ManifestEpisode],
+    tier: fiveshot_tasks::Tier,
 ) -> Result<Vec<usize>, CorpusError> {
     let planned: BTreeMap<&Path, usize> = jobs
         .iter()
@@ -365,6 +370,19 @@ fn resume(
                 reason: format!(
                     "holds task {} seed {}, but this corpus puts task {} seed {} there",
                     file.meta.task_id, file.meta.seed, job.task_id, job.seed
+                ),
+            });
+        }
+        // Files from before tiers were laid out in the task files' ranges.
+        let file_tier = match file.meta.tier.as_str() {
+            "" => "wide",
+            t => t,
+        };
+        if file_tier != tier.name() {
+            return Err(CorpusError::Clash {
+                path: job.path.clone(),
+                reason: format!(
+                    "was laid out in the {file_tier} tier, but this corpus is {tier} (use another --out)"
                 ),
             });
         }

@@ -47,6 +47,10 @@ pub struct CorpusArgs {
     /// Also load the task files in this folder (ids must not clash with the shipped ones).
     #[arg(long)]
     pub tasks_dir: Option<PathBuf>,
+    /// Layout tier of every task: `wide` (the task files' ranges) or `paper` (5 x 5 cm squares,
+    /// yaw within 10 degrees; docs/TASKS.md). Recorded in each episode.
+    #[arg(long, default_value_t = fiveshot_tasks::Tier::Wide)]
+    pub tier: fiveshot_tasks::Tier,
     /// Episodes per task: seeds 1,000,000 + seed offset + 0..N (docs/CORPUS.md).
     #[arg(long, default_value_t = DEFAULT_EPISODES_PER_TASK)]
     pub episodes_per_task: u32,
@@ -102,6 +106,7 @@ impl CorpusArgs {
             split: SplitChoice::Pretrain,
             tasks: Vec::new(),
             tasks_dir: None,
+            tier: fiveshot_tasks::Tier::Wide,
             episodes_per_task: DEFAULT_EPISODES_PER_TASK,
             seed_offset: 0,
             jobs: None,
@@ -148,6 +153,7 @@ impl CorpusArgs {
         if let Some(dir) = &self.tasks_dir {
             registry.load_dir(dir)?;
         }
+        let registry = registry.in_tier(self.tier);
         let tasks = select_tasks(&registry, self.split, &self.tasks)?;
         // No corpus sentence may be an evaluation task's, paraphrased or not.
         let forbidden = registry
@@ -198,6 +204,7 @@ impl CorpusArgs {
             tasks,
             episodes_per_task: self.episodes_per_task,
             seed_offset: self.seed_offset,
+            tier: self.tier,
             jobs,
             episode: EpisodeSettings {
                 sim: SimConfig {

@@ -124,6 +124,7 @@ fn record(
         driver: "sim".into(),
         operator: OPERATOR.into(),
         seed: job.seed,
+        tier: layout.tier.to_string(),
         software_version: format!("fiveshot {}", env!("CARGO_PKG_VERSION")),
         start_time_ns: start_ns,
         image_formats: Camera::ALL
@@ -154,6 +155,7 @@ fn record(
         task_id: task.id().to_owned(),
         instruction: layout.instruction.clone(),
         seed: job.seed,
+        tier: layout.tier.to_string(),
         operator_name: OPERATOR.into(),
         note: note.to_owned(),
     };

@@ -11,5 +11,6 @@ uint32 episode_index
 string task_id
 string instruction
 uint64 seed                       # scene seed (simulation), 0 on hardware
+string tier                       # layout tier of the simulated scene (paper, wide), empty on hardware
 string operator_name
 string note
