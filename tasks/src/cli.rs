@@ -202,6 +202,42 @@ pub fn show(task: &Task, seed: u64) -> Result<String, TaskError> {
     Ok(out)
 }
 
+/// Where `layout` puts each object, a line each: x and y in the robot's base frame (mm), yaw
+/// (degrees), and how far it moved from where `previous` had it (the operator's view of the
+/// next placement: `tasks plan`, `teleop --plan`).
+pub fn placement_lines(
+    task: &Task,
+    layout: &crate::Layout,
+    previous: Option<&crate::Layout>,
+) -> Vec<String> {
+    layout
+        .objects
+        .iter()
+        .zip(&task.file.objects)
+        .map(|(o, t)| {
+            let offset = previous
+                .and_then(|p| p.objects.iter().find(|q| q.name == o.name))
+                .map(|q| {
+                    format!(
+                        ", moved {:+.0} / {:+.0} mm, {:+.0} deg",
+                        (o.position_m[0] - q.position_m[0]) * 1e3,
+                        (o.position_m[1] - q.position_m[1]) * 1e3,
+                        (o.yaw_rad - q.yaw_rad).to_degrees()
+                    )
+                })
+                .unwrap_or_default();
+            format!(
+                "{:<16} x {:>4.0} mm  y {:>5.0} mm  yaw {:>4.0} deg{}{offset}",
+                o.name,
+                o.position_m[0] * 1e3,
+                o.position_m[1] * 1e3,
+                o.yaw_rad.to_degrees(),
+                if t.distractor { " (distractor)" } else { "" }
+            )
+        })
+        .collect()
+}
+
 /// The `tasks plan` text: each planned layout's seed and named placements (mm, degrees, and the
 /// offset of each object from the previous layout), then the coverage of the plan beside that of
 /// the first `planned.len()` candidate seeds taken in order.
@@ -234,27 +270,8 @@ pub fn plan_text(
                 String::new()
             }
         );
-        for (o, t) in layout.objects.iter().zip(&task.file.objects) {
-            let offset = previous
-                .and_then(|p| p.objects.iter().find(|q| q.name == o.name))
-                .map(|q| {
-                    format!(
-                        ", moved {:+.0} / {:+.0} mm, {:+.0} deg",
-                        (o.position_m[0] - q.position_m[0]) * 1e3,
-                        (o.position_m[1] - q.position_m[1]) * 1e3,
-                        (o.yaw_rad - q.yaw_rad).to_degrees()
-                    )
-                })
-                .unwrap_or_default();
-            let _ = writeln!(
-                out,
-                "   {:<16} x {:>4.0} mm  y {:>5.0} mm  yaw {:>4.0} deg{}{offset}",
-                o.name,
-                o.position_m[0] * 1e3,
-                o.position_m[1] * 1e3,
-                o.yaw_rad.to_degrees(),
-                if t.distractor { " (distractor)" } else { "" }
-            );
+        for line in placement_lines(task, layout, previous) {
+            let _ = writeln!(out, "   {line}");
         }
         previous = Some(layout);
     }

@@ -154,6 +154,7 @@ fn run(rate_hz: f64, events: usize) -> (Vec<f64>, Vec<f64>) {
                 spacemouse: None,
                 episodes: 1,
                 seeds: Vec::new(),
+                plan: false,
                 tasks: fiveshot_tasks::cli::TasksArgs::default(),
             };
             rt.block_on(fiveshot_teleop::run_with(

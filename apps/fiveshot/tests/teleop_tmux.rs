@@ -208,3 +208,129 @@ fn keyboard_teleop_in_tmux_drives_the_sim_and_controls_episodes() {
     drop(events);
     rt.block_on(bus.close()).unwrap();
 }
+
+/// `teleop --plan`: the operator reads the planned layout, the simulator resets to it, a saved
+/// demonstration moves the plan on (the next layout is printed with its moves), and "next task"
+/// skips to the plan's next-best layout.
+#[test]
+fn teleop_plan_shows_and_resets_to_the_planned_layouts() {
+    use fiveshot_tasks::plan::{PLAN_CANDIDATES, plan};
+    let registry = fiveshot_tasks::Registry::embedded().unwrap();
+    let task = registry.task("bowl_red_block").unwrap();
+    let candidates = 4..4 + PLAN_CANDIDATES;
+    let first = plan(task, 1, candidates.clone(), &[]).unwrap().remove(0);
+    let second = plan(task, 1, candidates.clone(), std::slice::from_ref(&first))
+        .unwrap()
+        .remove(0);
+    let skipped = plan(task, 2, candidates, std::slice::from_ref(&first))
+        .unwrap()
+        .remove(1);
+
+    let port = free_port();
+    let robot = format!("plan{}", std::process::id());
+    let _sim = Reaper(
+        Command::new(BIN)
+            .args([
+                "sim",
+                "--robot",
+                &robot,
+                "--no-cameras",
+                "--duration-s",
+                "120",
+            ])
+            .args(["--listen", &format!("tcp/127.0.0.1:{port}")])
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let bus = rt
+        .block_on(BusArgs::loopback(&robot, None, &[port]).open())
+        .unwrap();
+    let events = rt
+        .block_on(bus.subscriber(&topics::episode_events()))
+        .unwrap();
+    // Connected to the simulator (so its routing reaches us) before teleop starts.
+    let poses = rt.block_on(bus.subscriber(&topics::tcp_pose())).unwrap();
+    poses
+        .recv_timeout(Duration::from_secs(10))
+        .unwrap()
+        .expect("the simulator's tcp_pose");
+    drop(poses);
+    let tmux = Tmux {
+        socket: format!("fiveshot-plan-{}", std::process::id()),
+    };
+    let next_event = || match events.recv_timeout(Duration::from_secs(10)).unwrap() {
+        Some(e) => e.msg,
+        None => panic!("no episode event; teleop shows:\n{}", tmux.screen()),
+    };
+    let teleop = format!(
+        "{BIN} teleop --device keyboard --robot {robot} --connect tcp/127.0.0.1:{port} \
+         --task bowl_red_block --seed 4 --plan 2>/dev/null"
+    );
+    let out = tmux.run(&[
+        "new-session",
+        "-d",
+        "-s",
+        "teleop",
+        "-x",
+        "220",
+        "-y",
+        "40",
+        &teleop,
+    ]);
+    assert!(out.status.success(), "{out:?}");
+    let wait_for = |text: &str| {
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while !tmux.screen().contains(text) {
+            assert!(
+                Instant::now() < deadline,
+                "waiting for {text:?}:\n{}",
+                tmux.screen()
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    };
+    wait_for(&format!("demonstration 1, seed {}", first.seed));
+    wait_for("red_block");
+    wait_for("robot connected");
+
+    tmux.keys("1");
+    let start = next_event();
+    assert_eq!((start.kind, start.seed), (EpisodeEvent::START, first.seed));
+    tmux.keys("2");
+    let end = next_event();
+    assert_eq!(
+        (end.kind, end.seed),
+        (EpisodeEvent::END_SUCCESS, first.seed)
+    );
+    wait_for(&format!("demonstration 2, seed {}", second.seed));
+    wait_for("moved");
+
+    tmux.keys("n");
+    let next = next_event();
+    assert_eq!(
+        (next.kind, next.seed),
+        (EpisodeEvent::NEXT_TASK, skipped.seed)
+    );
+    tmux.keys("1");
+    let start = next_event();
+    assert_eq!(
+        (start.kind, start.seed),
+        (EpisodeEvent::START, skipped.seed)
+    );
+    // Save it, then discard the saved take: the same layout is the one to record again.
+    tmux.keys("2");
+    assert_eq!(next_event().kind, EpisodeEvent::END_SUCCESS);
+    tmux.keys("0");
+    assert_eq!(next_event().kind, EpisodeEvent::DISCARD);
+    tmux.keys("1");
+    let retake = next_event();
+    assert_eq!(
+        (retake.kind, retake.seed),
+        (EpisodeEvent::START, skipped.seed)
+    );
+    tmux.keys("q");
+    drop(events);
+    rt.block_on(bus.close()).unwrap();
+}

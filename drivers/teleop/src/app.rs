@@ -59,6 +59,14 @@ pub struct TeleopArgs {
     /// layouts `fiveshot tasks plan` chose.
     #[arg(long, value_delimiter = ',', conflicts_with = "episodes")]
     pub seeds: Vec<u64>,
+    /// Planned demonstrations (docs/TASKS.md, "Planned demonstrations"): each episode's layout
+    /// is the one that best covers the task's layout space given the demonstrations saved so
+    /// far in this session, chosen from the 512 seeds from `--seed`. It is printed (every
+    /// object's x, y and yaw in the base frame and its move from the last demonstration) and
+    /// the simulator is reset to it; "next task" takes the plan's next-best layout instead.
+    /// With the expert, its `--episodes` layouts are planned together.
+    #[arg(long, requires = "task", conflicts_with = "seeds")]
+    pub plan: bool,
     #[command(flatten)]
     pub tasks: TasksArgs,
 }
@@ -85,6 +93,68 @@ pub struct TeleopReport {
     pub episode_events: Vec<(u8, u32)>,
 }
 
+/// The session's demonstration plan (`--plan`): the layouts saved so far and how many of the
+/// planned ones the operator skipped since the last.
+struct Plan {
+    candidates: std::ops::Range<u64>,
+    saved: Vec<fiveshot_tasks::Layout>,
+    skipped: usize,
+}
+
+impl Plan {
+    fn new(first_seed: u64) -> Self {
+        Self {
+            candidates: first_seed
+                ..first_seed.saturating_add(fiveshot_tasks::plan::PLAN_CANDIDATES),
+            saved: Vec::new(),
+            skipped: 0,
+        }
+    }
+
+    /// The layout to demonstrate next: the plan's best given the saved ones, or its
+    /// `skipped + 1`-th best after skips.
+    fn next(&self, task: &Task) -> Result<fiveshot_tasks::Layout, TeleopError> {
+        let planned = fiveshot_tasks::plan::plan(
+            task,
+            self.skipped + 1,
+            self.candidates.clone(),
+            &self.saved,
+        )?;
+        if planned.len() <= self.skipped {
+            return Err(TeleopError::Usage(format!(
+                "--plan: every one of the {} candidate layouts from seed {} was skipped",
+                self.candidates.end - self.candidates.start,
+                self.candidates.start
+            )));
+        }
+        planned
+            .into_iter()
+            .last()
+            .ok_or_else(|| TeleopError::Usage("--plan: the planner chose no layout".into()))
+    }
+
+    /// What the operator reads before placing the objects.
+    fn describe(&self, task: &Task, layout: &fiveshot_tasks::Layout) -> String {
+        let gap = fiveshot_tasks::plan::nearest_m(task, layout, &self.saved);
+        let mut text = format!(
+            "next planned layout for {} (demonstration {}, seed {}{}), x and y in the robot's base frame:",
+            task.id(),
+            self.saved.len() + 1,
+            layout.seed,
+            if gap.is_finite() {
+                format!(", {:.0} mm from the nearest saved one", gap * 1e3)
+            } else {
+                String::new()
+            }
+        );
+        for line in fiveshot_tasks::cli::placement_lines(task, layout, self.saved.last()) {
+            text.push_str("\r\n  ");
+            text.push_str(&line);
+        }
+        text
+    }
+}
+
 struct Session<'a> {
     bus: &'a Bus,
     targets: Publisher<Target>,
@@ -96,6 +166,8 @@ struct Session<'a> {
     operator: String,
     device_name: String,
     report: TeleopReport,
+    /// `--plan`: the demonstration plan.
+    plan: Option<Plan>,
 }
 
 impl Session<'_> {
@@ -227,6 +299,7 @@ pub async fn run_with(
             .unwrap_or_default(),
         device_name: String::new(),
         report: TeleopReport::default(),
+        plan: (args.plan && task.is_some()).then(|| Plan::new(args.seed)),
     };
     let result = match device {
         None => run_expert(&mut session, args, stop).await,
@@ -263,6 +336,14 @@ async fn run_device(
         use std::io::IsTerminal as _;
         out.is_terminal()
     };
+    let planned = match (&session.plan, session.task) {
+        (Some(plan), Some(task)) => {
+            let next = plan.next(task)?;
+            session.seed = next.seed;
+            Some(plan.describe(task, &next))
+        }
+        _ => None,
+    };
     let _ = write!(
         out,
         "fiveshot teleop: {} on robot {:?}{}\r\n{}\r\n",
@@ -274,6 +355,9 @@ async fn run_device(
             .unwrap_or_default(),
         device.help()
     );
+    if let Some(text) = planned {
+        let _ = write!(out, "{text}\r\n");
+    }
     let start = Instant::now();
     let send_period = Duration::from_secs_f64(1.0 / args.rate_hz);
     let mut tick = tokio::time::interval(POLL_PERIOD);
@@ -284,6 +368,8 @@ async fn run_device(
     let mut robot_s = 0.0;
     let mut last_state: Option<Instant> = None;
     let mut next_draw = Instant::now();
+    // An episode is being recorded (a START not yet ended or discarded).
+    let mut recording = false;
     loop {
         tick.tick().await;
         let now = Instant::now();
@@ -323,10 +409,41 @@ async fn run_device(
                     robot_s = p.msg.header.stamp.to_secs_f64();
                 }
             }
+            // "Next task" moves the seed before its event (which names the new scene); a
+            // saved demonstration counts toward the plan after its END (which names its own).
             if kind == EpisodeEvent::NEXT_TASK {
-                session.seed += 1;
+                match (&mut session.plan, session.task) {
+                    (Some(plan), Some(task)) => {
+                        plan.skipped += 1;
+                        let next = plan.next(task)?;
+                        session.seed = next.seed;
+                        let _ = write!(out, "\r\x1b[2K{}\r\n", plan.describe(task, &next));
+                    }
+                    _ => session.seed += 1,
+                }
             }
             session.episode_event(kind, index, robot_s).await?;
+            if let (Some(plan), Some(task)) = (&mut session.plan, session.task) {
+                let was_recording = recording;
+                let next = match kind {
+                    EpisodeEvent::END_SUCCESS => {
+                        plan.saved.push(task.layout(session.seed)?);
+                        plan.skipped = 0;
+                        Some(plan.next(task)?)
+                    }
+                    // Discarding the last saved demonstration (not a take in progress): it no
+                    // longer counts, and its layout is the one to record again.
+                    EpisodeEvent::DISCARD if !was_recording => {
+                        plan.saved.pop().inspect(|_| plan.skipped = 0)
+                    }
+                    _ => None,
+                };
+                if let Some(next) = next {
+                    session.seed = next.seed;
+                    let _ = write!(out, "\r\x1b[2K{}\r\n", plan.describe(task, &next));
+                }
+            }
+            recording = kind == EpisodeEvent::START;
         }
         // At the send rate, and at once when input changed the target (a twist device reports
         // its axes every poll; an unchanged twist waits for the next send tick).
@@ -406,7 +523,11 @@ async fn run_expert(
         )));
     }
     drop(joints);
-    let seeds: Vec<u64> = if args.seeds.is_empty() {
+    let seeds: Vec<u64> = if let Some(plan) = &session.plan {
+        let planned =
+            fiveshot_tasks::plan::plan(task, args.episodes as usize, plan.candidates.clone(), &[])?;
+        planned.iter().map(|l| l.seed).collect()
+    } else if args.seeds.is_empty() {
         fiveshot_tasks::seed_range(args.seed, args.episodes, "--seed")
             .map_err(TeleopError::Usage)?
             .collect()
