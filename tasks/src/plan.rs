@@ -300,11 +300,15 @@ pub fn coverage_summary(task: &Task, seeds: &[u64]) -> Result<(String, Option<St
         })
         .collect();
     let warning = format!(
-        "only {:.0}% of {}'s layouts lie within 40 mm of a demonstration: policies fail far from every demonstration. Least covered: {}; `fiveshot tasks plan {} --recorded {}` suggests where to record next",
+        "only {:.0}% of {}'s layouts lie within 40 mm of a demonstration: policies fail far from every demonstration. Least covered: {}; `fiveshot tasks plan {}{} --recorded {}` suggests where to record next",
         share(0.04),
         task.id(),
         places.join(", "),
         task.id(),
+        match task.tier {
+            crate::Tier::Wide => String::new(),
+            tier => format!(" --tier {tier}"),
+        },
         seeds
             .iter()
             .map(u64::to_string)
@@ -390,6 +394,13 @@ mod tests {
             .collect();
         let (text, warning) = coverage_summary(task, &seeds).unwrap();
         assert!(warning.is_none(), "{text}");
+        // In the paper tier (5 x 5 cm squares) one demonstration already lies within 40 mm of
+        // most layouts: the summary is of the tier's layouts, not the file's ranges.
+        let paper = task.in_tier(crate::Tier::Paper);
+        let (text, warning) = coverage_summary(&paper, &[1_000_000]).unwrap();
+        assert!(warning.is_none(), "{text}");
+        let c = coverage(&paper, &[paper.layout(1_000_000).unwrap()]).unwrap();
+        assert!(c.share_within(0.04).unwrap() > 0.5, "{text}");
     }
 
     /// Layouts already recorded count: the next planned one goes where they are not.

@@ -329,12 +329,24 @@ fn episodes_coverage(
     tasks: &fiveshot_tasks::cli::TasksArgs,
 ) -> Result<()> {
     let registry = tasks.registry()?;
-    let mut seeds: std::collections::BTreeMap<String, Vec<u64>> = Default::default();
+    // Per task and tier: the tier each file's metadata names (its scene's), `--tier` for files
+    // from before tiers.
+    let mut seeds: std::collections::BTreeMap<(String, fiveshot_tasks::Tier), Vec<u64>> =
+        Default::default();
     for path in fiveshot_recordings::episode_paths(dir)? {
         let episode = fiveshot_recordings::EpisodeFile::open(&path)?;
         let task = episode.meta.task_id.clone();
+        let tier = match episode.meta.tier.as_str() {
+            "" => tasks.tier,
+            name => name
+                .parse()
+                .map_err(|e| anyhow::anyhow!("{}: metadata tier: {e}", path.display()))?,
+        };
         if only.is_none_or(|t| t == task) {
-            seeds.entry(task).or_default().push(episode.meta.seed);
+            seeds
+                .entry((task, tier))
+                .or_default()
+                .push(episode.meta.seed);
         }
     }
     if seeds.is_empty() {
@@ -344,12 +356,13 @@ fn episodes_coverage(
             dir.display()
         );
     }
-    for (task_id, seeds) in seeds {
+    for ((task_id, tier), seeds) in seeds {
         let task = registry
             .task(&task_id)
-            .with_context(|| format!("episodes of task {task_id:?} in {}", dir.display()))?;
-        let (text, warning) = fiveshot_tasks::plan::coverage_summary(task, &seeds)?;
-        println!("{text}");
+            .with_context(|| format!("episodes of task {task_id:?} in {}", dir.display()))?
+            .in_tier(tier);
+        let (text, warning) = fiveshot_tasks::plan::coverage_summary(&task, &seeds)?;
+        println!("({tier} tier) {text}");
         if let Some(w) = warning {
             println!("WARNING: {w}");
         }

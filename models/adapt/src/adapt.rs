@@ -513,22 +513,34 @@ fn print_coverage(dataset: &fiveshot_recordings::dataset::Dataset) {
     let Ok(registry) = fiveshot_tasks::Registry::embedded() else {
         return;
     };
-    let mut seeds: std::collections::BTreeMap<&str, Vec<u64>> = Default::default();
+    // Per task and the tier its scenes were laid out in (the metadata's; files from before
+    // tiers were laid out in the task files' ranges, the wide tier).
+    let mut seeds: std::collections::BTreeMap<(&str, &str), Vec<u64>> = Default::default();
     for e in &dataset.episodes {
         if e.meta.driver == "sim" {
             seeds
-                .entry(e.meta.task_id.as_str())
+                .entry((e.meta.task_id.as_str(), e.meta.tier.as_str()))
                 .or_default()
                 .push(e.meta.seed);
         }
     }
-    for (task_id, seeds) in seeds {
+    for ((task_id, tier), seeds) in seeds {
+        let tier = match tier {
+            "" => fiveshot_tasks::Tier::Wide,
+            name => match name.parse() {
+                Ok(t) => t,
+                Err(e) => {
+                    eprintln!("WARNING: coverage of {task_id}: {e}");
+                    continue;
+                }
+            },
+        };
         let Some(task) = registry.get(task_id) else {
             continue;
         };
-        match fiveshot_tasks::plan::coverage_summary(task, &seeds) {
+        match fiveshot_tasks::plan::coverage_summary(&task.in_tier(tier), &seeds) {
             Ok((text, warning)) => {
-                println!("coverage: {text}");
+                println!("coverage ({tier} tier): {text}");
                 if let Some(w) = warning {
                     println!("WARNING: {w}");
                 }
