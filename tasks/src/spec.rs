@@ -39,7 +39,18 @@ pub fn seed_range(first: u64, count: u64, flag: &str) -> Result<std::ops::Range<
 /// How widely a task's seeds place its objects (docs/TASKS.md, "Layout tiers"). One task file
 /// serves both: the tier narrows the file's ranges when the task is laid out.
 #[derive(
-    Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum,
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    PartialOrd,
+    Ord,
+    Hash,
+    Serialize,
+    Deserialize,
+    clap::ValueEnum,
 )]
 #[serde(rename_all = "lowercase")]
 pub enum Tier {
