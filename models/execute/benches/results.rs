@@ -38,7 +38,10 @@
 //!
 //! A finished run is reused only when its `run.json` names the same commit (with `+dirty` when
 //! the checkout has uncommitted changes to tracked files outside docs/), step budget, tier and demonstrations,
-//! and its evaluation only with the same rollout count: results never mix code versions.
+//! and its evaluation only with the same rollout count: results never mix code versions. The
+//! commit is read once when the invocation starts (its child runs are handed the same one).
+//! The bench binary does not check that it was built from that commit: run it through `cargo
+//! bench`, which rebuilds it from the checkout, not as a copied binary.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stdout)]
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
@@ -83,6 +86,10 @@ struct Options {
     methods: Vec<String>,
     jobs: usize,
     tier: fiveshot_tasks::Tier,
+    /// The commit this invocation's runs are keyed on: read once at the start (a child run
+    /// gets its parent's, `--run-commit`), so committing while the bench runs does not make the
+    /// parent disown its children's runs.
+    commit: String,
 }
 
 fn options() -> Options {
@@ -114,6 +121,7 @@ fn options() -> Options {
         tier: value("--tier").map_or(fiveshot_tasks::Tier::Wide, |v| {
             v.parse().unwrap_or_else(|e| panic!("--tier: {e}"))
         }),
+        commit: value("--run-commit").unwrap_or_else(commit),
     }
 }
 
@@ -246,6 +254,7 @@ fn main() -> anyhow::Result<()> {
                                     task,
                                     &o.methods,
                                     complete,
+                                    &o.commit,
                                     &rows,
                                     &adapt_s,
                                     &inference_ms,
@@ -279,8 +288,15 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         })?;
         let done = done.into_inner().unwrap();
-        let (current, times, inference, task_rates) =
-            done.summary(task, &o.methods, o.seeds, &rows, &adapt_s, &inference_ms);
+        let (current, times, inference, task_rates) = done.summary(
+            task,
+            &o.methods,
+            o.seeds,
+            &o.commit,
+            &rows,
+            &adapt_s,
+            &inference_ms,
+        );
         rows = current;
         rates.extend(task_rates);
         coverage.extend(done.coverage(task, o.tier, &o.methods, o.seeds)?);
@@ -299,6 +315,7 @@ fn run_in_child(o: &Options, task: &str, method: &str, seed: u64) -> anyhow::Res
         .args(["--tier", o.tier.name()])
         // A multi-task run trains on the demonstrations of these tasks.
         .args(["--tasks", &o.tasks.join(",")])
+        .args(["--run-commit", &o.commit])
         .args(["--child-run", task, method, &seed.to_string()])
         .env("RAYON_NUM_THREADS", "1")
         .status()?;
@@ -332,7 +349,7 @@ struct RateRow {
 }
 
 impl RateRow {
-    fn of(r: &EvalReport, method: &str, training_seed: u64, adapt_s: f64) -> Self {
+    fn of(r: &EvalReport, method: &str, training_seed: u64, adapt_s: f64, commit: &str) -> Self {
         let ci = wilson95(r.successes, r.rollouts.len());
         Self {
             task: r.task.clone(),
@@ -345,7 +362,7 @@ impl RateRow {
             ci_high: ci[1],
             adapt_s,
             policy_hz: r.inference_hz_p50,
-            commit: commit(),
+            commit: commit.to_owned(),
         }
     }
 
@@ -423,11 +440,13 @@ impl TaskRuns {
 
     /// The table rows, adaptation times and inference medians of the earlier tasks plus this
     /// task's training seeds below `seeds`.
+    #[allow(clippy::too_many_arguments)]
     fn summary(
         &self,
         task: &str,
         methods: &[String],
         seeds: u64,
+        commit: &str,
         rows: &[String],
         adapt_s: &[AdaptTimes],
         inference_ms: &[f64],
@@ -441,7 +460,7 @@ impl TaskRuns {
                 reports[*m].push(report.clone());
                 times.push(t.clone());
                 inference.push(report.inference_ms_p50);
-                rates.push(RateRow::of(report, &methods[*m], *seed, t.2));
+                rates.push(RateRow::of(report, &methods[*m], *seed, t.2, commit));
             }
         }
         let mut current = rows.to_vec();
@@ -619,7 +638,7 @@ fn run_one(
     let files = files.as_slice();
     let policy = dir.join(format!("policy-{trained_on}-{method}-{seed}"));
     let key = RunKey {
-        commit: commit(),
+        commit: o.commit.clone(),
         task: trained_on.clone(),
         tier: o.tier,
         method: method.to_owned(),
@@ -806,7 +825,7 @@ fn write_results(o: &Options, p: &Progress<'_>) -> anyhow::Result<()> {
          Policy inference per step (backbone on both cameras + task tokens + prior + policy, \
          median of rollout medians; the evaluation simulates and renders in the same process): \
          {:.1} ms = {:.0} Hz.",
-        commit(),
+        o.commit,
         report::machine(),
         o.tier,
         match o.seeds - o.first_seed {
