@@ -34,7 +34,7 @@
 //! `results-<tasks>` section of docs/RESULTS.md (stamped with the commit), one row per (task,
 //! tier, method, training seed) under `success_rates` in docs/results.json, and every report as
 //! JSON under `$CARGO_TARGET_DIR/fiveshot-results/`. Under `cargo test --all-targets` (no
-//! `--bench`) it does nothing.
+//! `--bench`) it only checks that docs/results.json's `success_rates` rows parse.
 //!
 //! A finished run is reused only when its `run.json` names the same commit (with `+dirty` when
 //! the checkout has uncommitted changes to tracked files outside docs/), step budget, tier and demonstrations,
@@ -177,6 +177,18 @@ fn demo_files(out: &Path, task: &str) -> Vec<PathBuf> {
 
 fn main() -> anyhow::Result<()> {
     if !std::env::args().any(|a| a == "--bench") {
+        // Under `cargo test`: the rows this bench would extend must stay readable by it.
+        let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/results.json");
+        let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&file)?)?;
+        if let Some(rows) = doc.get("success_rates").and_then(|v| v.get("rows")) {
+            let rows: Vec<RateRow> = serde_json::from_value(rows.clone())
+                .map_err(|e| anyhow::anyhow!("{}: success_rates.rows: {e}", file.display()))?;
+            anyhow::ensure!(
+                !rows.is_empty(),
+                "{}: no success_rates rows",
+                file.display()
+            );
+        }
         return Ok(());
     }
     let o = options();
@@ -341,11 +353,13 @@ struct RateRow {
     /// Wilson 95% interval of this seed's rollouts.
     ci_low: f64,
     ci_high: f64,
-    /// The whole `fiveshot adapt`, encoding included, s.
-    adapt_s: f64,
+    /// The whole `fiveshot adapt`, encoding included, s (null in rows from before the bench
+    /// wrote rows, which kept only medians).
+    adapt_s: Option<f64>,
     /// Policy steps per second the inference allows (median of the rollouts' medians).
     policy_hz: f64,
-    commit: String,
+    /// The commit of the run (null in rows from before the bench stamped commits).
+    commit: Option<String>,
 }
 
 impl RateRow {
@@ -360,9 +374,9 @@ impl RateRow {
             rollouts: r.rollouts.len(),
             ci_low: ci[0],
             ci_high: ci[1],
-            adapt_s,
+            adapt_s: Some(adapt_s),
             policy_hz: r.inference_hz_p50,
-            commit: commit.to_owned(),
+            commit: Some(commit.to_owned()),
         }
     }
 
