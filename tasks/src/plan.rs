@@ -136,15 +136,19 @@ pub fn plan(
         .iter()
         .map(|c| reference.iter().map(|r| distance(c, r)).collect())
         .collect();
-    let mut nearest: Vec<f64> = reference
+    // Each reference layout's distance to its nearest recorded demonstration.
+    let recorded_pos: Vec<Vec<[f64; 2]>> =
+        recorded.iter().map(|d| named_positions(task, d)).collect();
+    let recorded_nearest: Vec<f64> = reference
         .iter()
         .map(|r| {
-            recorded
+            recorded_pos
                 .iter()
-                .map(|d| distance(r, &named_positions(task, d)))
+                .map(|d| distance(r, d))
                 .fold(f64::INFINITY, f64::min)
         })
         .collect();
+    let mut nearest = recorded_nearest.clone();
     let mut chosen: Vec<usize> = Vec::with_capacity(count);
     for _ in 0..count {
         let mut best: Option<(f64, usize)> = None;
@@ -165,15 +169,6 @@ pub fn plan(
     }
     // Then swaps (as PAM refines k-medoids): replace a chosen layout by a candidate while that
     // lowers the total distance, a few passes at most.
-    let recorded_nearest: Vec<f64> = reference
-        .iter()
-        .map(|r| {
-            recorded
-                .iter()
-                .map(|d| distance(r, &named_positions(task, d)))
-                .fold(f64::INFINITY, f64::min)
-        })
-        .collect();
     let total_without = |chosen: &[usize], skip: usize| -> Vec<f64> {
         recorded_nearest
             .iter()
