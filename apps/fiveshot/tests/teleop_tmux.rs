@@ -22,6 +22,25 @@ impl Drop for Reaper {
     }
 }
 
+/// `fiveshot sim` without cameras for robot `robot`, listening on loopback `port`.
+fn simulator(robot: &str, port: u16) -> Reaper {
+    Reaper(
+        Command::new(BIN)
+            .args([
+                "sim",
+                "--robot",
+                robot,
+                "--no-cameras",
+                "--duration-s",
+                "120",
+            ])
+            .args(["--listen", &format!("tcp/127.0.0.1:{port}")])
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    )
+}
+
 /// A tmux server of our own (its own socket), killed at the end.
 struct Tmux {
     socket: String,
@@ -64,21 +83,7 @@ impl Drop for Tmux {
 fn keyboard_teleop_in_tmux_drives_the_sim_and_controls_episodes() {
     let port = free_port();
     let robot = format!("tmux{}", std::process::id());
-    let _sim = Reaper(
-        Command::new(BIN)
-            .args([
-                "sim",
-                "--robot",
-                &robot,
-                "--no-cameras",
-                "--duration-s",
-                "120",
-            ])
-            .args(["--listen", &format!("tcp/127.0.0.1:{port}")])
-            .stdout(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    let _sim = simulator(&robot, port);
     let rt = tokio::runtime::Runtime::new().unwrap();
     let bus = rt
         .block_on(BusArgs::loopback(&robot, None, &[port]).open())
@@ -228,21 +233,7 @@ fn teleop_plan_shows_and_resets_to_the_planned_layouts() {
 
     let port = free_port();
     let robot = format!("plan{}", std::process::id());
-    let _sim = Reaper(
-        Command::new(BIN)
-            .args([
-                "sim",
-                "--robot",
-                &robot,
-                "--no-cameras",
-                "--duration-s",
-                "120",
-            ])
-            .args(["--listen", &format!("tcp/127.0.0.1:{port}")])
-            .stdout(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    let _sim = simulator(&robot, port);
     let rt = tokio::runtime::Runtime::new().unwrap();
     let bus = rt
         .block_on(BusArgs::loopback(&robot, None, &[port]).open())
