@@ -948,6 +948,11 @@ impl Stage2Trainer {
         self.shards = shards.max(1);
     }
 
+    /// The data-parallel shards of every step ([`Self::set_shards`]).
+    pub fn shard_count(&self) -> usize {
+        self.shards
+    }
+
     pub fn model(&self) -> &Stage2 {
         &self.model
     }

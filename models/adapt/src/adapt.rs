@@ -112,6 +112,17 @@ pub struct AdaptArgs {
     /// the ones it was trained with (a differing config field is named).
     #[arg(long)]
     pub init: Option<PathBuf>,
+    /// Load and encode the demonstrations one episode at a time, their tokens held in half
+    /// precision: a corpus of thousands of episodes fits in memory, as in `fiveshot pretrain`.
+    /// This is how the multi-task Stage II is pretrained on the Stage I corpus
+    /// (docs/ADAPT.md, "A pretrained Stage II"). Needs `--views 0`; no coverage report.
+    #[arg(long)]
+    pub stream: bool,
+    /// Train Stage II from random weights even when the Stage I skills ship a pretrained one
+    /// (`<skills>/stage2`, which BooST otherwise fine-tunes): the from-scratch ablation, and
+    /// how that pretrained Stage II is itself trained.
+    #[arg(long)]
+    pub from_scratch: bool,
 }
 
 /// At most this many data-parallel shards by default: batches of 32 split further only add
@@ -194,6 +205,10 @@ pub struct PolicyInfo {
 }
 
 pub const POLICY_INFO_FILE: &str = "policy.json";
+
+/// Sub-folder of a Stage I checkpoint with the multi-task Stage II pretrained on its corpus (a
+/// policy folder), which `fiveshot adapt` fine-tunes unless told `--from-scratch`.
+pub const PRETRAINED_STAGE2_DIR: &str = "stage2";
 
 /// One instruction a policy was trained on.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -506,6 +521,33 @@ pub struct AdaptSummary {
     pub last: Option<Stage2Step>,
 }
 
+/// Says so when the demonstrations are of several tasks (one policy for all of them).
+fn print_tasks(dataset: &fiveshot_recordings::dataset::Dataset) {
+    let tasks: std::collections::BTreeSet<&str> = dataset
+        .episodes
+        .iter()
+        .map(|e| e.meta.task_id.as_str())
+        .collect();
+    if tasks.len() > 1 {
+        let counts: Vec<String> = tasks
+            .iter()
+            .map(|t| {
+                let n = dataset
+                    .episodes
+                    .iter()
+                    .filter(|e| e.meta.task_id == *t)
+                    .count();
+                format!("{t} ({n})")
+            })
+            .collect();
+        println!(
+            "one multi-task policy for {} tasks, conditioned on each demonstration's instruction: {}",
+            tasks.len(),
+            counts.join(", ")
+        );
+    }
+}
+
 /// What the simulated demonstrations cover of their task's layout space, with a warning when
 /// under half of it lies within 40 mm of one (docs/TASKS.md, "Planned demonstrations"). Real
 /// robot episodes (no seeded layout) and tasks this build does not know are left out.
@@ -605,81 +647,247 @@ fn check_init(
 pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     let start = Instant::now();
     let device = Device::Cpu;
-    let dataset_cfg = crate::load::dataset_config();
-    let dataset = crate::load::load_dataset(&args.demos, "the demonstrations", args.allow_damaged)?;
-    let tasks: std::collections::BTreeSet<&str> = dataset
-        .episodes
-        .iter()
-        .map(|e| e.meta.task_id.as_str())
-        .collect();
-    if tasks.len() > 1 {
-        let counts: Vec<String> = tasks
+    let dataset = load_demos(args)?;
+    let method = Method::resolve(args)?;
+    let frozen = crate::load::Frozen::load(&method.backbone, &device)
+        .with_context(|| format!("the frozen backbone of {}", method.skills.display()))?;
+    let encoded = encode_demos(args, &method, dataset.as_ref(), &frozen, &device)?;
+    let corpus = encoded.corpus();
+    // Fine-tuning keeps the normalisation the weights were trained in.
+    let (action_norm, proprio_norm) = match &method.init {
+        Some((_, info)) => (info.actions.clone(), info.proprio.clone()),
+        None => corpus.fit_normalizers().map_err(anyhow::Error::msg)?,
+    };
+    let config = stage2_config(&method, &frozen, args.skill_source)?;
+    let sampler = build_sampler(
+        &encoded,
+        &method,
+        &config,
+        (&action_norm, &proprio_norm),
+        &device,
+    )?;
+    let mut trainer = build_trainer(args, &method, &config, &action_norm, &device)?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let train_start = Instant::now();
+    let (steps, last) = train(args, &mut trainer, &sampler, &device)?;
+    let train_wall_s = train_start.elapsed().as_secs_f64();
+    trainer.save(&args.out)?;
+    if config.task_tokens > 0 {
+        // Execution computes the task tokens with the same frozen encoder: the policy folder
+        // carries its own copy (3.8 MB for the shipped one), so it needs nothing else.
+        copy_skills(&method.skills, &args.out.join(TASK_ENCODER_DIR))?;
+    }
+    // Seeds vary the wording and demonstrations may be of several tasks: the policy keeps
+    // every (task, instruction) and, as its default, the first demo's.
+    let instructions = trained_instructions(&corpus.episodes, &corpus.text)?;
+    let instruction = corpus.episodes[0].instruction.clone();
+    let (image_width, image_height) = frame_size(args, dataset.as_ref())?;
+    let info = PolicyInfo {
+        format_version: 1,
+        backbone: if method.scratch.is_some() {
+            BackboneKind::Scratch
+        } else {
+            frozen.kind()
+        },
+        backbone_input_size: match &method.scratch {
+            Some(cfg) => cfg.input_size,
+            None => frozen.vision().input_size(),
+        },
+        backbone_tap: method.backbone.tap,
+        action_frame: method.backbone.action_frame,
+        instruction_embedding: corpus.text[&instruction].clone(),
+        instruction,
+        task_id: corpus.episodes[0].task_id.clone(),
+        instructions,
+        sample_rate_hz: crate::load::dataset_config().rate_hz,
+        image_width,
+        image_height,
+        actions: action_norm,
+        proprio: proprio_norm,
+        skills: (!args.bc).then(|| method.skills.clone()),
+        demos: corpus
+            .episodes
             .iter()
-            .map(|t| {
-                let n = dataset
-                    .episodes
-                    .iter()
-                    .filter(|e| e.meta.task_id == *t)
-                    .count();
-                format!("{t} ({n})")
-            })
-            .collect();
-        println!(
-            "one multi-task policy for {} tasks, conditioned on each demonstration's instruction: {}",
-            tasks.len(),
-            counts.join(", ")
+            .map(|e| e.path.display().to_string())
+            .collect(),
+        demo_seeds: corpus.episodes.iter().map(|e| e.seed).collect(),
+        demo_task_ids: corpus.episodes.iter().map(|e| e.task_id.clone()).collect(),
+        augment_views: args.views,
+        proprio_noise: args.proprio_noise,
+        train_steps: steps,
+        train_threads: trainer.shard_count(),
+        train_wall_s,
+        adapt_wall_s: start.elapsed().as_secs_f64(),
+        clip_dir: if method.scratch.is_none() {
+            method.backbone.clip_dir.clone()
+        } else {
+            None
+        },
+        scratch_cnn: method.scratch.clone(),
+        init: method.init.as_ref().map(|(dir, _)| dir.clone()),
+    };
+    fiveshot_models::checkpoint::write_atomic(
+        &args.out.join(POLICY_INFO_FILE),
+        serde_json::to_string_pretty(&info)?.as_bytes(),
+    )?;
+    Ok(AdaptSummary {
+        demos: corpus.episodes.len(),
+        samples: sampler.len(),
+        steps,
+        wall_s: start.elapsed().as_secs_f64(),
+        parameters: trainer.parameter_count(),
+        label_histogram: sampler.label_histogram(config.codes),
+        last,
+    })
+}
+
+/// The demonstrations loaded whole (with their damage and coverage reported), or None when
+/// `--stream` loads them one at a time while encoding.
+fn load_demos(args: &AdaptArgs) -> anyhow::Result<Option<fiveshot_recordings::dataset::Dataset>> {
+    if !args.stream {
+        let dataset =
+            crate::load::load_dataset(&args.demos, "the demonstrations", args.allow_damaged)?;
+        print_tasks(&dataset);
+        print_coverage(&dataset);
+        return Ok(Some(dataset));
+    }
+    if args.views > 0 {
+        bail!("--stream holds no augmented views: pass --views 0");
+    }
+    if args.backbone == Some(BackboneKind::Scratch) {
+        bail!(
+            "--stream holds the frozen backbone's tokens, not frames: not with --backbone scratch"
         );
     }
-    print_coverage(&dataset);
-    // The policy to fine-tune: read first, so a wrong folder costs nothing.
-    let init = match &args.init {
-        Some(dir) => Some(
-            PolicyInfo::load(dir)
-                .with_context(|| format!("--init {}: not a policy folder", dir.display()))?,
-        ),
-        None => None,
-    };
-    let skills = args
-        .skills
-        .clone()
-        .or_else(|| init.as_ref().and_then(|i| i.skills.clone()))
-        .unwrap_or_else(shipped_skills);
-    if let (Some(dir), Some(info)) = (&args.init, &init) {
-        check_init(dir, info, args, &skills)?;
+    if args.allow_damaged {
+        bail!("--stream refuses damaged episodes: leave out --allow-damaged (or --stream)");
     }
-    // The frozen backbone: the skills' own (behaviour cloning uses the same, so the two
-    // compare on the same features).
-    let frozen_kind = SkillBackbone::read(&skills)?;
-    let scratch = match args.backbone {
-        None => None,
-        Some(BackboneKind::Scratch) => Some(ScratchCnnConfig::adapt()),
-        Some(kind) if kind == frozen_kind.backbone => None,
-        Some(kind) => bail!(
-            "--backbone {kind}: the Stage I skills in {} were pretrained on {}; adapt encodes \
-             with their backbone (or trains a scratch CNN: --backbone scratch)",
-            skills.display(),
-            frozen_kind.backbone
-        ),
-    };
-    // The task tokens and the decoder read the frozen backbone's tokens: a policy that sees
-    // only its own CNN has neither.
-    let no_task_tokens = args.no_task_tokens || scratch.is_some();
-    let encoder = if args.bc {
-        None
-    } else {
-        Some(SkillEncoder::load(&skills, &device).with_context(|| {
-            format!(
-                "loading the Stage I skills from {} (--skills DIR, or --bc for behaviour cloning)",
-                skills.display()
-            )
-        })?)
-    };
-    // Read before encoding the demonstrations (minutes), so a missing file costs nothing.
-    let skill_actions = if !args.bc && !no_task_tokens && !args.no_skill_decoder {
-        Some(read_skill_actions(&skills)?)
-    } else {
-        None
-    };
+    Ok(None)
+}
+
+/// What the flags ask for, resolved and checked before anything is encoded (minutes), so a
+/// wrong folder or flag costs nothing.
+struct Method {
+    /// The Stage I checkpoint and the frozen backbone it was pretrained on (behaviour cloning
+    /// uses the same backbone, so the two compare on the same features).
+    skills: PathBuf,
+    backbone: SkillBackbone,
+    /// The policy to fine-tune and its `policy.json`.
+    init: Option<(PathBuf, PolicyInfo)>,
+    /// The scratch CNN the policy trains instead of reading the frozen backbone.
+    scratch: Option<ScratchCnnConfig>,
+    /// The frozen Stage I encoder (None for behaviour cloning).
+    encoder: Option<SkillEncoder>,
+    /// Stage I's action statistics, when the policy refines its decoder's chunk.
+    skill_actions: Option<Normalizer>,
+    no_task_tokens: bool,
+}
+
+impl Method {
+    fn resolve(args: &AdaptArgs) -> anyhow::Result<Self> {
+        if args.from_scratch && args.init.is_some() {
+            bail!("--from-scratch and --init ask for opposite starts: give one");
+        }
+        let mut init = match &args.init {
+            Some(dir) => Some((
+                dir.clone(),
+                PolicyInfo::load(dir)
+                    .with_context(|| format!("--init {}: not a policy folder", dir.display()))?,
+            )),
+            None => None,
+        };
+        let skills = args
+            .skills
+            .clone()
+            .or_else(|| init.as_ref().and_then(|(_, i)| i.skills.clone()))
+            .unwrap_or_else(shipped_skills);
+        // BooST's default start: the Stage II pretrained on the skills' corpus, if they ship one.
+        let pretrained = skills.join(PRETRAINED_STAGE2_DIR);
+        if init.is_none()
+            && !args.from_scratch
+            && !args.bc
+            && pretrained.join(POLICY_INFO_FILE).exists()
+        {
+            let info = PolicyInfo::load(&pretrained).with_context(|| {
+                format!(
+                    "the pretrained Stage II {} (--from-scratch trains without it)",
+                    pretrained.display()
+                )
+            })?;
+            init = Some((pretrained, info));
+        }
+        if let Some((dir, info)) = &init {
+            check_init(dir, info, args, &skills)?;
+        }
+        let backbone = SkillBackbone::read(&skills)?;
+        let scratch = match args.backbone {
+            None => None,
+            Some(BackboneKind::Scratch) => Some(ScratchCnnConfig::adapt()),
+            Some(kind) if kind == backbone.backbone => None,
+            Some(kind) => bail!(
+                "--backbone {kind}: the Stage I skills in {} were pretrained on {}; adapt encodes \
+                 with their backbone (or trains a scratch CNN: --backbone scratch)",
+                skills.display(),
+                backbone.backbone
+            ),
+        };
+        // The task tokens and the decoder read the frozen backbone's tokens: a policy that
+        // sees only its own CNN has neither.
+        let no_task_tokens = args.no_task_tokens || scratch.is_some();
+        let encoder = if args.bc {
+            None
+        } else {
+            Some(SkillEncoder::load(&skills, &Device::Cpu).with_context(|| {
+                format!(
+                    "loading the Stage I skills from {} (--skills DIR, or --bc for behaviour cloning)",
+                    skills.display()
+                )
+            })?)
+        };
+        let skill_actions = if !args.bc && !no_task_tokens && !args.no_skill_decoder {
+            Some(read_skill_actions(&skills)?)
+        } else {
+            None
+        };
+        Ok(Self {
+            skills,
+            backbone,
+            init,
+            scratch,
+            encoder,
+            skill_actions,
+            no_task_tokens,
+        })
+    }
+}
+
+/// The demonstrations encoded: the frozen backbone's tokens (cached), and with the scratch
+/// CNN the frames themselves.
+struct Encoded {
+    /// None only for behaviour cloning on the scratch CNN (nothing to label).
+    frozen: Option<crate::data::Corpus>,
+    /// The scratch CNN's input frames (and their views), kept in memory.
+    pixels: Option<crate::data::Corpus>,
+}
+
+impl Encoded {
+    /// What the policy trains on.
+    fn corpus(&self) -> &crate::data::Corpus {
+        match (&self.frozen, &self.pixels) {
+            (_, Some(c)) | (Some(c), None) => c,
+            (None, None) => unreachable!("encode_demos encodes one of the two"),
+        }
+    }
+}
+
+fn encode_demos(
+    args: &AdaptArgs,
+    method: &Method,
+    dataset: Option<&fiveshot_recordings::dataset::Dataset>,
+    frozen: &crate::load::Frozen,
+    device: &Device,
+) -> anyhow::Result<Encoded> {
     let cache = args
         .cache
         .clone()
@@ -689,67 +897,70 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         ..Augment::ADAPT
     };
     // With the scratch CNN the frozen backbone's tokens of the plain frames only label skills
-    // (so behaviour cloning on it encodes none); the policy trains on the frames themselves
-    // (and their views), kept in memory.
-    let frozen = crate::load::Frozen::load(&frozen_kind, &device)
-        .with_context(|| format!("the frozen backbone of {}", skills.display()))?;
-    let frozen_corpus = if scratch.is_some() && encoder.is_none() {
+    // (so behaviour cloning on it encodes none).
+    let frozen_corpus = if method.scratch.is_some() && method.encoder.is_none() {
         None
     } else {
-        let views = if scratch.is_some() {
+        let views = if method.scratch.is_some() {
             Augment::NONE
         } else {
             augment
         };
-        let mut c = crate::load::encode(&dataset, &cache, views, &frozen, &device)?;
+        let mut c = match dataset {
+            Some(dataset) => crate::load::encode(dataset, &cache, views, frozen, device)?,
+            None => crate::load::encode_streaming(
+                &args.demos,
+                "the demonstrations",
+                &cache,
+                frozen,
+                1,
+                true,
+                device,
+            )?,
+        };
         // The skills' action frame, so the labels, the decoder and the policy speak alike.
-        c.express_actions(frozen_kind.action_frame);
+        c.express_actions(method.backbone.action_frame);
         Some(c)
     };
-    let (vision, text) = (frozen.vision(), frozen.text());
-    let pixel_corpus = match &scratch {
-        Some(cfg) => Some(
-            crate::load::encode_with(
-                &dataset,
+    let pixels = match (&method.scratch, dataset) {
+        (Some(cfg), Some(dataset)) => {
+            let mut c = crate::load::encode_with(
+                dataset,
                 None,
                 augment,
                 &PixelInput {
                     input_size: cfg.input_size,
                 },
-                text,
-                &device,
-            )
-            .map(|mut c| {
-                c.express_actions(frozen_kind.action_frame);
-                c
-            })?,
-        ),
-        None => None,
+                frozen.text(),
+                device,
+            )?;
+            c.express_actions(method.backbone.action_frame);
+            Some(c)
+        }
+        _ => None,
     };
-    let Some(corpus) = frozen_corpus.as_ref().or(pixel_corpus.as_ref()) else {
+    if frozen_corpus.is_none() && pixels.is_none() {
         bail!("internal: neither the frozen tokens nor the pixels were encoded");
-    };
+    }
+    Ok(Encoded {
+        frozen: frozen_corpus,
+        pixels,
+    })
+}
+
+/// The Stage II networks for these tokens and skills.
+fn stage2_config(
+    method: &Method,
+    frozen: &crate::load::Frozen,
+    skill_source: SkillSource,
+) -> anyhow::Result<Stage2Config> {
+    let (vision, text) = (frozen.vision(), frozen.text());
     // The policy's tokens: the scratch CNN's shape, or the frozen backbone's.
-    let (obs_tokens, obs_dim, obs_side) = match &scratch {
-        Some(cfg) => (cfg.num_tokens(), cfg.token_dim(), cfg.input_size),
-        None => (vision.num_tokens(), vision.token_dim(), vision.input_size()),
+    let (obs_tokens, obs_dim) = match &method.scratch {
+        Some(cfg) => (cfg.num_tokens(), cfg.token_dim()),
+        None => (vision.num_tokens(), vision.token_dim()),
     };
-    let (image_width, image_height) = dataset
-        .episodes
-        .iter()
-        .find_map(|e| e.samples.first())
-        .map_or((0, 0), |s| s.front.dimensions());
-    // Seeds vary the wording and demonstrations may be of several tasks: the policy keeps
-    // every (task, instruction) and, as its default, the first demo's.
-    let instructions = trained_instructions(&corpus.episodes, &corpus.text)?;
-    let instruction = corpus.episodes[0].instruction.clone();
-    let embedding = corpus.text[&instruction].clone();
-    // Fine-tuning keeps the normalisation the weights were trained in.
-    let (action_norm, proprio_norm) = match &init {
-        Some(info) => (info.actions.clone(), info.proprio.clone()),
-        None => corpus.fit_normalizers().map_err(anyhow::Error::msg)?,
-    };
-    let code_dim = encoder.as_ref().map_or(64, |e| e.config().rvq.dim);
+    let code_dim = method.encoder.as_ref().map_or(64, |e| e.config().rvq.dim);
     let mut config = Stage2Config::new(
         obs_tokens,
         obs_dim,
@@ -758,10 +969,10 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         ACTION_DIM,
         code_dim,
     );
-    config.horizon = dataset_cfg.horizon;
-    config.use_skills = !args.bc;
-    config.skill_source = args.skill_source;
-    if let Some(enc) = &encoder {
+    config.horizon = crate::load::dataset_config().horizon;
+    config.use_skills = method.encoder.is_some();
+    config.skill_source = skill_source;
+    if let Some(enc) = &method.encoder {
         let c = enc.config();
         if c.horizon != config.horizon
             || c.vision_dim != vision.token_dim()
@@ -779,39 +990,60 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         }
         config.codes = c.rvq.codes;
         config.levels = c.rvq.levels;
-        if !no_task_tokens {
+        if !method.no_task_tokens {
             config.task_tokens = c.queries;
             config.task_dim = c.width;
         }
         // The decoder reads the task tokens, so the no-task-tokens ablation has none.
-        if skill_actions.is_some() {
+        if method.skill_actions.is_some() {
             config.decoder_hidden = c.hidden;
         }
     }
-    let mut sampler = Stage2Sampler::new(
-        corpus,
-        encoder.as_ref(),
-        config.history,
-        action_norm.clone(),
-        proprio_norm.clone(),
-        &device,
-    )?;
-    if let Some(pixel_corpus) = pixel_corpus.as_ref().filter(|_| frozen_corpus.is_some()) {
-        // The labels of the frozen tokens, on the samples of the frames.
-        sampler = Stage2Sampler::new(
-            pixel_corpus,
-            None,
+    Ok(config)
+}
+
+/// Training batches: every sample labelled once by the frozen Stage I encoder (on the frozen
+/// tokens, also when the policy trains on the frames), with the task tokens when the policy
+/// reads them.
+fn build_sampler<'a>(
+    encoded: &'a Encoded,
+    method: &Method,
+    config: &Stage2Config,
+    (actions, proprio): (&Normalizer, &Normalizer),
+    device: &Device,
+) -> anyhow::Result<Stage2Sampler<'a>> {
+    let new = |corpus, encoder| {
+        Stage2Sampler::new(
+            corpus,
+            encoder,
             config.history,
-            action_norm.clone(),
-            proprio_norm.clone(),
-            &device,
-        )?
-        .with_labels(sampler.labels())?;
+            actions.clone(),
+            proprio.clone(),
+            device,
+        )
+    };
+    let mut sampler = match (&encoded.frozen, &encoded.pixels) {
+        // The labels of the frozen tokens, on the samples of the frames.
+        (Some(frozen), Some(pixels)) => {
+            let labelled = new(frozen, method.encoder.as_ref())?;
+            new(pixels, None)?.with_labels(labelled.labels())?
+        }
+        _ => new(encoded.corpus(), method.encoder.as_ref())?,
+    };
+    if let Some(enc) = method.encoder.as_ref().filter(|_| config.task_tokens > 0) {
+        sampler = sampler.with_task_tokens(enc, device)?;
     }
-    if let Some(enc) = encoder.as_ref().filter(|_| config.task_tokens > 0) {
-        sampler = sampler.with_task_tokens(enc, &device)?;
-    }
-    let codebook = match &encoder {
+    Ok(sampler)
+}
+
+fn build_trainer(
+    args: &AdaptArgs,
+    method: &Method,
+    config: &Stage2Config,
+    action_norm: &Normalizer,
+    device: &Device,
+) -> anyhow::Result<Stage2Trainer> {
+    let codebook = match &method.encoder {
         Some(enc) => Some(codebooks(enc.rvq())?),
         None => None,
     };
@@ -820,15 +1052,15 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         ..OptimConfig::default()
     };
     let mut trainer = Stage2Trainer::new(
-        &config,
+        config,
         codebook.as_ref(),
         &optim,
         args.max_steps,
         args.seed,
-        &device,
+        device,
     )?;
-    if let Some(cfg) = &scratch {
-        trainer = trainer.with_image_encoder(cfg.input_size, &device, |vb| {
+    if let Some(cfg) = &method.scratch {
+        trainer = trainer.with_image_encoder(cfg.input_size, device, |vb| {
             let cnn = ScratchCnn::new(vb, cfg.clone())?;
             Ok(Box::new(move |x: &candle_core::Tensor| cnn.encode(x)))
         })?;
@@ -845,18 +1077,27 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     // A step does not get faster on a second core by itself (small ops); two shards of the
     // batch on two threads do (docs/MODELS.md).
     trainer.set_shards(threads);
-    if let Some(stage1) = &skill_actions {
-        let (decoder, scale, shift) = stage1_decoder(&skills, stage1, &action_norm, &device)?;
+    if let Some(stage1) = &method.skill_actions {
+        let (decoder, scale, shift) = stage1_decoder(&method.skills, stage1, action_norm, device)?;
         trainer.set_decoder(&decoder, &scale, &shift)?;
     }
-    if let Some(dir) = &args.init {
+    if let Some((dir, _)) = &method.init {
         trainer
-            .init_from(dir, &device)
+            .init_from(dir, device)
             .with_context(|| format!("--init {}", dir.display()))?;
         println!("fine-tuning {} ({} steps)", dir.display(), args.max_steps);
     }
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
+    Ok(trainer)
+}
+
+/// The training loop: `--max-steps` steps or `--minutes`, whichever ends first, with a
+/// progress bar and one `train.jsonl` line every 10 steps. Returns the steps done and the last.
+fn train(
+    args: &AdaptArgs,
+    trainer: &mut Stage2Trainer,
+    sampler: &Stage2Sampler<'_>,
+    device: &Device,
+) -> anyhow::Result<(usize, Option<Stage2Step>)> {
     let log_path = args.out.join("train.jsonl");
     let mut log = std::fs::File::create(&log_path)
         .with_context(|| format!("creating {}", log_path.display()))?;
@@ -867,7 +1108,7 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
     let mut last = None;
     let mut steps = 0;
     while steps < args.max_steps && train_start.elapsed().as_secs_f64() < budget_s {
-        let mut batch = sampler.batch(args.batch, &mut rng, &device)?;
+        let mut batch = sampler.batch(args.batch, &mut rng, device)?;
         if args.proprio_noise > 0.0 {
             batch.obs.proprio = add_noise(&batch.obs.proprio, args.proprio_noise, &mut rng)?;
         }
@@ -884,65 +1125,35 @@ pub fn run(args: &AdaptArgs) -> anyhow::Result<AdaptSummary> {
         last = Some(step);
     }
     bar.finish_and_clear();
-    trainer.save(&args.out)?;
-    if config.task_tokens > 0 {
-        // Execution computes the task tokens with the same frozen encoder: the policy folder
-        // carries its own copy (3.8 MB for the shipped one), so it needs nothing else.
-        copy_skills(&skills, &args.out.join(TASK_ENCODER_DIR))?;
-    }
-    let info = PolicyInfo {
-        format_version: 1,
-        backbone: if scratch.is_some() {
-            BackboneKind::Scratch
-        } else {
-            frozen.kind()
-        },
-        backbone_input_size: obs_side,
-        backbone_tap: frozen_kind.tap,
-        action_frame: frozen_kind.action_frame,
-        instruction,
-        instruction_embedding: embedding,
-        task_id: corpus.episodes[0].task_id.clone(),
-        instructions,
-        sample_rate_hz: dataset_cfg.rate_hz,
-        image_width,
-        image_height,
-        actions: action_norm,
-        proprio: proprio_norm,
-        skills: (!args.bc).then_some(skills),
-        demos: corpus
-            .episodes
+    Ok((steps, last))
+}
+
+/// The demonstrations' camera frame size (streamed: the first episode's, read again; a
+/// corpus's episodes share one).
+fn frame_size(
+    args: &AdaptArgs,
+    dataset: Option<&fiveshot_recordings::dataset::Dataset>,
+) -> anyhow::Result<(u32, u32)> {
+    let first = |d: &fiveshot_recordings::dataset::Dataset| {
+        d.episodes
             .iter()
-            .map(|e| e.path.display().to_string())
-            .collect(),
-        demo_seeds: corpus.episodes.iter().map(|e| e.seed).collect(),
-        demo_task_ids: corpus.episodes.iter().map(|e| e.task_id.clone()).collect(),
-        augment_views: args.views,
-        proprio_noise: args.proprio_noise,
-        train_steps: steps,
-        train_threads: threads,
-        train_wall_s: train_start.elapsed().as_secs_f64(),
-        adapt_wall_s: start.elapsed().as_secs_f64(),
-        clip_dir: if scratch.is_none() {
-            frozen_kind.clip_dir.clone()
-        } else {
-            None
-        },
-        scratch_cnn: scratch,
-        init: args.init.clone(),
+            .find_map(|e| e.samples.first())
+            .map_or((0, 0), |s| s.front.dimensions())
     };
-    fiveshot_models::checkpoint::write_atomic(
-        &args.out.join(POLICY_INFO_FILE),
-        serde_json::to_string_pretty(&info)?.as_bytes(),
-    )?;
-    Ok(AdaptSummary {
-        demos: corpus.episodes.len(),
-        samples: sampler.len(),
-        steps,
-        wall_s: start.elapsed().as_secs_f64(),
-        parameters: trainer.parameter_count(),
-        label_histogram: sampler.label_histogram(config.codes),
-        last,
+    Ok(match dataset {
+        Some(dataset) => first(dataset),
+        None => {
+            let files = fiveshot_recordings::dataset::Dataset::files(&args.demos)?;
+            let Some(file) = files.first() else {
+                return Ok((0, 0));
+            };
+            let ep = fiveshot_recordings::dataset::load_episode(
+                file,
+                0,
+                &crate::load::dataset_config(),
+            )?;
+            ep.samples.first().map_or((0, 0), |s| s.front.dimensions())
+        }
     })
 }
 

@@ -349,7 +349,8 @@ impl<'a> Stage2Sampler<'a> {
         let mut prop = Vec::with_capacity(self.history * crate::actions::PROPRIO_DIM);
         for j in 0..self.history {
             let idx = (k + j + 1).saturating_sub(self.history);
-            vision.push(tokens.get(idx)?);
+            // Half-precision tokens (a streamed corpus) train in single precision.
+            vision.push(tokens.get(idx)?.to_dtype(candle_core::DType::F32)?);
             if let Some(t) = task {
                 steps.push(t.get(idx)?);
             }
@@ -419,7 +420,10 @@ pub fn task_tokens(encoder: &SkillEncoder, vision: &Tensor, text: &Tensor) -> Re
     let mut out = Vec::new();
     for start in (0..n).step_by(256) {
         let len = (n - start).min(256);
-        let frames = vision.narrow(0, start, len)?.reshape((len, cams * t, d))?;
+        let frames = vision
+            .narrow(0, start, len)?
+            .reshape((len, cams * t, d))?
+            .to_dtype(candle_core::DType::F32)?;
         let text = text.unsqueeze(0)?.broadcast_as((len, text.dim(0)?))?;
         let (fused, _) = encoder
             .task_encoder()

@@ -253,6 +253,8 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         backbone: None,
         allow_damaged: false,
         init: None,
+        stream: false,
+        from_scratch: false,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt).unwrap();
     assert_eq!(summary.steps, 4);
@@ -300,9 +302,13 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         &AtomicBool::new(false),
     )
     .unwrap();
+    // Streamed, as the corpus-pretrained Stage II is trained: one episode at a time, half
+    // precision tokens, no views.
     let multi = AdaptArgs {
         demos: vec![corpus.clone(), other.clone()],
         out: dir.path().join("multi"),
+        stream: true,
+        views: 0,
         ..adapt.clone()
     };
     fiveshot_adapt::adapt::run(&multi).unwrap();
@@ -366,6 +372,39 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         .unwrap_err()
     );
     assert!(err.contains("same method"), "{err}");
+
+    // Skills that ship a pretrained Stage II: BooST fine-tunes it unless told --from-scratch.
+    let shipped = skills.join(fiveshot_adapt::adapt::PRETRAINED_STAGE2_DIR);
+    copy_dir(&multi.out, &shipped);
+    let default = AdaptArgs {
+        demos: vec![other.clone()],
+        out: dir.path().join("default"),
+        init: None,
+        skills: Some(skills.clone()),
+        max_steps: 2,
+        ..adapt.clone()
+    };
+    fiveshot_adapt::adapt::run(&default).unwrap();
+    let default_info = PolicyInfo::load(&default.out).unwrap();
+    assert_eq!(default_info.init.as_deref(), Some(shipped.as_path()));
+    assert_eq!(default_info.actions, info.actions, "the corpus's normalisation");
+    let scratch_stage2 = AdaptArgs {
+        out: dir.path().join("scratch-stage2"),
+        from_scratch: true,
+        ..default.clone()
+    };
+    fiveshot_adapt::adapt::run(&scratch_stage2).unwrap();
+    assert_eq!(PolicyInfo::load(&scratch_stage2.out).unwrap().init, None);
+    let err = format!(
+        "{:#}",
+        fiveshot_adapt::adapt::run(&AdaptArgs {
+            init: Some(multi.out.clone()),
+            ..scratch_stage2.clone()
+        })
+        .unwrap_err()
+    );
+    assert!(err.contains("--from-scratch"), "{err}");
+    std::fs::remove_dir_all(&shipped).unwrap();
 
     adapt.bc = true;
     adapt.skills = None;
@@ -574,5 +613,19 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     for (a, (target, _)) in chunk.actions.iter().zip(&chunk.targets) {
         let (expected, _) = fiveshot_adapt::actions::decode_action(&tcp, a);
         assert!((expected.translation.vector - target.translation.vector).norm() < 1e-9);
+    }
+}
+
+/// Copies the folder `from` (files and sub-folders) to `to`.
+fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
     }
 }

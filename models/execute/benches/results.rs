@@ -20,8 +20,12 @@
 //! wall time is then measured beside the other's. (Two runs as threads of one process share
 //! one thread pool and were slower than one run at a time.)
 //!
-//! Methods: `boost` (the default `fiveshot adapt`: the policy refines Stage I's decoder),
-//! `boost-no-decoder` (`--no-skill-decoder`, the paper's policy head alone), `bc` (`--bc`) and
+//! Methods: `boost` (the default `fiveshot adapt`: the shipped Stage II pretrained on the
+//! corpus, when the skills ship one, fine-tuned; the policy refines Stage I's decoder),
+//! `boost-scratch-stage2` (`--from-scratch`: Stage II from the demonstrations alone),
+//! `boost-no-decoder` (`--no-skill-decoder`, the paper's policy head alone), `bc` (`--bc`),
+//! `bc-pretrained` (`--bc --init <skills>/stage2-bc`: behaviour cloning pretrained on the same
+//! corpus with the same network and budget, the control for "is it just pretraining?") and
 //! `boost-no-task-tokens` (`--no-task-tokens`, the ablation, which has no decoder either) and
 //! `boost-scratch` (`--backbone scratch`, the paper's scratch-backbone ablation: a CNN trained
 //! from the demonstrations with the prior and the policy, no task tokens, no decoder).
@@ -60,15 +64,21 @@ use fiveshot_models::stage2::SkillSource;
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-const METHODS: [&str; 7] = [
+const METHODS: [&str; 9] = [
     "boost",
+    "boost-scratch-stage2",
     "boost-no-decoder",
     "bc",
+    "bc-pretrained",
     "boost-no-task-tokens",
     "boost-scratch",
     "boost-multitask",
     "bc-multitask",
 ];
+
+/// Sub-folder of the shipped skills with behaviour cloning pretrained on their corpus (the
+/// `bc-pretrained` control).
+const PRETRAINED_BC_DIR: &str = "stage2-bc";
 
 /// A method that trains one policy on the demonstrations of every `--tasks` task (the paper's
 /// real-robot study) and evaluates it on each, following that task's instruction.
@@ -703,7 +713,13 @@ fn run_one(
             backbone: (method == "boost-scratch")
                 .then_some(fiveshot_backbones::BackboneKind::Scratch),
             allow_damaged: false,
-            init: None,
+            // BC pretrained: the same network trained without skills on the same corpus
+            // (`<skills>/stage2-bc`, docs/ADAPT.md), fine-tuned like BooST's.
+            init: (method == "bc-pretrained")
+                .then(|| fiveshot_adapt::adapt::shipped_skills().join(PRETRAINED_BC_DIR)),
+            stream: false,
+            // "boost" fine-tunes the shipped pretrained Stage II when there is one.
+            from_scratch: method == "boost-scratch-stage2",
         })?;
         println!(
             "{trained_on} {method} seed {seed}: adapted in {:.0} s",

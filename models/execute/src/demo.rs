@@ -288,6 +288,8 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         backbone: None,
         allow_damaged: false,
         init: None,
+        stream: false,
+        from_scratch: false,
     };
     let summary = fiveshot_adapt::adapt::run(&adapt)?;
     println!(

@@ -82,6 +82,8 @@ fn policy(dir: &Path) -> PathBuf {
         backbone: None,
         allow_damaged: false,
         init: None,
+        stream: false,
+        from_scratch: false,
     })
     .unwrap();
     policy
