@@ -387,7 +387,10 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     fiveshot_adapt::adapt::run(&default).unwrap();
     let default_info = PolicyInfo::load(&default.out).unwrap();
     assert_eq!(default_info.init.as_deref(), Some(shipped.as_path()));
-    assert_eq!(default_info.actions, info.actions, "the corpus's normalisation");
+    assert_eq!(
+        default_info.actions, info.actions,
+        "the corpus's normalisation"
+    );
     let scratch_stage2 = AdaptArgs {
         out: dir.path().join("scratch-stage2"),
         from_scratch: true,

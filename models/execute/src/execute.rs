@@ -25,9 +25,10 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use fiveshot_adapt::runtime::{Aggregator, Chunk, LiveObservation, PolicyRunner};
 use fiveshot_backbones::RgbFrame;
-use fiveshot_bus::{Bus, BusArgs, Camera, control, topics};
-use fiveshot_msgs::fiveshot_msgs::{ActionChunk, EpisodeEvent, SafetyEvent, Target};
-use fiveshot_msgs::sensor_msgs::Image;
+use fiveshot_bus::{Bus, BusArgs, Camera, Publisher, Subscriber, control, topics};
+use fiveshot_msgs::fiveshot_msgs::{ActionChunk, EpisodeEvent, GripperState, SafetyEvent, Target};
+use fiveshot_msgs::geometry_msgs::PoseStamped;
+use fiveshot_msgs::sensor_msgs::{Image, JointState};
 use fiveshot_msgs::std_msgs::Header;
 use fiveshot_recordings::images::to_rgb;
 use fiveshot_tasks::{Gripper, SuccessTracker, Task, WorldState};
@@ -228,78 +229,17 @@ impl Session<'_> {
         seed: u64,
         stop: &AtomicBool,
     ) -> anyhow::Result<BusRollout> {
-        let bus = self.bus;
-        let joints = bus.subscriber(&topics::joint_states()).await?;
-        let poses = bus.subscriber(&topics::tcp_pose()).await?;
-        let grippers = bus.subscriber(&topics::gripper_state()).await?;
-        let safety = bus.subscriber(&topics::safety_events()).await?;
-        let cams = [
-            bus.subscriber(&topics::image(Camera::Front)).await?,
-            bus.subscriber(&topics::image(Camera::Wrist)).await?,
-        ];
-        let targets = bus.publisher(&topics::target()).await?;
-        let chunks = bus.publisher(&topics::action_chunk()).await?;
-        let events = bus.publisher(&topics::episode_events()).await?;
-        // The robot is up once it publishes.
-        if tokio::time::timeout(Duration::from_secs(5), poses.recv())
-            .await
-            .ok()
-            .flatten()
-            .is_none()
-        {
-            bail!(
-                "no tcp_pose from robot {:?} within 5 s: is `fiveshot sim --robot {0}` (or `fiveshot ur3`) running?",
-                bus.robot()
-            );
-        }
-        let task_id = match self.task {
-            Some(t) => t.id().to_owned(),
-            None => self.lock()?.info().task_id.clone(),
-        };
-        // The policy's own instruction for the task, unless the simulator's scene says one.
-        let (mut instruction, period) = {
-            let runner = self.lock()?;
-            let trained = runner.info().conditioning(&task_id, None)?;
-            (trained.instruction, runner.period_s())
-        };
-        let mut simulated = false;
-        let mut scene_tier = String::new();
-        if let Some(task) = self.task {
-            let request = fiveshot_tasks::ResetRequest::task(task, seed);
-            match fiveshot_tasks::reset_scene(bus, &request, Duration::from_secs(10)).await? {
-                Some(reply) => {
-                    simulated = true;
-                    scene_tier = reply.tier.map(|t| t.to_string()).unwrap_or_default();
-                    if let Some(s) = reply.instruction {
-                        instruction = s;
-                    }
-                }
-                None => {
-                    tracing::warn!(
-                        "robot {:?} does not answer sim/reset: a real robot, no reset and no success check",
-                        bus.robot()
-                    );
-                }
-            }
-        }
-        for s in [
-            &joints as &dyn Drain,
-            &poses,
-            &grippers,
-            &safety,
-            &cams[0],
-            &cams[1],
-        ] {
-            s.clear();
-        }
+        let io = Endpoints::open(self.bus).await?;
+        let scene = self.prepare_scene(seed).await?;
+        io.clear();
         let event = |kind: u8, stamp_s: f64, note: &str| EpisodeEvent {
             header: Header::at_secs(stamp_s, "base_link"),
             kind,
             episode_index: index,
-            task_id: task_id.clone(),
-            instruction: instruction.clone(),
+            task_id: scene.task_id.clone(),
+            instruction: scene.instruction.clone(),
             seed,
-            tier: scene_tier.clone(),
+            tier: scene.tier.clone(),
             operator_name: "policy".into(),
             note: note.to_owned(),
         };
@@ -311,7 +251,7 @@ impl Session<'_> {
         {
             let mut runner = self.lock()?;
             runner.reset();
-            runner.condition(&task_id, Some(&instruction))?;
+            runner.condition(&scene.task_id, Some(&scene.instruction))?;
         }
         // A key pressed between rollouts does not end the next one.
         let _ = self.keys.take_end_rollout();
@@ -328,29 +268,11 @@ impl Session<'_> {
             motion: self.motion.clone(),
             stroke_m: fiveshot_robot::GripperSpec::robotiq_2f85().stroke_m,
         }));
+        let targets = self.bus.publisher(&topics::target()).await?;
         let sender = tokio::spawn(stream_targets(stream.clone(), targets));
-        let mut tracker = SuccessTracker::new();
-        let mut latest = Latest::default();
-        let mut start_s: Option<f64> = None;
-        let mut now_s = 0.0;
-        let mut next_policy_s = f64::NEG_INFINITY;
-        let mut next_world_s = f64::NEG_INFINITY;
-        let mut inference = Vec::new();
-        let mut inflight: Option<tokio::task::JoinHandle<anyhow::Result<Chunk>>> = None;
-        let mut steps = 0usize;
-        let mut rejected = 0u64;
-        let mut watchdog_stops = 0u32;
-        let mut started = false;
-        // Every error inside the loop ends the rollout the fail-safe way below (the stream stops,
-        // MODE_STOP goes out), never by returning with targets still streaming.
-        macro_rules! or_stop {
-            ($e:expr, $what:expr) => {
-                match $e {
-                    Ok(v) => v,
-                    Err(e) => break format!("{}: {e:#}", $what),
-                }
-            };
-        }
+        let mut ctl = Control::new(stream.clone(), limit_s, scene.simulated, scene.period_s);
+        // Every error inside the loop ends the rollout the fail-safe way below (the stream
+        // stops, MODE_STOP goes out), never by returning with targets still streaming.
         let stopped_by = loop {
             if stop.load(Ordering::Relaxed) {
                 break "operator (Ctrl-C)".to_owned();
@@ -358,176 +280,12 @@ impl Session<'_> {
             if self.keys.take_end_rollout() {
                 break "operator key".to_owned();
             }
-            // By name: a joint state without an arm joint stops the rollout, never a 0.
-            let named: Result<Vec<_>, _> = or_stop!(joints.drain(), "bus")
-                .iter()
-                .map(|s| fiveshot_robot::joints_by_name(&s.msg.name, &s.msg.position))
-                .collect();
-            if let Some(q) = or_stop!(named, "joint_states").pop() {
-                latest.joints = Some(q);
-            }
-            let mut new_pose = false;
-            for s in or_stop!(poses.drain(), "bus") {
-                now_s = s.msg.header.stamp.to_secs_f64();
-                latest.tcp = Some((s.msg.pose.to_isometry(), now_s, Instant::now()));
-                new_pose = true;
-            }
-            if new_pose {
-                let mut s = or_stop!(lock(&stream), "target stream");
-                s.now_s = now_s;
-                s.now_at = Instant::now();
-            }
-            if let Some(g) = or_stop!(grippers.drain(), "bus").pop() {
-                latest.gripper_m = Some(g.msg.opening_m);
-            }
-            let front = or_stop!(cams[0].drain(), "bus").pop();
-            let wrist = or_stop!(cams[1].drain(), "bus").pop();
-            for (slot, img) in [front, wrist].into_iter().enumerate() {
-                if let Some(img) = img {
-                    latest.newest_frame_s[slot] = Some(img.msg.header.stamp.to_secs_f64());
-                    latest.frames[slot] = Some(img.msg);
-                }
-            }
-            let mut safety_stop = None;
-            for ev in or_stop!(safety.drain(), "bus") {
-                if ev.msg.action == SafetyEvent::STOPPED && ev.msg.rule == "watchdog" {
-                    // Targets arrived late (a loaded machine, a network hiccup): the arm has
-                    // stopped and holds, and resumes on the next accepted target, as MoveIt
-                    // Servo does. Repeated, it ends the rollout.
-                    watchdog_stops += 1;
-                    tracing::warn!("watchdog stop {watchdog_stops}: {}", ev.msg.message);
-                    if watchdog_stops > MAX_WATCHDOG_STOPS {
-                        safety_stop = Some(format!(
-                            "safety stop: watchdog {watchdog_stops} times ({})",
-                            ev.msg.message
-                        ));
-                    }
-                } else if ev.msg.action == SafetyEvent::STOPPED {
-                    safety_stop =
-                        Some(format!("safety stop: {} ({})", ev.msg.rule, ev.msg.message));
-                } else {
-                    rejected += 1;
-                    if rejected == 1 || rejected.is_multiple_of(50) {
-                        tracing::warn!(
-                            "target rejected ({rejected} so far): {}: {}",
-                            ev.msg.rule,
-                            ev.msg.message
-                        );
-                    }
-                }
-            }
-            if let Some(why) = safety_stop {
+            if let Err(why) = ctl.tick(self, &io, &event).await {
                 break why;
-            }
-            let Some((tcp, tcp_s, received)) = latest.tcp else {
-                tokio::time::sleep(Duration::from_millis(2)).await;
-                continue;
-            };
-            if received.elapsed() > STALE {
-                break format!(
-                    "lost link: no tcp_pose for {:.0} ms",
-                    received.elapsed().as_secs_f64() * 1e3
-                );
-            }
-            if !started {
-                or_stop!(
-                    events
-                        .put(&event(EpisodeEvent::START, tcp_s, "policy"))
-                        .await,
-                    "bus"
-                );
-                started = true;
-            }
-            let start = *start_s.get_or_insert(tcp_s);
-            if let Some(why) = camera_fault(&latest.newest_frame_s, now_s, now_s - start) {
-                break why;
-            }
-            if now_s - start >= limit_s {
-                break format!("time limit {limit_s} s");
-            }
-            if simulated && now_s >= next_world_s {
-                next_world_s = now_s + 0.1;
-                if let (Some(world), Some(opening_m)) = (world(bus).await, latest.gripper_m)
-                    && let Some(task) = self.task
-                    && tracker.update(
-                        task,
-                        &world,
-                        &Gripper {
-                            tcp_m: tcp.translation.vector,
-                            opening_m,
-                        },
-                    )
-                {
-                    break "success".to_owned();
-                }
-            }
-            // A finished policy step: publish its chunk, blend it in.
-            if inflight
-                .as_ref()
-                .is_some_and(tokio::task::JoinHandle::is_finished)
-            {
-                let Some(handle) = inflight.take() else {
-                    break "internal: no policy step in flight".to_owned();
-                };
-                let chunk = match or_stop!(handle.await, "the policy step panicked") {
-                    Ok(c) => c,
-                    Err(e) => break format!("policy: {e}"),
-                };
-                inference.push(chunk.inference_s * 1e3);
-                or_stop!(chunks.put(&chunk_message(&chunk)).await, "bus");
-                or_stop!(lock(&stream), "target stream").agg.push(chunk);
-                steps += 1;
-            }
-            // A policy step on each new frame pair one period after the last, on a blocking
-            // thread, so the target stream below never waits for inference.
-            if inflight.is_none()
-                && let ([Some(front), Some(wrist)], Some(q), Some(g)) =
-                    (&latest.frames, latest.joints, latest.gripper_m)
-            {
-                let fs = front.header.stamp.to_secs_f64();
-                let ws = wrist.header.stamp.to_secs_f64();
-                let stamp = fs.max(ws);
-                if (fs - ws).abs() <= PAIR_TOLERANCE_S && stamp >= next_policy_s {
-                    let f = (
-                        or_stop!(to_rgb(front), "front camera image").into_raw(),
-                        front.width as usize,
-                        front.height as usize,
-                    );
-                    let w = (
-                        or_stop!(to_rgb(wrist), "wrist camera image").into_raw(),
-                        wrist.width as usize,
-                        wrist.height as usize,
-                    );
-                    let runner = self.runner.clone();
-                    inflight = Some(tokio::task::spawn_blocking(move || {
-                        let obs = LiveObservation {
-                            front: RgbFrame {
-                                data: &f.0,
-                                width: f.1,
-                                height: f.2,
-                            },
-                            wrist: RgbFrame {
-                                data: &w.0,
-                                width: w.1,
-                                height: w.2,
-                            },
-                            joints: q,
-                            tcp,
-                            gripper_opening_m: g,
-                        };
-                        let mut runner = runner
-                            .lock()
-                            .map_err(|_| anyhow::anyhow!("the policy runner is poisoned"))?;
-                        runner.step(&obs, stamp)
-                    }));
-                    // Slightly early, so camera jitter does not skip a step.
-                    next_policy_s = stamp + period - PAIR_TOLERANCE_S;
-                    latest.frames = [None, None];
-                }
             }
             tokio::time::sleep(Duration::from_millis(2)).await;
         };
-        if let Some(handle) = inflight {
+        if let Some(handle) = ctl.inflight.take() {
             // Let a running step finish before the next rollout resets the history.
             let _ = handle.await;
         }
@@ -547,8 +305,8 @@ impl Session<'_> {
                 ..Target::default()
             })
             .await?;
-        let success = simulated.then(|| stopped_by == "success");
-        if started {
+        let success = scene.simulated.then(|| stopped_by == "success");
+        if ctl.started {
             let kind = if success == Some(true) {
                 EpisodeEvent::END_SUCCESS
             } else {
@@ -556,26 +314,409 @@ impl Session<'_> {
             };
             // Stamped when made, as the targets: after the STOP, so the episode holds it.
             let end_stamp_s = lock(&stream)?.target_stamp_s();
-            events.put(&event(kind, end_stamp_s, &stopped_by)).await?;
+            io.events
+                .put(&event(kind, end_stamp_s, &stopped_by))
+                .await?;
         }
-        let duration_s = now_s - start_s.unwrap_or(now_s);
+        let duration_s = ctl.now_s - ctl.start_s.unwrap_or(ctl.now_s);
         Ok(BusRollout {
-            seed: simulated.then_some(seed),
+            seed: scene.simulated.then_some(seed),
             success,
             duration_s,
-            policy_steps: steps,
+            policy_steps: ctl.steps,
             targets_sent: sent,
             targets_clamped: clamped,
-            targets_rejected: rejected,
-            watchdog_stops,
+            targets_rejected: ctl.rejected,
+            watchdog_stops: ctl.watchdog_stops,
             stopped_by,
-            inference_ms_p50: quantile(&inference, 0.5),
+            inference_ms_p50: quantile(&ctl.inference, 0.5),
             control_rate_hz: if duration_s > 0.0 {
-                steps as f64 / duration_s
+                ctl.steps as f64 / duration_s
             } else {
                 0.0
             },
         })
+    }
+
+    /// The task and instruction of the next rollout: with `--task`, a simulator is reset to
+    /// the task and seed first (its scene may word the instruction); a robot that does not
+    /// answer `sim/reset` is a real one (no reset, no success check).
+    async fn prepare_scene(&self, seed: u64) -> anyhow::Result<Scene> {
+        let bus = self.bus;
+        let task_id = match self.task {
+            Some(t) => t.id().to_owned(),
+            None => self.lock()?.info().task_id.clone(),
+        };
+        // The policy's own instruction for the task, unless the simulator's scene says one.
+        let (mut instruction, period_s) = {
+            let runner = self.lock()?;
+            let trained = runner.info().conditioning(&task_id, None)?;
+            (trained.instruction, runner.period_s())
+        };
+        let mut simulated = false;
+        let mut tier = String::new();
+        if let Some(task) = self.task {
+            let request = fiveshot_tasks::ResetRequest::task(task, seed);
+            match fiveshot_tasks::reset_scene(bus, &request, Duration::from_secs(10)).await? {
+                Some(reply) => {
+                    simulated = true;
+                    tier = reply.tier.map(|t| t.to_string()).unwrap_or_default();
+                    if let Some(s) = reply.instruction {
+                        instruction = s;
+                    }
+                }
+                None => {
+                    tracing::warn!(
+                        "robot {:?} does not answer sim/reset: a real robot, no reset and no success check",
+                        bus.robot()
+                    );
+                }
+            }
+        }
+        Ok(Scene {
+            task_id,
+            instruction,
+            tier,
+            simulated,
+            period_s,
+        })
+    }
+}
+
+/// What one rollout runs on.
+struct Scene {
+    task_id: String,
+    instruction: String,
+    /// The simulator's layout tier (empty on a real robot).
+    tier: String,
+    /// A simulator answered the reset: success is checked against its ground truth.
+    simulated: bool,
+    /// The policy's step period, s.
+    period_s: f64,
+}
+
+/// A rollout's bus endpoints, opened for it (the target publisher goes to the target stream).
+struct Endpoints {
+    joints: Subscriber<JointState>,
+    poses: Subscriber<PoseStamped>,
+    grippers: Subscriber<GripperState>,
+    safety: Subscriber<SafetyEvent>,
+    cams: [Subscriber<Image>; 2],
+    chunks: Publisher<ActionChunk>,
+    events: Publisher<EpisodeEvent>,
+}
+
+impl Endpoints {
+    /// Opens them and waits for the robot: it is up once it publishes its TCP pose.
+    async fn open(bus: &Bus) -> anyhow::Result<Self> {
+        let io = Self {
+            joints: bus.subscriber(&topics::joint_states()).await?,
+            poses: bus.subscriber(&topics::tcp_pose()).await?,
+            grippers: bus.subscriber(&topics::gripper_state()).await?,
+            safety: bus.subscriber(&topics::safety_events()).await?,
+            cams: [
+                bus.subscriber(&topics::image(Camera::Front)).await?,
+                bus.subscriber(&topics::image(Camera::Wrist)).await?,
+            ],
+            chunks: bus.publisher(&topics::action_chunk()).await?,
+            events: bus.publisher(&topics::episode_events()).await?,
+        };
+        if tokio::time::timeout(Duration::from_secs(5), io.poses.recv())
+            .await
+            .ok()
+            .flatten()
+            .is_none()
+        {
+            bail!(
+                "no tcp_pose from robot {:?} within 5 s: is `fiveshot sim --robot {0}` (or `fiveshot ur3`) running?",
+                bus.robot()
+            );
+        }
+        Ok(io)
+    }
+
+    /// Drops what arrived before the rollout (the reset's transients).
+    fn clear(&self) {
+        for s in [
+            &self.joints as &dyn Drain,
+            &self.poses,
+            &self.grippers,
+            &self.safety,
+            &self.cams[0],
+            &self.cams[1],
+        ] {
+            s.clear();
+        }
+    }
+}
+
+/// `what: error`, the reason a failed bus or policy operation gives for ending the rollout.
+fn reason<E: std::fmt::Display>(what: &'static str) -> impl FnOnce(E) -> String {
+    move |e| format!("{what}: {e:#}")
+}
+
+/// The control loop's state within one rollout. Each [`Control::tick`] reads the robot, checks
+/// every reason to stop, collects a finished policy step and starts the next; `Err(reason)`
+/// ends the rollout.
+struct Control {
+    stream: Arc<Mutex<Stream>>,
+    limit_s: f64,
+    simulated: bool,
+    period_s: f64,
+    latest: Latest,
+    tracker: SuccessTracker,
+    /// The robot's clock: the newest TCP pose stamp.
+    now_s: f64,
+    start_s: Option<f64>,
+    next_policy_s: f64,
+    next_world_s: f64,
+    inference: Vec<f64>,
+    inflight: Option<tokio::task::JoinHandle<anyhow::Result<Chunk>>>,
+    steps: usize,
+    rejected: u64,
+    watchdog_stops: u32,
+    /// The START event went out.
+    started: bool,
+}
+
+impl Control {
+    fn new(stream: Arc<Mutex<Stream>>, limit_s: f64, simulated: bool, period_s: f64) -> Self {
+        Self {
+            stream,
+            limit_s,
+            simulated,
+            period_s,
+            latest: Latest::default(),
+            tracker: SuccessTracker::new(),
+            now_s: 0.0,
+            start_s: None,
+            next_policy_s: f64::NEG_INFINITY,
+            next_world_s: f64::NEG_INFINITY,
+            inference: Vec::new(),
+            inflight: None,
+            steps: 0,
+            rejected: 0,
+            watchdog_stops: 0,
+            started: false,
+        }
+    }
+
+    async fn tick(
+        &mut self,
+        session: &Session<'_>,
+        io: &Endpoints,
+        event: &impl Fn(u8, f64, &str) -> EpisodeEvent,
+    ) -> Result<(), String> {
+        self.read_robot(io)?;
+        self.read_safety(io)?;
+        let Some((tcp, tcp_s, received)) = self.latest.tcp else {
+            return Ok(());
+        };
+        if received.elapsed() > STALE {
+            return Err(format!(
+                "lost link: no tcp_pose for {:.0} ms",
+                received.elapsed().as_secs_f64() * 1e3
+            ));
+        }
+        if !self.started {
+            io.events
+                .put(&event(EpisodeEvent::START, tcp_s, "policy"))
+                .await
+                .map_err(reason("bus"))?;
+            self.started = true;
+        }
+        let start = *self.start_s.get_or_insert(tcp_s);
+        if let Some(why) = camera_fault(&self.latest.newest_frame_s, self.now_s, self.now_s - start)
+        {
+            return Err(why);
+        }
+        if self.now_s - start >= self.limit_s {
+            return Err(format!("time limit {} s", self.limit_s));
+        }
+        if self.simulated && self.now_s >= self.next_world_s {
+            self.next_world_s = self.now_s + 0.1;
+            if let (Some(world), Some(opening_m)) =
+                (world(session.bus).await, self.latest.gripper_m)
+                && let Some(task) = session.task
+                && self.tracker.update(
+                    task,
+                    &world,
+                    &Gripper {
+                        tcp_m: tcp.translation.vector,
+                        opening_m,
+                    },
+                )
+            {
+                return Err("success".to_owned());
+            }
+        }
+        self.collect_step(io).await?;
+        self.start_step(session, tcp)
+    }
+
+    /// The newest joint, TCP, gripper and camera messages into `latest`; the TCP stamp is the
+    /// target stream's clock.
+    fn read_robot(&mut self, io: &Endpoints) -> Result<(), String> {
+        // By name: a joint state without an arm joint stops the rollout, never a 0.
+        let named: Result<Vec<_>, _> = io
+            .joints
+            .drain()
+            .map_err(reason("bus"))?
+            .iter()
+            .map(|s| fiveshot_robot::joints_by_name(&s.msg.name, &s.msg.position))
+            .collect();
+        if let Some(q) = named.map_err(reason("joint_states"))?.pop() {
+            self.latest.joints = Some(q);
+        }
+        let mut new_pose = false;
+        for s in io.poses.drain().map_err(reason("bus"))? {
+            self.now_s = s.msg.header.stamp.to_secs_f64();
+            self.latest.tcp = Some((s.msg.pose.to_isometry(), self.now_s, Instant::now()));
+            new_pose = true;
+        }
+        if new_pose {
+            let mut s = lock(&self.stream).map_err(reason("target stream"))?;
+            s.now_s = self.now_s;
+            s.now_at = Instant::now();
+        }
+        if let Some(g) = io.grippers.drain().map_err(reason("bus"))?.pop() {
+            self.latest.gripper_m = Some(g.msg.opening_m);
+        }
+        for (slot, cam) in io.cams.iter().enumerate() {
+            if let Some(img) = cam.drain().map_err(reason("bus"))?.pop() {
+                self.latest.newest_frame_s[slot] = Some(img.msg.header.stamp.to_secs_f64());
+                self.latest.frames[slot] = Some(img.msg);
+            }
+        }
+        Ok(())
+    }
+
+    /// The driver's safety events: a stop ends the rollout (a watchdog stop from late targets
+    /// only after [`MAX_WATCHDOG_STOPS`]); rejected targets are counted.
+    fn read_safety(&mut self, io: &Endpoints) -> Result<(), String> {
+        let mut safety_stop = None;
+        for ev in io.safety.drain().map_err(reason("bus"))? {
+            if ev.msg.action == SafetyEvent::STOPPED && ev.msg.rule == "watchdog" {
+                // Targets arrived late (a loaded machine, a network hiccup): the arm has
+                // stopped and holds, and resumes on the next accepted target, as MoveIt
+                // Servo does. Repeated, it ends the rollout.
+                self.watchdog_stops += 1;
+                tracing::warn!("watchdog stop {}: {}", self.watchdog_stops, ev.msg.message);
+                if self.watchdog_stops > MAX_WATCHDOG_STOPS {
+                    safety_stop = Some(format!(
+                        "safety stop: watchdog {} times ({})",
+                        self.watchdog_stops, ev.msg.message
+                    ));
+                }
+            } else if ev.msg.action == SafetyEvent::STOPPED {
+                safety_stop = Some(format!("safety stop: {} ({})", ev.msg.rule, ev.msg.message));
+            } else {
+                self.rejected += 1;
+                if self.rejected == 1 || self.rejected.is_multiple_of(50) {
+                    tracing::warn!(
+                        "target rejected ({} so far): {}: {}",
+                        self.rejected,
+                        ev.msg.rule,
+                        ev.msg.message
+                    );
+                }
+            }
+        }
+        safety_stop.map_or(Ok(()), Err)
+    }
+
+    /// A finished policy step: its chunk published and blended into the target stream.
+    async fn collect_step(&mut self, io: &Endpoints) -> Result<(), String> {
+        if !self
+            .inflight
+            .as_ref()
+            .is_some_and(tokio::task::JoinHandle::is_finished)
+        {
+            return Ok(());
+        }
+        let Some(handle) = self.inflight.take() else {
+            return Err("internal: no policy step in flight".to_owned());
+        };
+        let chunk = handle
+            .await
+            .map_err(reason("the policy step panicked"))?
+            .map_err(|e| format!("policy: {e}"))?;
+        self.inference.push(chunk.inference_s * 1e3);
+        io.chunks
+            .put(&chunk_message(&chunk))
+            .await
+            .map_err(reason("bus"))?;
+        lock(&self.stream)
+            .map_err(reason("target stream"))?
+            .agg
+            .push(chunk);
+        self.steps += 1;
+        Ok(())
+    }
+
+    /// A policy step on each new frame pair one period after the last, on a blocking thread,
+    /// so the target stream never waits for inference.
+    fn start_step(
+        &mut self,
+        session: &Session<'_>,
+        tcp: nalgebra::Isometry3<f64>,
+    ) -> Result<(), String> {
+        let ([Some(front), Some(wrist)], Some(q), Some(g)) = (
+            &self.latest.frames,
+            self.latest.joints,
+            self.latest.gripper_m,
+        ) else {
+            return Ok(());
+        };
+        if self.inflight.is_some() {
+            return Ok(());
+        }
+        let fs = front.header.stamp.to_secs_f64();
+        let ws = wrist.header.stamp.to_secs_f64();
+        let stamp = fs.max(ws);
+        if (fs - ws).abs() > PAIR_TOLERANCE_S || stamp < self.next_policy_s {
+            return Ok(());
+        }
+        let f = (
+            to_rgb(front)
+                .map_err(reason("front camera image"))?
+                .into_raw(),
+            front.width as usize,
+            front.height as usize,
+        );
+        let w = (
+            to_rgb(wrist)
+                .map_err(reason("wrist camera image"))?
+                .into_raw(),
+            wrist.width as usize,
+            wrist.height as usize,
+        );
+        let runner = session.runner.clone();
+        self.inflight = Some(tokio::task::spawn_blocking(move || {
+            let obs = LiveObservation {
+                front: RgbFrame {
+                    data: &f.0,
+                    width: f.1,
+                    height: f.2,
+                },
+                wrist: RgbFrame {
+                    data: &w.0,
+                    width: w.1,
+                    height: w.2,
+                },
+                joints: q,
+                tcp,
+                gripper_opening_m: g,
+            };
+            let mut runner = runner
+                .lock()
+                .map_err(|_| anyhow::anyhow!("the policy runner is poisoned"))?;
+            runner.step(&obs, stamp)
+        }));
+        // Slightly early, so camera jitter does not skip a step.
+        self.next_policy_s = stamp + self.period_s - PAIR_TOLERANCE_S;
+        self.latest.frames = [None, None];
+        Ok(())
     }
 }
 
@@ -625,8 +766,8 @@ fn lock(stream: &Mutex<Stream>) -> anyhow::Result<std::sync::MutexGuard<'_, Stre
 /// publisher for the final stop.
 async fn stream_targets(
     stream: Arc<Mutex<Stream>>,
-    targets: fiveshot_bus::Publisher<Target>,
-) -> anyhow::Result<fiveshot_bus::Publisher<Target>> {
+    targets: Publisher<Target>,
+) -> anyhow::Result<Publisher<Target>> {
     let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / TARGET_RATE_HZ));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut last_sent: Option<Instant> = None;
@@ -709,7 +850,7 @@ trait Drain {
     fn clear(&self);
 }
 
-impl<M: fiveshot_msgs::Message> Drain for fiveshot_bus::Subscriber<M> {
+impl<M: fiveshot_msgs::Message> Drain for Subscriber<M> {
     fn clear(&self) {
         let _ = self.drain();
     }
