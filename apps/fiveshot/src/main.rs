@@ -298,7 +298,7 @@ fn main() -> Result<()> {
         Command::Episodes {
             command: EpisodesCli::Coverage { dir, task, tasks },
         } => episodes_coverage(&dir, task.as_deref(), &tasks),
-        Command::Review(args) => fiveshot_review::run(&args),
+        Command::Review(args) => review(&args),
         Command::Robot { command } => robot(command),
     }
 }
@@ -320,6 +320,24 @@ enum EpisodesCli {
         #[command(flatten)]
         tasks: fiveshot_tasks::cli::TasksArgs,
     },
+}
+
+/// `fiveshot review`; with `--skills`, every sample of every episode labelled by that Stage I
+/// encoder first (the models layer labels, the review layer logs: glue, as `episodes coverage`).
+fn review(args: &fiveshot_review::ReviewArgs) -> Result<()> {
+    let mut tracks = std::collections::BTreeMap::new();
+    if let Some(skills) = &args.skills {
+        for path in fiveshot_review::episode_inputs(&args.inputs)? {
+            let labels = fiveshot_adapt::probe::episode_skills(skills, &path, args.allow_damaged)
+                .with_context(|| {
+                format!("labelling {} with {}", path.display(), skills.display())
+            })?;
+            let samples = labels.into_iter().map(|(t, c)| (t, c.to_vec())).collect();
+            let source = skills.display().to_string();
+            tracks.insert(path, fiveshot_review::SkillTrack { source, samples });
+        }
+    }
+    fiveshot_review::run_labelled(args, &tracks)
 }
 
 /// Seeds per task of the episodes in `dir` (from each file's metadata), then one summary each.

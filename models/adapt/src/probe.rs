@@ -333,6 +333,46 @@ pub struct SkillsReport {
 }
 
 /// The episodes encoded with `inputs`' frozen backbone, actions in its frame.
+/// The frozen Stage I encoder's skill label (`[level 1, level 2]`) of every sample of
+/// `episode`, with the sample's capture stamp (ns): the label Stage II trains on (the
+/// visuo-linguistic pathway on the sample and on the one `H` steps on, clamped to the last).
+/// What `fiveshot review --skills` shows on the timeline.
+pub fn episode_skills(
+    skills: &std::path::Path,
+    episode: &std::path::Path,
+    allow_damaged: bool,
+) -> anyhow::Result<Vec<(i64, [u32; 2])>> {
+    let device = Device::Cpu;
+    let encoder = SkillEncoder::load(skills, &device)
+        .with_context(|| format!("loading the Stage I skills in {}", skills.display()))?;
+    let inputs = SkillBackbone::read(skills)?;
+    if inputs.backbone == BackboneKind::Scratch {
+        bail!(
+            "{}: Stage I reads a frozen backbone, not a scratch CNN",
+            skills.display()
+        );
+    }
+    let frozen = crate::load::Frozen::load(&inputs, &device)?;
+    let dataset =
+        crate::load::load_dataset(&[episode.to_path_buf()], "the episode", allow_damaged)?;
+    let corpus = crate::load::encode_with(
+        &dataset,
+        None,
+        crate::features::Augment::NONE,
+        frozen.vision(),
+        frozen.text(),
+        &device,
+    )?;
+    let (actions, proprio) = corpus.fit_normalizers().map_err(anyhow::Error::msg)?;
+    let sampler = Stage2Sampler::new(&corpus, Some(&encoder), 1, actions, proprio, &device)?;
+    Ok(dataset.episodes[0]
+        .samples
+        .iter()
+        .map(|s| s.stamp_ns)
+        .zip(sampler.labels().iter().copied())
+        .collect())
+}
+
 fn encode(
     episodes: &[PathBuf],
     inputs: &SkillBackbone,

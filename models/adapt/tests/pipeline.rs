@@ -232,6 +232,25 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     pre.steps = 8;
     assert_eq!(fiveshot_adapt::pretrain::run(&pre).unwrap().steps, 8);
 
+    // `fiveshot review --skills`: every sample of an episode labelled, with its stamp.
+    let episode = fiveshot_recordings::episode_paths(&corpus).unwrap()[0].clone();
+    let labels = fiveshot_adapt::probe::episode_skills(&skills, &episode, false).unwrap();
+    let samples = fiveshot_recordings::dataset::load_episode(
+        &episode,
+        0,
+        &fiveshot_adapt::load::dataset_config(),
+    )
+    .unwrap()
+    .samples;
+    assert_eq!(labels.len(), samples.len());
+    assert!(
+        labels
+            .iter()
+            .zip(&samples)
+            .all(|((t, _), s)| *t == s.stamp_ns)
+    );
+    assert!(labels.iter().all(|(_, c)| c.iter().all(|&code| code < 16)));
+
     let policy = dir.path().join("policy");
     let mut adapt = AdaptArgs {
         demos: vec![corpus.clone()],

@@ -1,5 +1,6 @@
 //! The default layout: cameras side by side over the 3D view on the left, plots and text on the
-//! right. Later issues add skill codes and attention maps as the `policy` tab.
+//! right, the policy's actions and skill codes in tabs of their own (attention maps are for a
+//! later issue).
 
 use rerun::blueprint::{
     Blueprint, ContainerLike, Horizontal, Spatial2DView, Spatial3DView, Tabs, TextDocumentView,
@@ -50,6 +51,15 @@ pub fn layout(cameras: &[String], timeline: &str) -> Blueprint {
             TimeSeriesView::new("policy")
                 .with_origin("plots/policy")
                 .into(),
+            Vertical::new([
+                TimeSeriesView::new("skill codes per level (prior and Stage I encoder)")
+                    .with_origin("policy/skill")
+                    .into(),
+                TextLogView::new("skill changes")
+                    .with_origin(paths::SKILL_TEXT)
+                    .into(),
+            ])
+            .into(),
         ])
         .into(),
     ]);

@@ -34,6 +34,10 @@ pub struct Logged {
     pub gripper_states: u64,
     pub targets: u64,
     pub action_chunks: u64,
+    /// Policy chunks that carried the skill codes their prior chose.
+    pub prior_skills: u64,
+    /// Samples labelled by `--skills` (the Stage I encoder).
+    pub skill_labels: u64,
     /// Episode events, safety events and driver status changes.
     pub events: u64,
     /// Messages of topics that are not shown (clock, tf, camera info, ...).
@@ -384,6 +388,10 @@ impl State {
                             .cloned()
                             .unwrap_or_else(|| format!("a{i}"));
                         rec.log(paths::policy_action(&name), &rerun::Scalars::single(*value))?;
+                    }
+                    if !chunk.skill_codes.is_empty() {
+                        log_codes(rec, "prior", &chunk.skill_codes)?;
+                        logged.prior_skills += 1;
                     }
                     logged.action_chunks += 1;
                 }
@@ -895,4 +903,54 @@ impl LiveLogger {
     pub fn logged(&self) -> &Logged {
         &self.logged
     }
+}
+
+/// One skill label: each level's code as a scalar (a step plot per level), the pair as text
+/// when it changes is left to [`log_skill_track`], which knows the previous one.
+fn log_codes<T: Copy + Into<f64>>(
+    rec: &RecordingStream,
+    source: &str,
+    codes: &[T],
+) -> rerun::RecordingStreamResult<()> {
+    for (level, code) in codes.iter().enumerate() {
+        rec.log(
+            paths::skill_level(source, level + 1),
+            &rerun::Scalars::single((*code).into()),
+        )?;
+    }
+    Ok(())
+}
+
+/// Logs `track` on the capture timeline (only: a label is no camera frame): every sample's
+/// codes per level, and a text line where the pair changes. Returns the samples logged.
+pub fn log_skill_track(
+    rec: &RecordingStream,
+    track: &crate::SkillTrack,
+) -> rerun::RecordingStreamResult<u64> {
+    let Some(&(first, _)) = track.samples.first() else {
+        return Ok(0);
+    };
+    let unix = first >= UNIX_STAMP_MIN_NS;
+    let mut previous: Option<&[u32]> = None;
+    for (stamp_ns, codes) in &track.samples {
+        rec.reset_time();
+        rec.set_time(
+            paths::TIMELINE_CAPTURE,
+            if unix {
+                TimeCell::from_timestamp_nanos_since_epoch(*stamp_ns)
+            } else {
+                TimeCell::from_duration_nanos(*stamp_ns)
+            },
+        );
+        log_codes(rec, "encoder", codes)?;
+        if previous != Some(codes.as_slice()) {
+            let pair: Vec<String> = codes.iter().map(u32::to_string).collect();
+            rec.log(
+                paths::SKILL_TEXT,
+                &rerun::TextLog::new(format!("skill {} ({})", pair.join("·"), track.source)),
+            )?;
+            previous = Some(codes);
+        }
+    }
+    Ok(track.samples.len() as u64)
 }

@@ -15,6 +15,7 @@ mod episode;
 mod live;
 pub mod paths;
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use fiveshot_recordings::{EpisodeFile, RecordingError};
@@ -85,6 +86,12 @@ pub struct ReviewArgs {
     /// it they are refused.
     #[arg(long, conflicts_with = "live")]
     pub allow_damaged: bool,
+    /// Label every sample with this Stage I checkpoint's skill encoder (both code levels, on
+    /// the timeline as `policy/skill/encoder/level_N` and a text track). The `fiveshot` binary
+    /// labels (this crate does not link the models). A rollout's own codes, the ones its skill
+    /// prior chose, show without it (`policy/skill/prior/level_N`).
+    #[arg(long, value_name = "SKILLS", conflicts_with = "live")]
+    pub skills: Option<PathBuf>,
     /// Save to an .rrd file instead of showing (one episode), or into this folder as
     /// `<episode>.rrd` (several episodes).
     #[arg(long, value_name = "OUT.rrd", conflicts_with_all = ["spawn", "connect"])]
@@ -134,6 +141,16 @@ pub struct Reviewed {
     pub damage: Option<String>,
 }
 
+/// One episode's skill labels, made outside this crate (the Stage I encoder lives in the
+/// models layer): each sample's capture stamp (ns, the episode's own clock) and its
+/// residual-VQ codes, coarse first.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct SkillTrack {
+    /// What labelled them (the Stage I folder), for the text track.
+    pub source: String,
+    pub samples: Vec<(i64, Vec<u32>)>,
+}
+
 /// The episode files named by `inputs` (folders expanded, sorted by name).
 pub fn episode_inputs(inputs: &[PathBuf]) -> Result<Vec<PathBuf>, ReviewError> {
     let mut out = Vec::new();
@@ -157,6 +174,15 @@ pub fn episode_inputs(inputs: &[PathBuf]) -> Result<Vec<PathBuf>, ReviewError> {
 /// Opens and verifies every episode first (so a bad file fails before anything is written or
 /// shown: a damaged one unless `--allow-damaged`), then logs each into its own recording.
 pub fn review(args: &ReviewArgs) -> Result<Vec<Reviewed>, ReviewError> {
+    review_labelled(args, &BTreeMap::new())
+}
+
+/// As [`review`], with the skill labels of some episodes (by path, as [`episode_inputs`]
+/// lists them) logged beside their messages.
+pub fn review_labelled(
+    args: &ReviewArgs,
+    skills: &BTreeMap<PathBuf, SkillTrack>,
+) -> Result<Vec<Reviewed>, ReviewError> {
     let paths = episode_inputs(&args.inputs)?;
     let episodes = paths
         .iter()
@@ -178,13 +204,13 @@ pub fn review(args: &ReviewArgs) -> Result<Vec<Reviewed>, ReviewError> {
         _ => None,
     };
     let mut out = Vec::new();
-    for (episode, damage) in episodes.iter().zip(damage) {
+    for ((episode, damage), path) in episodes.iter().zip(damage).zip(&paths) {
         let rrd = match (&output, &save_dir) {
             (Output::Save(_), Some(dir)) => Some(dir.join(rrd_name(&episode.path))),
             (Output::Save(path), None) => Some(path.clone()),
             _ => None,
         };
-        let logged = review_one(episode, &output, rrd.as_deref())?;
+        let logged = review_one(episode, &output, rrd.as_deref(), skills.get(path))?;
         out.push(Reviewed {
             episode: episode.path.clone(),
             rrd,
@@ -212,6 +238,7 @@ fn review_one(
     episode: &EpisodeFile,
     output: &Output,
     rrd: Option<&Path>,
+    skills: Option<&SkillTrack>,
 ) -> Result<Logged, ReviewError> {
     let rerun_err = |source| ReviewError::Rerun {
         path: episode.path.clone(),
@@ -241,7 +268,10 @@ fn review_one(
             },
         )
         .map_err(rerun_err)?;
-    let logged = log_episode(&rec, episode)?;
+    let mut logged = log_episode(&rec, episode)?;
+    if let Some(track) = skills {
+        logged.skill_labels = episode::log_skill_track(&rec, track).map_err(rerun_err)?;
+    }
     rec.flush_blocking().map_err(|e| ReviewError::Flush {
         path: episode.path.clone(),
         reason: e.to_string(),
@@ -251,6 +281,22 @@ fn review_one(
 
 /// `fiveshot review`: reviews, then prints one line per episode.
 pub fn run(args: &ReviewArgs) -> anyhow::Result<()> {
+    run_labelled(args, &BTreeMap::new())
+}
+
+/// `fiveshot review` with the skill labels of `--skills` (made by the caller).
+pub fn run_labelled(
+    args: &ReviewArgs,
+    skills: &BTreeMap<PathBuf, SkillTrack>,
+) -> anyhow::Result<()> {
+    if let Some(dir) = &args.skills
+        && skills.is_empty()
+    {
+        anyhow::bail!(
+            "--skills {}: the skill labels are made by the `fiveshot` binary (fiveshot review --skills)",
+            dir.display()
+        );
+    }
     if let Some(robot) = &args.live {
         let stop = fiveshot_bus::stop_on_signals()?;
         let logged = live(robot, args, &stop)?;
@@ -264,7 +310,7 @@ pub fn run(args: &ReviewArgs) -> anyhow::Result<()> {
         );
         return Ok(());
     }
-    for r in review(args)? {
+    for r in review_labelled(args, skills)? {
         if let Some(note) = &r.damage {
             println!("WARNING: {note}");
         }
@@ -278,8 +324,13 @@ pub fn run(args: &ReviewArgs) -> anyhow::Result<()> {
             Some(rrd) => format!("saved {}", rrd.display()),
             None => "sent to the viewer".to_owned(),
         };
+        let labels = if r.logged.skill_labels > 0 {
+            format!(", {} skill labels", r.logged.skill_labels)
+        } else {
+            String::new()
+        };
         println!(
-            "{}: {target}: frames {}, {} joint states, {} targets, {} events; URDF {}{}",
+            "{}: {target}: frames {}, {} joint states, {} targets, {} events{labels}; URDF {}{}",
             r.episode.display(),
             if frames.is_empty() {
                 "none".to_owned()

@@ -75,6 +75,16 @@ pub const METADATA: &str = "episode/metadata";
 /// The sync report (`fiveshot.sync`) as a markdown document.
 pub const SYNC: &str = "episode/sync";
 
-/// Reserved for later issues: the model's skill codes and attention maps
-/// (`policy/skill_codes`, `policy/attention/<camera>`); the blueprint keeps a tab for them.
+/// The model's side: skill codes (below) and, reserved for a later issue, attention maps
+/// (`policy/attention/<camera>`); the blueprint keeps a tab for them.
 pub const POLICY: &str = "policy";
+
+/// One residual-VQ level's code over time (level 1 the coarse one): `source` is `prior` (the
+/// codes a rollout's skill prior chose, recorded in its action chunks) or `encoder` (the
+/// frozen Stage I encoder's labels of every sample, `--skills`).
+pub fn skill_level(source: &str, level: usize) -> String {
+    format!("policy/skill/{source}/level_{level}")
+}
+
+/// The encoder's label where it changes, as text (`skill 3·7`).
+pub const SKILL_TEXT: &str = "policy/skill/encoder/changes";

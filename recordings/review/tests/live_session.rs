@@ -86,6 +86,7 @@ async fn a_session_with_scene_resets_reviews_in_order_on_the_session_timeline() 
         memory_limit: "2GB".into(),
         allow_damaged: false,
         duration_s: Some(30.0),
+        skills: None,
     };
     let stop = Arc::new(AtomicBool::new(false));
     let review = {

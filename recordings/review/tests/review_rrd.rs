@@ -7,14 +7,14 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
-use fiveshot_msgs::fiveshot_msgs::{EpisodeEvent, GripperState, SafetyEvent, Target};
+use fiveshot_msgs::fiveshot_msgs::{ActionChunk, EpisodeEvent, GripperState, SafetyEvent, Target};
 use fiveshot_msgs::geometry_msgs::{Point, Pose};
 use fiveshot_msgs::sensor_msgs::{Image, JointState};
 use fiveshot_msgs::std_msgs::Header;
 use fiveshot_recordings::format;
 use fiveshot_recordings::images::{self, ImageFormat};
 use fiveshot_recordings::{Attachment, EpisodeMeta, EpisodeWriter, Label, WriterOptions};
-use fiveshot_review::{ReviewArgs, ReviewError, paths};
+use fiveshot_review::{ReviewArgs, ReviewError, SkillTrack, paths};
 use fiveshot_robot::{JOINT_NAMES, RobotDescription, RobotModel};
 use rerun::external::re_log_encoding::DecoderApp;
 use rerun::log::{Chunk, LogMsg};
@@ -25,6 +25,7 @@ const JOINT_STATES: i64 = 125; // 1 s at 125 Hz, 8 ms apart
 const FRAMES: i64 = 30;
 const JOINT_TARGETS: i64 = 20;
 const TCP_TARGETS: i64 = 15;
+const CHUNKS: i64 = 10;
 
 fn meta() -> EpisodeMeta {
     EpisodeMeta {
@@ -131,6 +132,20 @@ fn write_episode(dir: &Path) -> PathBuf {
         };
         w.write("/target", T0 + stamp, Some(stamp), &t).unwrap();
     }
+    for i in 0..CHUNKS {
+        let stamp = 100 * MS + i * 80 * MS;
+        let chunk = ActionChunk {
+            header: Header::new(stamp, "base_link"),
+            dt_s: 0.1,
+            horizon: 1,
+            action_dim: 2,
+            action_names: vec!["x".into(), "gripper".into()],
+            actions: vec![0.3, 0.04],
+            skill_codes: vec![(i % 3) as i32, 5],
+        };
+        w.write("/policy/action_chunk", T0 + stamp, Some(stamp), &chunk)
+            .unwrap();
+    }
     let safety = SafetyEvent {
         header: Header::new(500 * MS, "base_link"),
         rule: "workspace".into(),
@@ -214,6 +229,7 @@ fn args(inputs: Vec<PathBuf>, save: PathBuf) -> ReviewArgs {
         memory_limit: "2GB".into(),
         allow_damaged: false,
         duration_s: None,
+        skills: None,
     }
 }
 
@@ -319,6 +335,57 @@ fn an_episode_becomes_an_rrd_with_every_stream_on_both_timelines() {
     temporal(paths::EVENTS, 4 + reviewed_sync_warnings);
     assert_eq!(get(paths::METADATA).static_rows, 1);
     assert_eq!(get(paths::SYNC).static_rows, 1);
+}
+
+#[test]
+fn skill_codes_of_the_prior_and_of_the_encoder_go_on_the_timeline() {
+    let dir = tempfile::tempdir().unwrap();
+    let episode = write_episode(dir.path());
+    let rrd = dir.path().join("skills.rrd");
+    // 20 samples 50 ms apart, level 1 changing every 5: four changes of the pair.
+    let track = SkillTrack {
+        source: "skills".into(),
+        samples: (0..20)
+            .map(|i| (i * 50 * MS, vec![(i / 5) as u32, 7]))
+            .collect(),
+    };
+    let mut review_args = args(vec![episode.clone()], rrd.clone());
+    review_args.skills = Some("skills".into());
+    let labelled = BTreeMap::from([(episode.clone(), track)]);
+    let reviewed = fiveshot_review::review_labelled(&review_args, &labelled).unwrap();
+    assert_eq!(reviewed[0].logged.skill_labels, 20);
+    assert_eq!(reviewed[0].logged.prior_skills, CHUNKS as u64);
+
+    let (entities, _) = read_rrd(&rrd);
+    let get = |path: &str| {
+        entities
+            .get(&format!("/{path}"))
+            .unwrap_or_else(|| panic!("no entity /{path} in {:?}", entities.keys()))
+    };
+    for level in [1, 2] {
+        // The encoder's labels: on the capture timeline only (a label is no camera frame).
+        let e = get(&paths::skill_level("encoder", level));
+        assert_eq!(e.rows, 20, "level {level}");
+        assert_eq!(
+            e.timelines.keys().map(String::as_str).collect::<Vec<_>>(),
+            [paths::TIMELINE_CAPTURE]
+        );
+        assert_eq!(e.timelines[paths::TIMELINE_CAPTURE], 19 * 50 * MS);
+        // The prior's, from the rollout's own chunks, beside its messages.
+        let p = get(&paths::skill_level("prior", level));
+        assert_eq!(p.rows as i64, CHUNKS, "level {level}");
+        assert!(p.timelines.contains_key(paths::TIMELINE_FRAME));
+    }
+    assert_eq!(get(paths::SKILL_TEXT).rows, 4);
+
+    // Without the labels the fiveshot binary makes, --skills is an error that says so.
+    let err = fiveshot_review::run_labelled(&review_args, &BTreeMap::new())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("--skills") && err.contains("fiveshot"),
+        "{err}"
+    );
 }
 
 #[test]
