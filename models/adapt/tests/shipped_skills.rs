@@ -1,7 +1,8 @@
 //! The shipped Stage I checkpoint (`models/skills/boost-stage1`, docs/RESULTS.md says how it was
 //! made): it loads with the shape the embedded backbones give, stays within the repository's
 //! size budget, and labels real episodes: a pressing episode and a pick-and-place episode get
-//! different skill sequences.
+//! different skill sequences. The Stage II pretrained beside it is the multi-task policy
+//! `adapt` fine-tunes by default.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::sync::atomic::AtomicBool;
@@ -17,11 +18,9 @@ use fiveshot_recordings::dataset::{Dataset, DatasetConfig};
 #[test]
 fn shipped_skills_load_and_label_real_episodes() {
     let dir = shipped_skills();
-    let size: u64 = std::fs::read_dir(&dir)
-        .unwrap()
-        .map(|e| e.unwrap().metadata().unwrap().len())
-        .sum();
-    assert!(size <= 20 << 20, "{} is {size} bytes", dir.display());
+    // Stage I and the Stage II pretrained beside it: 30 MB in all at most.
+    let size = tree_size(&dir);
+    assert!(size <= 30 << 20, "{} is {size} bytes", dir.display());
     let dev = Device::Cpu;
     let encoder = SkillEncoder::load(&dir, &dev).unwrap();
     // The corpus's action statistics, which `adapt` maps Stage I's decoder through.
@@ -114,4 +113,70 @@ fn shipped_skills_load_and_label_real_episodes() {
     let (a, b) = (hist(&sequences[0]), hist(&sequences[1]));
     let tv: f64 = 0.5 * a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum::<f64>();
     assert!(tv > 0.2, "total variation {tv:.2}: {sequences:?}");
+
+    // The Stage II pretrained on the skills' corpus: multi-task, none of the evaluation tasks,
+    // trained on these very skills, and what `adapt` fine-tunes when told nothing else.
+    let stage2 = dir.join(fiveshot_adapt::adapt::PRETRAINED_STAGE2_DIR);
+    let info = fiveshot_adapt::adapt::PolicyInfo::load(&stage2).unwrap();
+    let tasks = info.task_ids();
+    assert!(tasks.len() >= 20, "{tasks:?}");
+    let registry = fiveshot_tasks::Registry::embedded().unwrap();
+    for task in registry.split(fiveshot_tasks::Split::Eval) {
+        assert!(
+            !tasks.contains(&task.id().to_owned()),
+            "{} in the corpus",
+            task.id()
+        );
+    }
+    assert_eq!(
+        std::fs::read(stage2.join("skills").join("weights.safetensors")).unwrap(),
+        std::fs::read(dir.join("weights.safetensors")).unwrap(),
+        "the pretrained Stage II's task tokens come from other skills"
+    );
+    let policy = tmp.path().join("policy");
+    fiveshot_adapt::adapt::run(&fiveshot_adapt::adapt::AdaptArgs {
+        demos: vec![dataset.episodes[0].path.clone()],
+        out: policy.clone(),
+        skills: None,
+        bc: false,
+        minutes: 5.0,
+        max_steps: 2,
+        batch: 4,
+        lr: 3e-4,
+        skill_source: fiveshot_models::stage2::SkillSource::Prior,
+        seed: 0,
+        cache: None,
+        views: 0,
+        no_task_tokens: false,
+        no_skill_decoder: false,
+        proprio_noise: 0.0,
+        threads: Some(1),
+        backbone: None,
+        allow_damaged: false,
+        init: None,
+        stream: false,
+        from_scratch: false,
+    })
+    .unwrap();
+    let tuned = fiveshot_adapt::adapt::PolicyInfo::load(&policy).unwrap();
+    assert_eq!(tuned.init.as_deref(), Some(stage2.as_path()));
+    assert_eq!(
+        tuned.actions, info.actions,
+        "the corpus's normalisation is kept"
+    );
+}
+
+/// Bytes of the files under `dir`, sub-folders included.
+fn tree_size(dir: &std::path::Path) -> u64 {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| {
+            let e = e.unwrap();
+            if e.file_type().unwrap().is_dir() {
+                tree_size(&e.path())
+            } else {
+                e.metadata().unwrap().len()
+            }
+        })
+        .sum()
 }
