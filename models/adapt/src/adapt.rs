@@ -210,6 +210,11 @@ pub const POLICY_INFO_FILE: &str = "policy.json";
 /// policy folder), which `fiveshot adapt` fine-tunes unless told `--from-scratch`.
 pub const PRETRAINED_STAGE2_DIR: &str = "stage2";
 
+/// Sub-folder of a Stage I checkpoint with behaviour cloning pretrained on the same corpus with
+/// the same network and budget (no skills): the `bc-pretrained` control, fine-tuned only when
+/// asked (`--bc --init <skills>/stage2-bc`).
+pub const PRETRAINED_BC_DIR: &str = "stage2-bc";
+
 /// One instruction a policy was trained on.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -164,6 +164,13 @@ fn shipped_skills_load_and_label_real_episodes() {
         tuned.actions, info.actions,
         "the corpus's normalisation is kept"
     );
+
+    // The control: behaviour cloning pretrained on the same corpus, no skills.
+    let bc_dir = dir.join(fiveshot_adapt::adapt::PRETRAINED_BC_DIR);
+    let bc = fiveshot_adapt::adapt::PolicyInfo::load(&bc_dir).unwrap();
+    assert_eq!(bc.skills, None);
+    assert_eq!(bc.task_ids(), tasks);
+    assert_eq!(bc.train_steps, info.train_steps, "the same budget");
 }
 
 /// Bytes of the files under `dir`, sub-folders included.

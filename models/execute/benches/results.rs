@@ -76,10 +76,6 @@ const METHODS: [&str; 9] = [
     "bc-multitask",
 ];
 
-/// Sub-folder of the shipped skills with behaviour cloning pretrained on their corpus (the
-/// `bc-pretrained` control).
-const PRETRAINED_BC_DIR: &str = "stage2-bc";
-
 /// A method that trains one policy on the demonstrations of every `--tasks` task (the paper's
 /// real-robot study) and evaluates it on each, following that task's instruction.
 fn is_multitask(method: &str) -> bool {
@@ -715,8 +711,10 @@ fn run_one(
             allow_damaged: false,
             // BC pretrained: the same network trained without skills on the same corpus
             // (`<skills>/stage2-bc`, docs/ADAPT.md), fine-tuned like BooST's.
-            init: (method == "bc-pretrained")
-                .then(|| fiveshot_adapt::adapt::shipped_skills().join(PRETRAINED_BC_DIR)),
+            init: (method == "bc-pretrained").then(|| {
+                fiveshot_adapt::adapt::shipped_skills()
+                    .join(fiveshot_adapt::adapt::PRETRAINED_BC_DIR)
+            }),
             stream: false,
             // "boost" fine-tunes the shipped pretrained Stage II when there is one.
             from_scratch: method == "boost-scratch-stage2",
