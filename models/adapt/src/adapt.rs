@@ -120,7 +120,9 @@ pub struct AdaptArgs {
     pub stream: bool,
     /// Train Stage II from random weights even when the Stage I skills ship a pretrained one
     /// (`<skills>/stage2`, which BooST otherwise fine-tunes): the from-scratch ablation, and
-    /// how that pretrained Stage II is itself trained.
+    /// how that pretrained Stage II is itself trained. The other ablations (`--no-task-tokens`,
+    /// `--no-skill-decoder`, `--backbone scratch`, `--skill-source encoder`) train from random
+    /// weights anyway: their networks differ from the pretrained one.
     #[arg(long)]
     pub from_scratch: bool,
 }
@@ -808,12 +810,33 @@ impl Method {
             .or_else(|| init.as_ref().and_then(|(_, i)| i.skills.clone()))
             .unwrap_or_else(shipped_skills);
         // BooST's default start: the Stage II pretrained on the skills' corpus, if they ship one.
+        // It was trained as the default method; an ablation's networks differ from it, so an
+        // ablation trains from random weights (and says so).
         let pretrained = skills.join(PRETRAINED_STAGE2_DIR);
-        if init.is_none()
-            && !args.from_scratch
-            && !args.bc
-            && pretrained.join(POLICY_INFO_FILE).exists()
+        let ablation = [
+            (args.no_task_tokens, "--no-task-tokens"),
+            (args.no_skill_decoder, "--no-skill-decoder"),
+            (
+                args.backbone == Some(BackboneKind::Scratch),
+                "--backbone scratch",
+            ),
+            (
+                args.skill_source != SkillSource::Prior,
+                "--skill-source encoder",
+            ),
+        ]
+        .into_iter()
+        .find_map(|(on, flag)| on.then_some(flag));
+        let shipped = pretrained.join(POLICY_INFO_FILE).exists();
+        if let (true, None, false, false, Some(flag)) =
+            (shipped, &init, args.from_scratch, args.bc, ablation)
         {
+            println!(
+                "{flag}: Stage II from random weights (the pretrained {} is the default method's)",
+                pretrained.display()
+            );
+        }
+        if init.is_none() && !args.from_scratch && !args.bc && ablation.is_none() && shipped {
             let info = PolicyInfo::load(&pretrained).with_context(|| {
                 format!(
                     "the pretrained Stage II {} (--from-scratch trains without it)",

@@ -426,6 +426,14 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
         .unwrap_err()
     );
     assert!(err.contains("--from-scratch"), "{err}");
+    // An ablation's networks differ from the pretrained one: it trains from random weights.
+    let ablation = AdaptArgs {
+        out: dir.path().join("ablation"),
+        no_task_tokens: true,
+        ..default.clone()
+    };
+    fiveshot_adapt::adapt::run(&ablation).unwrap();
+    assert_eq!(PolicyInfo::load(&ablation.out).unwrap().init, None);
     std::fs::remove_dir_all(&shipped).unwrap();
 
     adapt.bc = true;
