@@ -677,20 +677,13 @@ impl Control {
         if (fs - ws).abs() > PAIR_TOLERANCE_S || stamp < self.next_policy_s {
             return Ok(());
         }
-        let f = (
-            to_rgb(front)
-                .map_err(reason("front camera image"))?
-                .into_raw(),
-            front.width as usize,
-            front.height as usize,
-        );
-        let w = (
-            to_rgb(wrist)
-                .map_err(reason("wrist camera image"))?
-                .into_raw(),
-            wrist.width as usize,
-            wrist.height as usize,
-        );
+        // (RGB bytes, width, height), owned, for the blocking thread.
+        let owned = |img: &Image, what: &'static str| -> Result<(Vec<u8>, usize, usize), String> {
+            let rgb = to_rgb(img).map_err(reason(what))?.into_raw();
+            Ok((rgb, img.width as usize, img.height as usize))
+        };
+        let f = owned(front, "front camera image")?;
+        let w = owned(wrist, "wrist camera image")?;
         let runner = session.runner.clone();
         self.inflight = Some(tokio::task::spawn_blocking(move || {
             let obs = LiveObservation {
