@@ -1,6 +1,6 @@
 //! One episode file into one Rerun recording.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, HashMap, VecDeque};
 
 use fiveshot_msgs::fiveshot_msgs::{
     ActionChunk, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, Target,
@@ -36,6 +36,9 @@ pub struct Logged {
     pub action_chunks: u64,
     /// Policy chunks that carried the skill codes their prior chose.
     pub prior_skills: u64,
+    /// Policy chunks drawn as a predicted TCP path (those with dx/dy/dz and a joint state to
+    /// start from).
+    pub predicted_paths: u64,
     /// Samples labelled by `--skills` (the Stage I encoder).
     pub skill_labels: u64,
     /// Episode events, safety events and driver status changes.
@@ -82,7 +85,12 @@ pub fn log_episode(rec: &RecordingStream, episode: &EpisodeFile) -> Result<Logge
         &rerun::TextDocument::from_markdown(sync_markdown(episode)),
     )
     .map_err(rerun_err)?;
-    for entity in [paths::TCP_PATH, paths::TCP_NOW, paths::TCP_TARGETS] {
+    for entity in [
+        paths::TCP_PATH,
+        paths::TCP_NOW,
+        paths::TCP_TARGETS,
+        paths::TCP_PREDICTED,
+    ] {
         rec.log_static(
             entity,
             &rerun::CoordinateFrame::update_fields().with_frame(model.root_frame.clone()),
@@ -214,10 +222,58 @@ struct State {
     last_animated_ns: Option<i64>,
     tcp_path: Vec<[f32; 3]>,
     tcp_targets: Vec<[f32; 3]>,
+    /// The measured TCP of the latest joint states (every one, not only the animated ones),
+    /// with their stamps: where each action chunk's predicted path starts.
+    recent_tcp: VecDeque<(i64, [f64; 3])>,
     last_status: Option<(String, String, bool)>,
     /// Live review: when it started (the session timeline's origin), the scene segment, and
     /// the latest joint-state stamp (a drop of more than [`CLOCK_RESTART_NS`] is a reset).
     session: Option<Session>,
+}
+
+/// How many recent measured TCP positions [`State`] keeps for the predicted paths (a
+/// second of a 500 Hz joint stream).
+const RECENT_TCP: usize = 512;
+
+/// A chunk's predicted path starts at the joint state it was predicted from; one older than
+/// this (a gap in the stream) starts none.
+const PREDICTION_ORIGIN_MAX_AGE_NS: i64 = 100_000_000;
+
+/// The six arm joint positions of `js`, in driver order, if it has them all.
+fn arm_positions(js: &JointState) -> Option<[f64; 6]> {
+    let mut q = [0.0; 6];
+    for (k, joint) in JOINT_NAMES.iter().enumerate() {
+        let i = js.name.iter().position(|n| n == joint)?;
+        q[k] = *js.position.get(i)?;
+    }
+    Some(q)
+}
+
+/// A chunk's predicted TCP positions in `base_link`: `origin` (the TCP it was predicted at)
+/// and then each step's `origin + (dx, dy, dz)` (chunks on the bus are base-frame offsets,
+/// docs/MODELS.md). `None` for a chunk without the three position columns.
+fn predicted_path(origin: [f64; 3], chunk: &ActionChunk) -> Option<Vec<[f32; 3]>> {
+    let dim = chunk.action_dim as usize;
+    let column = |name: &str| chunk.action_names.iter().position(|n| n == name);
+    let axes = [column("dx")?, column("dy")?, column("dz")?];
+    if dim == 0 || axes.iter().any(|&a| a >= dim) {
+        return None;
+    }
+    let point = |d: [f64; 3]| {
+        [
+            (origin[0] + d[0]) as f32,
+            (origin[1] + d[1]) as f32,
+            (origin[2] + d[2]) as f32,
+        ]
+    };
+    let mut path = vec![point([0.0; 3])];
+    path.extend(
+        chunk
+            .actions
+            .chunks_exact(dim)
+            .map(|step| point(axes.map(|a| step[a]))),
+    );
+    (path.len() > 1).then_some(path)
 }
 
 /// The live review's session clock ([`paths::TIMELINE_SESSION`], [`paths::TIMELINE_SEGMENT`]).
@@ -243,6 +299,10 @@ impl State {
         } else {
             cameras.first().map(|c| (*c).to_owned())
         };
+        Self::empty(primary_camera)
+    }
+
+    fn empty(primary_camera: Option<String>) -> Self {
         State {
             primary_camera,
             frame: 0,
@@ -251,6 +311,7 @@ impl State {
             last_animated_ns: None,
             tcp_path: Vec::new(),
             tcp_targets: Vec::new(),
+            recent_tcp: VecDeque::with_capacity(RECENT_TCP),
             last_status: None,
             session: None,
         }
@@ -292,6 +353,7 @@ impl State {
             s.segment += 1;
             self.tcp_path.clear();
             self.tcp_targets.clear();
+            self.recent_tcp.clear();
             self.last_animated_ns = None;
         }
         restarted
@@ -393,6 +455,18 @@ impl State {
                         log_codes(rec, "prior", &chunk.skill_codes)?;
                         logged.prior_skills += 1;
                     }
+                    if let Some(path) = self
+                        .tcp_at(stamp_ns)
+                        .and_then(|o| predicted_path(o, &chunk))
+                    {
+                        rec.log(
+                            paths::TCP_PREDICTED,
+                            &rerun::LineStrips3D::new([path])
+                                .with_colors([rerun::Color::from_rgb(230, 0, 200)])
+                                .with_radii([0.0015]),
+                        )?;
+                        logged.predicted_paths += 1;
+                    }
                     logged.action_chunks += 1;
                 }
                 Err(e) => tracing::warn!("{topic}: {e}"),
@@ -474,6 +548,14 @@ impl State {
                 rec.log(paths::joint_velocity(name), &rerun::Scalars::single(*v))?;
             }
         }
+        // The TCP from the arm joints, in driver order, with fiveshot-robot's kinematics.
+        let tcp = arm_positions(js).map(|q| model.robot.fk_tcp(&q).translation.vector);
+        if let Some(tcp) = tcp {
+            if self.recent_tcp.len() == RECENT_TCP {
+                self.recent_tcp.pop_front();
+            }
+            self.recent_tcp.push_back((stamp_ns, [tcp.x, tcp.y, tcp.z]));
+        }
         let due = self
             .last_animated_ns
             .is_none_or(|last| stamp_ns - last >= ANIMATION_PERIOD_NS || stamp_ns < last);
@@ -489,18 +571,9 @@ impl State {
                 rec.log(paths::joint_transform(name), &t)?;
             }
         }
-        // The TCP from the arm joints, in driver order, with fiveshot-robot's kinematics.
-        let mut q = [0.0; 6];
-        for (k, joint) in JOINT_NAMES.iter().enumerate() {
-            match js.name.iter().position(|n| n == joint) {
-                Some(i) => match js.position.get(i) {
-                    Some(p) => q[k] = *p,
-                    None => return Ok(()),
-                },
-                None => return Ok(()),
-            }
-        }
-        let tcp = model.robot.fk_tcp(&q).translation.vector;
+        let Some(tcp) = tcp else {
+            return Ok(());
+        };
         let p = [tcp.x as f32, tcp.y as f32, tcp.z as f32];
         for (axis, value) in ["x", "y", "z"].iter().zip([tcp.x, tcp.y, tcp.z]) {
             rec.log(paths::tcp_axis(axis), &rerun::Scalars::single(value))?;
@@ -513,6 +586,18 @@ impl State {
         )?;
         self.tcp_path.push(p);
         Ok(())
+    }
+
+    /// The measured TCP a chunk stamped `stamp_ns` was predicted from: the latest joint state
+    /// at or before the stamp (the policy's observation), if one is at most
+    /// [`PREDICTION_ORIGIN_MAX_AGE_NS`] older.
+    fn tcp_at(&self, stamp_ns: i64) -> Option<[f64; 3]> {
+        self.recent_tcp
+            .iter()
+            .rev()
+            .find(|(t, _)| *t <= stamp_ns)
+            .filter(|(t, _)| stamp_ns - t <= PREDICTION_ORIGIN_MAX_AGE_NS)
+            .map(|(_, p)| *p)
     }
 
     fn log_target(
@@ -803,7 +888,12 @@ impl LiveLogger {
             path: source.to_owned(),
             source: e,
         };
-        for entity in [paths::TCP_PATH, paths::TCP_NOW, paths::TCP_TARGETS] {
+        for entity in [
+            paths::TCP_PATH,
+            paths::TCP_NOW,
+            paths::TCP_TARGETS,
+            paths::TCP_PREDICTED,
+        ] {
             rec.log_static(
                 entity,
                 &rerun::CoordinateFrame::update_fields().with_frame(model.root_frame.clone()),
@@ -814,19 +904,12 @@ impl LiveLogger {
         Ok(Self {
             model,
             state: State {
-                primary_camera: Some("front".to_owned()),
-                frame: 0,
-                unix_time: None,
-                last_stamp_ns: 0,
-                last_animated_ns: None,
-                tcp_path: Vec::new(),
-                tcp_targets: Vec::new(),
-                last_status: None,
                 session: Some(Session {
                     start: std::time::Instant::now(),
                     segment: 0,
                     last_joint_ns: None,
                 }),
+                ..State::empty(Some("front".to_owned()))
             },
             logged: Logged {
                 urdf_source: format!("generated by fiveshot-robot for {robot_model}"),
@@ -855,7 +938,7 @@ impl LiveLogger {
             self.last_paths_ns = stamp;
             self.logged.segments += 1;
             self.state.set_time(rec, stamp);
-            for entity in [paths::TCP_PATH, paths::TCP_TARGETS] {
+            for entity in [paths::TCP_PATH, paths::TCP_TARGETS, paths::TCP_PREDICTED] {
                 rec.log(entity, &rerun::Clear::flat())?;
             }
             rec.log(
@@ -953,4 +1036,39 @@ pub fn log_skill_track(
         }
     }
     Ok(track.samples.len() as u64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn chunk(names: &[&str], actions: Vec<f64>) -> ActionChunk {
+        ActionChunk {
+            action_dim: names.len() as u32,
+            horizon: (actions.len() / names.len().max(1)) as u32,
+            action_names: names.iter().map(|n| (*n).to_owned()).collect(),
+            actions,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn the_predicted_path_starts_at_the_origin_and_adds_each_steps_offset() {
+        // Columns found by name, wherever they are.
+        let c = chunk(
+            &["gripper", "dz", "dx", "dy"],
+            vec![0.04, 0.1, 0.01, 0.02, 0.0, 0.2, 0.03, 0.04],
+        );
+        let path = predicted_path([0.3, -0.1, 0.2], &c).unwrap();
+        let expected = [[0.3, -0.1, 0.2], [0.31, -0.08, 0.3], [0.33, -0.06, 0.4]];
+        assert_eq!(path.len(), expected.len());
+        for (p, e) in path.iter().zip(expected) {
+            for axis in 0..3 {
+                assert!((f64::from(p[axis]) - e[axis]).abs() < 1e-6, "{path:?}");
+            }
+        }
+        // No position columns (an unnamed action space), or no steps: no path.
+        assert!(predicted_path([0.0; 3], &chunk(&["x", "gripper"], vec![0.3, 0.04])).is_none());
+        assert!(predicted_path([0.0; 3], &chunk(&["dx", "dy", "dz"], vec![])).is_none());
+    }
 }

@@ -67,6 +67,10 @@ pub const TCP_PATH: &str = "world/tcp/measured";
 pub const TCP_NOW: &str = "world/tcp/now";
 /// Commanded TCP poses (MODE_TCP_POSE targets), in `base_link`: points.
 pub const TCP_TARGETS: &str = "world/tcp/commanded";
+/// The latest policy action chunk's predicted TCP positions, in `base_link`: a line strip from
+/// the TCP the chunk was predicted at through each step's position, logged at the chunk's
+/// stamp (so scrubbing shows where the policy meant to go next, beside where it went).
+pub const TCP_PREDICTED: &str = "world/tcp/predicted";
 
 /// Episode events, safety events, driver status changes: a text log.
 pub const EVENTS: &str = "events";

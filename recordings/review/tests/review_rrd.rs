@@ -26,6 +26,27 @@ const FRAMES: i64 = 30;
 const JOINT_TARGETS: i64 = 20;
 const TCP_TARGETS: i64 = 15;
 const CHUNKS: i64 = 10;
+/// Each chunk replays the episode's own motion: `CHUNK_STEPS` steps `CHUNK_STRIDE` joint
+/// states (40 ms) apart, predicted at joint state `12 + 10 i` and published 20 ms later.
+const CHUNK_STEPS: i64 = 4;
+const CHUNK_STRIDE: i64 = 5;
+
+fn joint_sample(i: i64) -> [f64; 6] {
+    std::array::from_fn(|j| -1.0 + j as f64 * 0.3 + i as f64 * 1e-3)
+}
+
+/// The measured TCP at joint state `i` (fiveshot-robot's kinematics, as the review uses).
+fn tcp_sample(i: i64) -> [f64; 3] {
+    let p = RobotDescription::new(RobotModel::Ur3)
+        .fk_tcp(&joint_sample(i))
+        .translation
+        .vector;
+    [p.x, p.y, p.z]
+}
+
+fn chunk_origin(i: i64) -> i64 {
+    12 + 10 * i
+}
 
 fn meta() -> EpisodeMeta {
     EpisodeMeta {
@@ -84,9 +105,7 @@ fn write_episode(dir: &Path) -> PathBuf {
         let js = JointState {
             header: Header::new(stamp, "base_link"),
             name: JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect(),
-            position: (0..6)
-                .map(|j: i32| -1.0 + f64::from(j) * 0.3 + i as f64 * 1e-3)
-                .collect(),
+            position: joint_sample(i).to_vec(),
             velocity: vec![0.125; 6],
             effort: vec![0.0; 6],
         };
@@ -133,18 +152,43 @@ fn write_episode(dir: &Path) -> PathBuf {
         w.write("/target", T0 + stamp, Some(stamp), &t).unwrap();
     }
     for i in 0..CHUNKS {
-        let stamp = 100 * MS + i * 80 * MS;
+        // A replayed demonstration chunk: each step the episode's own later TCP, as an offset
+        // in the base frame from the TCP the chunk was predicted at, gripper absolute.
+        let k = chunk_origin(i);
+        let stamp = k * 8 * MS;
+        let origin = tcp_sample(k);
+        let actions = (1..=CHUNK_STEPS)
+            .flat_map(|j| {
+                let p = tcp_sample(k + j * CHUNK_STRIDE);
+                [
+                    p[0] - origin[0],
+                    p[1] - origin[1],
+                    p[2] - origin[2],
+                    0.0,
+                    0.0,
+                    0.0,
+                    0.04,
+                ]
+            })
+            .collect();
         let chunk = ActionChunk {
-            header: Header::new(stamp, "base_link"),
-            dt_s: 0.1,
-            horizon: 1,
-            action_dim: 2,
-            action_names: vec!["x".into(), "gripper".into()],
-            actions: vec![0.3, 0.04],
+            header: Header::new(stamp, "tcp"),
+            dt_s: 0.04,
+            horizon: CHUNK_STEPS as u32,
+            action_dim: 7,
+            action_names: ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
+                .map(str::to_owned)
+                .to_vec(),
+            actions,
             skill_codes: vec![(i % 3) as i32, 5],
         };
-        w.write("/policy/action_chunk", T0 + stamp, Some(stamp), &chunk)
-            .unwrap();
+        w.write(
+            "/policy/action_chunk",
+            T0 + stamp + 20 * MS,
+            Some(stamp),
+            &chunk,
+        )
+        .unwrap();
     }
     let safety = SafetyEvent {
         header: Header::new(500 * MS, "base_link"),
@@ -213,6 +257,33 @@ fn read_rrd(path: &Path) -> (BTreeMap<String, Entity>, usize) {
         }
     }
     (entities, blueprint_msgs)
+}
+
+/// Every line strip logged on `entity` in the .rrd, in the order logged.
+fn strips(path: &Path, entity: &str) -> Vec<Vec<[f32; 3]>> {
+    let file = std::fs::File::open(path).unwrap();
+    let mut out = Vec::new();
+    for msg in DecoderApp::decode_lazy(BufReader::new(file)) {
+        let LogMsg::ArrowMsg(store, arrow) = msg.unwrap() else {
+            continue;
+        };
+        if store.kind() != rerun::StoreKind::Recording {
+            continue;
+        }
+        let chunk = Chunk::from_arrow_msg(&arrow).unwrap();
+        if chunk.entity_path().to_string() != format!("/{entity}") {
+            continue;
+        }
+        for row in chunk.iter_component::<rerun::components::LineStrip3D>(
+            rerun::LineStrips3D::descriptor_strips().component,
+        ) {
+            out.extend(
+                row.iter()
+                    .map(|strip| strip.0.iter().map(|v| v.0).collect::<Vec<_>>()),
+            );
+        }
+    }
+    out
 }
 
 fn args(inputs: Vec<PathBuf>, save: PathBuf) -> ReviewArgs {
@@ -386,6 +457,43 @@ fn skill_codes_of_the_prior_and_of_the_encoder_go_on_the_timeline() {
         err.contains("--skills") && err.contains("fiveshot"),
         "{err}"
     );
+}
+
+#[test]
+fn a_replayed_chunk_is_drawn_on_the_episodes_own_tcp_path() {
+    let dir = tempfile::tempdir().unwrap();
+    let episode = write_episode(dir.path());
+    let rrd = dir.path().join("predicted.rrd");
+    let reviewed = fiveshot_review::review(&args(vec![episode], rrd.clone())).unwrap();
+    assert_eq!(reviewed[0].logged.predicted_paths, CHUNKS as u64);
+
+    // The fixture tells a right origin from a wrong one: the arm moves more than a
+    // millimetre in the 20 ms between a chunk's observation and its publication.
+    let moved =
+        |a: [f64; 3], b: [f64; 3]| (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt();
+    assert!(moved(tcp_sample(12), tcp_sample(15)) > 1e-3);
+
+    let strips = strips(&rrd, paths::TCP_PREDICTED);
+    assert_eq!(strips.len() as i64, CHUNKS);
+    for (i, strip) in strips.iter().enumerate() {
+        let k = chunk_origin(i as i64);
+        assert_eq!(strip.len() as i64, CHUNK_STEPS + 1, "chunk {i}");
+        // From the TCP it was predicted at, through the episode's own later positions.
+        for (j, point) in strip.iter().enumerate() {
+            let expected = tcp_sample(k + j as i64 * CHUNK_STRIDE);
+            let error = moved(point.map(f64::from), expected);
+            assert!(
+                error < 1e-5,
+                "chunk {i} step {j}: {point:?} vs {expected:?} ({error} m)"
+            );
+        }
+    }
+    let e = read_rrd(&rrd)
+        .0
+        .remove(&format!("/{}", paths::TCP_PREDICTED))
+        .unwrap();
+    assert!(e.timelines.contains_key(paths::TIMELINE_CAPTURE));
+    assert!(e.static_rows >= 1, "the strip's coordinate frame");
 }
 
 #[test]
