@@ -442,15 +442,49 @@ impl SkillPrior {
         sampling: SkillSampling,
         rng: &mut ChaCha8Rng,
     ) -> Result<Tensor> {
+        Ok(self.pick(obs, sampling, rng)?.codes)
+    }
+
+    /// Picks skills level by level, with the prior's probability of each pick.
+    pub fn pick(
+        &self,
+        obs: &Observation,
+        sampling: SkillSampling,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<SkillPick> {
         let h = self.feature(obs, false)?;
-        let z1 = pick(&self.head1.forward(&h)?, sampling, rng)?;
-        let z2 = pick(&self.logits2(&h, &z1)?, sampling, rng)?;
-        Tensor::stack(&[&z1, &z2], 1)
+        let logits1 = self.head1.forward(&h)?;
+        let z1 = pick(&logits1, sampling, rng)?;
+        let logits2 = self.logits2(&h, &z1)?;
+        let z2 = pick(&logits2, sampling, rng)?;
+        let probability = |logits: &Tensor, z: &Tensor| -> Result<Tensor> {
+            candle_nn::ops::softmax_last_dim(&logits.to_dtype(DType::F32)?)?
+                .gather(&z.unsqueeze(1)?, 1)?
+                .squeeze(1)
+        };
+        Ok(SkillPick {
+            probabilities: Tensor::stack(
+                &[&probability(&logits1, &z1)?, &probability(&logits2, &z2)?],
+                1,
+            )?,
+            codes: Tensor::stack(&[&z1, &z2], 1)?,
+        })
     }
 
     pub fn config(&self) -> &Stage2Config {
         &self.cfg
     }
+}
+
+/// The prior's choice for a batch of observations.
+#[derive(Debug, Clone)]
+pub struct SkillPick {
+    /// Residual-VQ codes `[b, 2]` u32, coarse first.
+    pub codes: Tensor,
+    /// The prior's probability of each code `[b, 2]` f32 (level 2 given level 1): its softmax
+    /// at the pick, before any top-k truncation or temperature, so how sure the prior itself
+    /// was whatever the sampling.
+    pub probabilities: Tensor,
 }
 
 /// Argmax or top-k sampling over `[b, k]` logits -> `[b]` u32.
@@ -787,14 +821,18 @@ impl Stage2 {
     }
 
     /// Execution: the prior picks a skill, the policy its action chunk. Returns the mean chunk
-    /// `[b, horizon, action_dim]` and the skills `[b, 2]` (None for the BC baseline).
-    pub fn act(&self, obs: &Observation, rng: &mut ChaCha8Rng) -> Result<(Tensor, Option<Tensor>)> {
+    /// `[b, horizon, action_dim]` and the prior's pick (None for the BC baseline).
+    pub fn act(
+        &self,
+        obs: &Observation,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(Tensor, Option<SkillPick>)> {
         match &self.prior {
             None => Ok((self.policy_mean(obs, None, false)?, None)),
             Some(prior) => {
-                let z = prior.sample(obs, self.cfg.sampling, rng)?;
-                let skill = self.skill_vector(&z)?;
-                Ok((self.policy_mean(obs, Some(&skill), false)?, Some(z)))
+                let pick = prior.pick(obs, self.cfg.sampling, rng)?;
+                let skill = self.skill_vector(&pick.codes)?;
+                Ok((self.policy_mean(obs, Some(&skill), false)?, Some(pick)))
             }
         }
     }

@@ -95,10 +95,34 @@ fn stage2_save_load_is_identical() {
         .unwrap();
     let (b, zb) = loaded.act(&obs, &mut ChaCha8Rng::seed_from_u64(1)).unwrap();
     assert_eq!(common::max_diff(&a, &b), 0.0);
+    let (za, zb) = (za.unwrap(), zb.unwrap());
     assert_eq!(
-        za.unwrap().to_vec2::<u32>().unwrap(),
-        zb.unwrap().to_vec2::<u32>().unwrap()
+        za.probabilities.to_vec2::<f32>().unwrap(),
+        zb.probabilities.to_vec2::<f32>().unwrap()
     );
+    assert_eq!(
+        za.codes.to_vec2::<u32>().unwrap(),
+        zb.codes.to_vec2::<u32>().unwrap()
+    );
+    // Each probability is the prior's own softmax at the code it picked (level 2 given the
+    // picked level 1).
+    let prior = loaded.prior().unwrap();
+    let z1 = za.codes.narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
+    let (l1, l2) = prior.logits(&obs, &z1, false).unwrap();
+    let softmax = |l: &Tensor| {
+        candle_nn::ops::softmax_last_dim(l)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap()
+    };
+    let (p1, p2) = (softmax(&l1), softmax(&l2));
+    let codes = za.codes.to_vec2::<u32>().unwrap();
+    let probabilities = za.probabilities.to_vec2::<f32>().unwrap();
+    for (i, (z, p)) in codes.iter().zip(&probabilities).enumerate() {
+        assert!((p1[i][z[0] as usize] - p[0]).abs() < 1e-6, "{i}: {p:?}");
+        assert!((p2[i][z[1] as usize] - p[1]).abs() < 1e-6, "{i}: {p:?}");
+        assert!(p.iter().all(|v| *v > 0.0 && *v <= 1.0), "{p:?}");
+    }
 }
 
 #[test]

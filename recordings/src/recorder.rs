@@ -192,6 +192,7 @@ pub fn record_with_stop(
         spawn(ctx.state(&runtime, &bus, &topics::safety_events(), false))?;
         spawn(ctx.state(&runtime, &bus, &topics::target(), false))?;
         spawn(ctx.state(&runtime, &bus, &topics::action_chunk(), false))?;
+        spawn(ctx.state(&runtime, &bus, &topics::skill_choice(), false))?;
         // Latched by the writer loop between episodes.
         spawn(ctx.state(&runtime, &bus, &topics::status(), true))?;
         for camera in Camera::ALL {

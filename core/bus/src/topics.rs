@@ -8,7 +8,7 @@ use std::marker::PhantomData;
 
 use fiveshot_msgs::Message;
 use fiveshot_msgs::fiveshot_msgs::{
-    ActionChunk, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, Target,
+    ActionChunk, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, SkillChoice, Target,
 };
 use fiveshot_msgs::geometry_msgs::PoseStamped;
 use fiveshot_msgs::rosgraph_msgs::Clock;
@@ -230,6 +230,12 @@ pub fn action_chunk() -> Topic<ActionChunk> {
     Topic::new("policy/action_chunk", Class::Event)
 }
 
+/// `policy/skill`: fiveshot_msgs/SkillChoice, the skill a running policy's prior chose at
+/// each step and its probability (skill-conditioned policies only).
+pub fn skill_choice() -> Topic<SkillChoice> {
+    Topic::new("policy/skill", Class::Event)
+}
+
 /// One row of the key table: suffix, ROS 2 type, who publishes it.
 #[derive(Debug, Clone)]
 pub struct KeyRow {
@@ -267,6 +273,7 @@ pub fn table() -> Vec<KeyRow> {
     rows.push(row(&target(), "teleop, expert, policy"));
     rows.push(row(&episode_events(), "teleop, expert, policy"));
     rows.push(row(&action_chunk(), "policy"));
+    rows.push(row(&skill_choice(), "policy"));
     rows
 }
 

@@ -165,6 +165,27 @@ int32[] skill_codes               # residual-VQ indices chosen by the skill prio
 "
 );
 
+/// `fiveshot_msgs/msg/SkillChoice`: the skill a policy's prior chose at one policy step, and
+/// how sure it was.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct SkillChoice {
+    pub header: Header,
+    pub codes: Vec<i32>,
+    pub probabilities: Vec<f32>,
+}
+crate::ros_message!(
+    SkillChoice,
+    SKILL_CHOICE,
+    "fiveshot_msgs/msg/SkillChoice",
+    [HEADER],
+    "# The skill a policy's skill prior chose for the observation at header.stamp (the stamp of
+# the action chunk it conditioned).
+std_msgs/Header header
+int32[] codes                     # residual-VQ indices, coarse first
+float32[] probabilities           # the prior's probability of each code (level n given the codes before it), 0-1
+"
+);
+
 /// `fiveshot_msgs/msg/SafetyEvent`: a target rejected or a stop triggered by the motion layer.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct SafetyEvent {

@@ -136,6 +136,7 @@ pub fn all_definitions() -> Vec<&'static MsgDef> {
         &fiveshot_msgs::GRIPPER_STATE,
         &fiveshot_msgs::EPISODE_EVENT,
         &fiveshot_msgs::ACTION_CHUNK,
+        &fiveshot_msgs::SKILL_CHOICE,
         &fiveshot_msgs::SAFETY_EVENT,
         &fiveshot_msgs::ROBOT_STATUS,
     ]

@@ -5,7 +5,7 @@
 
 use fiveshot_msgs::builtin_interfaces::Time;
 use fiveshot_msgs::fiveshot_msgs::{
-    ActionChunk, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, Target,
+    ActionChunk, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, SkillChoice, Target,
 };
 use fiveshot_msgs::geometry_msgs::{
     Point, Pose, PoseStamped, Quaternion, Transform, TransformStamped, Twist, TwistStamped, Vector3,
@@ -234,6 +234,11 @@ fn every_type_round_trips() {
         action_names: vec!["x".into(), "y".into(), "z".into()],
         actions: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
         skill_codes: vec![3, 11],
+    });
+    round_trip(&SkillChoice {
+        header: h.clone(),
+        codes: vec![3, 11],
+        probabilities: vec![0.875, 0.25],
     });
     round_trip(&SafetyEvent {
         header: h.clone(),

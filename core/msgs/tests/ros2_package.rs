@@ -170,7 +170,7 @@ fn the_ros2_package_holds_the_rust_definitions() {
 #[test]
 fn rosbags_decodes_our_cdr_with_the_package_types() {
     use fiveshot_msgs::fiveshot_msgs::{
-        ActionChunk, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, Target,
+        ActionChunk, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, SkillChoice, Target,
     };
     use fiveshot_msgs::std_msgs::Header;
     let py = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.deps/py/bin/python3");
@@ -210,6 +210,11 @@ fn rosbags_decodes_our_cdr_with_the_package_types() {
             action_names: vec!["x".into()],
             actions: vec![1.0, -2.5],
             skill_codes: vec![3, 14],
+        }),
+        sample(&SkillChoice {
+            header: header.clone(),
+            codes: vec![3, 14],
+            probabilities: vec![0.75, 0.5],
         }),
         sample(&GripperState {
             header: header.clone(),

@@ -684,7 +684,8 @@ pub fn policy(args: &PolicyProbeArgs) -> anyhow::Result<PolicyReport> {
     let picks: Vec<(usize, usize)> = (0..sampler.len()).map(|i| (i, 0)).collect();
     for part in picks.chunks(128) {
         let batch = sampler.batch_of(part, &device)?;
-        let (chunk, z) = model.act(&batch.obs, &mut rng)?;
+        let (chunk, pick) = model.act(&batch.obs, &mut rng)?;
+        let z = pick.map(|p| p.codes);
         let mut preds = vec![Some(chunk)];
         match &z {
             Some(z) => {

@@ -42,6 +42,15 @@ pub struct LiveObservation<'a> {
     pub gripper_opening_m: f64,
 }
 
+/// The skill a prior chose for one observation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ChosenSkill {
+    /// Residual-VQ indices, coarse first.
+    pub codes: [u32; 2],
+    /// The prior's probability of each (level 2 given level 1; [`fiveshot_models::stage2::SkillPick`]).
+    pub probabilities: [f32; 2],
+}
+
 /// One predicted chunk.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Chunk {
@@ -54,8 +63,8 @@ pub struct Chunk {
     pub actions: Vec<[f64; ACTION_DIM]>,
     /// The same steps as absolute TCP targets and gripper openings.
     pub targets: Vec<(Isometry3<f64>, f64)>,
-    /// Residual-VQ indices the prior chose (None for behaviour cloning).
-    pub skill: Option<[u32; 2]>,
+    /// The skill the prior chose (None for behaviour cloning).
+    pub skill: Option<ChosenSkill>,
     /// Backbone + prior + policy, s.
     pub inference_s: f64,
 }
@@ -238,12 +247,16 @@ impl PolicyRunner {
                 .map(|t| Tensor::stack(&t, 0)?.unsqueeze(0))
                 .transpose()?,
         };
-        let (chunk, skill) = self.model.act(&observation, &mut self.rng)?;
+        let (chunk, pick) = self.model.act(&observation, &mut self.rng)?;
         let rows: Vec<Vec<f32>> = chunk.squeeze(0)?.to_vec2()?;
-        let skill = match skill {
-            Some(z) => {
-                let z: Vec<u32> = z.flatten_all()?.to_vec1()?;
-                Some([z[0], z.get(1).copied().unwrap_or(0)])
+        let skill = match pick {
+            Some(pick) => {
+                let z: Vec<u32> = pick.codes.flatten_all()?.to_vec1()?;
+                let p: Vec<f32> = pick.probabilities.flatten_all()?.to_vec1()?;
+                Some(ChosenSkill {
+                    codes: [z[0], z.get(1).copied().unwrap_or(0)],
+                    probabilities: [p[0], p.get(1).copied().unwrap_or(1.0)],
+                })
             }
             None => None,
         };

@@ -328,8 +328,8 @@ pub fn rollout(
             match runner.step(&obs, front.stamp_s) {
                 Ok(chunk) => {
                     inference.push(chunk.inference_s * 1e3);
-                    if let Some([z1, _]) = chunk.skill
-                        && let Some(slot) = skills.get_mut(z1 as usize)
+                    if let Some(skill) = chunk.skill
+                        && let Some(slot) = skills.get_mut(skill.codes[0] as usize)
                     {
                         *slot += 1;
                     }

@@ -3,7 +3,8 @@
 //! Closed loop at the policy's sample rate: the latest front + wrist frames (paired when their
 //! stamps are within 20 ms, the dataset reader's tolerance) and the latest joint, TCP and gripper
 //! state go through [`PolicyRunner`]; every chunk is published on `policy/action_chunk` (with the
-//! skill codes the prior chose, so a recording shows them on `fiveshot review`'s timeline) and
+//! skill codes the prior chose, so a recording shows them on `fiveshot review`'s timeline; the
+//! skill and the prior's probability of it also go on `policy/skill`) and
 //! blended into the target stream by the temporal ensemble, which goes out at 50 Hz on `target`,
 //! through the driver's own Ruckig motion layer and safety limits.
 //!
@@ -26,7 +27,9 @@ use anyhow::{Context, bail};
 use fiveshot_adapt::runtime::{Aggregator, Chunk, LiveObservation, PolicyRunner};
 use fiveshot_backbones::RgbFrame;
 use fiveshot_bus::{Bus, BusArgs, Camera, Publisher, Subscriber, control, topics};
-use fiveshot_msgs::fiveshot_msgs::{ActionChunk, EpisodeEvent, GripperState, SafetyEvent, Target};
+use fiveshot_msgs::fiveshot_msgs::{
+    ActionChunk, EpisodeEvent, GripperState, SafetyEvent, SkillChoice, Target,
+};
 use fiveshot_msgs::geometry_msgs::PoseStamped;
 use fiveshot_msgs::sensor_msgs::{Image, JointState};
 use fiveshot_msgs::std_msgs::Header;
@@ -403,6 +406,7 @@ struct Endpoints {
     safety: Subscriber<SafetyEvent>,
     cams: [Subscriber<Image>; 2],
     chunks: Publisher<ActionChunk>,
+    skills: Publisher<SkillChoice>,
     events: Publisher<EpisodeEvent>,
 }
 
@@ -419,6 +423,7 @@ impl Endpoints {
                 bus.subscriber(&topics::image(Camera::Wrist)).await?,
             ],
             chunks: bus.publisher(&topics::action_chunk()).await?,
+            skills: bus.publisher(&topics::skill_choice()).await?,
             events: bus.publisher(&topics::episode_events()).await?,
         };
         if tokio::time::timeout(Duration::from_secs(5), io.poses.recv())
@@ -646,6 +651,9 @@ impl Control {
             .put(&chunk_message(&chunk))
             .await
             .map_err(reason("bus"))?;
+        if let Some(skill) = skill_message(&chunk) {
+            io.skills.put(&skill).await.map_err(reason("bus"))?;
+        }
         lock(&self.stream)
             .map_err(reason("target stream"))?
             .agg
@@ -862,9 +870,19 @@ pub fn chunk_message(chunk: &Chunk) -> ActionChunk {
         actions: chunk.actions.iter().flatten().copied().collect(),
         skill_codes: chunk
             .skill
-            .map(|z| z.iter().map(|c| *c as i32).collect())
+            .map(|s| s.codes.iter().map(|c| *c as i32).collect())
             .unwrap_or_default(),
     }
+}
+
+/// The chunk's skill as published on `policy/skill` (None for behaviour cloning), stamped as
+/// the chunk.
+pub fn skill_message(chunk: &Chunk) -> Option<SkillChoice> {
+    chunk.skill.map(|s| SkillChoice {
+        header: Header::at_secs(chunk.stamp_s, "tcp"),
+        codes: s.codes.iter().map(|c| *c as i32).collect(),
+        probabilities: s.probabilities.to_vec(),
+    })
 }
 
 /// Runs `fiveshot execute` on `bus_args`' bus.

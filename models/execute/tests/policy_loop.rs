@@ -6,6 +6,7 @@
 //! records), not success; docs/RESULTS.md measures success.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
@@ -18,7 +19,7 @@ use fiveshot_execute::eval::{EVAL_SEED_BASE, EvalArgs};
 use fiveshot_execute::execute::ExecuteArgs;
 use fiveshot_integration::free_port;
 use fiveshot_models::stage2::SkillSource;
-use fiveshot_msgs::fiveshot_msgs::ActionChunk;
+use fiveshot_msgs::fiveshot_msgs::{ActionChunk, SkillChoice};
 use fiveshot_recordings::EpisodeFile;
 
 const TASK: &str = "press_red_button";
@@ -220,16 +221,40 @@ fn execute_drives_the_simulator_over_the_bus_and_records() {
     let episodes = fiveshot_recordings::episode_paths(&rollouts_dir).unwrap();
     assert_eq!(episodes.len(), 1, "{episodes:?}");
     let file = EpisodeFile::open(&episodes[0]).unwrap();
-    let mut chunks = 0usize;
+    let mut chunks = BTreeMap::new();
+    let mut skills = Vec::new();
     for m in file.messages().unwrap() {
         let m = m.unwrap();
         if m.channel.topic == "/policy/action_chunk" {
             let c: ActionChunk = fiveshot_msgs::decode(&m.data).unwrap();
             assert_eq!(c.skill_codes.len(), 2);
             assert_eq!(c.actions.len(), (c.horizon * c.action_dim) as usize);
-            chunks += 1;
+            chunks.insert(c.header.stamp.to_nanos(), c.skill_codes);
+        }
+        if m.channel.topic == "/policy/skill" {
+            skills.push(fiveshot_msgs::decode::<SkillChoice>(&m.data).unwrap());
         }
     }
+    // The prior's choice at every step, on a topic of its own: the codes of the chunk of the
+    // same stamp, each with a probability.
+    let mut matched = 0usize;
+    for s in &skills {
+        assert_eq!(s.probabilities.len(), 2);
+        assert!(
+            s.probabilities.iter().all(|p| *p > 0.0 && *p <= 1.0),
+            "{s:?}"
+        );
+        if let Some(codes) = chunks.get(&s.header.stamp.to_nanos()) {
+            assert_eq!(&s.codes, codes, "{s:?}");
+            matched += 1;
+        }
+    }
+    assert!(
+        matched as f64 >= 0.7 * r.policy_steps as f64,
+        "{matched} skills recorded beside their chunks of {}",
+        r.policy_steps
+    );
+    let chunks = chunks.len();
     assert!(
         chunks as f64 >= 0.7 * r.policy_steps as f64,
         "{chunks} chunks recorded of {}",

@@ -55,6 +55,9 @@ pub fn layout(cameras: &[String], timeline: &str) -> Blueprint {
                 TimeSeriesView::new("skill codes per level (prior and Stage I encoder)")
                     .with_origin("policy/skill")
                     .into(),
+                TimeSeriesView::new("the prior's probability of its skill, per level")
+                    .with_origin("policy/skill_probability")
+                    .into(),
                 TextLogView::new("skill changes")
                     .with_origin(paths::SKILL_TEXT)
                     .into(),

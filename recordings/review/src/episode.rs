@@ -3,7 +3,7 @@
 use std::collections::{BTreeMap, HashMap, VecDeque};
 
 use fiveshot_msgs::fiveshot_msgs::{
-    ActionChunk, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, Target,
+    ActionChunk, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, SkillChoice, Target,
 };
 use fiveshot_msgs::sensor_msgs::{CompressedImage, Image, JointState};
 use fiveshot_recordings::EpisodeFile;
@@ -36,6 +36,8 @@ pub struct Logged {
     pub action_chunks: u64,
     /// Policy chunks that carried the skill codes their prior chose.
     pub prior_skills: u64,
+    /// The prior's choices (`/policy/skill`) whose probabilities were plotted.
+    pub skill_choices: u64,
     /// Policy chunks drawn as a predicted TCP path (those with dx/dy/dz and a joint state to
     /// start from).
     pub predicted_paths: u64,
@@ -468,6 +470,18 @@ impl State {
                         logged.predicted_paths += 1;
                     }
                     logged.action_chunks += 1;
+                }
+                Err(e) => tracing::warn!("{topic}: {e}"),
+            },
+            "/policy/skill" => match fiveshot_msgs::decode::<SkillChoice>(data) {
+                Ok(choice) => {
+                    for (level, p) in choice.probabilities.iter().enumerate() {
+                        rec.log(
+                            paths::skill_probability(level + 1),
+                            &rerun::Scalars::single(f64::from(*p)),
+                        )?;
+                    }
+                    logged.skill_choices += 1;
                 }
                 Err(e) => tracing::warn!("{topic}: {e}"),
             },

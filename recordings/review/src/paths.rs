@@ -90,5 +90,11 @@ pub fn skill_level(source: &str, level: usize) -> String {
     format!("policy/skill/{source}/level_{level}")
 }
 
+/// The prior's probability of its level-`level` code (level 2 given level 1), 0-1, from a
+/// rollout's `/policy/skill`: beside, not inside, the codes' plot (another scale).
+pub fn skill_probability(level: usize) -> String {
+    format!("policy/skill_probability/level_{level}")
+}
+
 /// The encoder's label where it changes, as text (`skill 3·7`).
 pub const SKILL_TEXT: &str = "policy/skill/encoder/changes";

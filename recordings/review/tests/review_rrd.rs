@@ -7,7 +7,9 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
-use fiveshot_msgs::fiveshot_msgs::{ActionChunk, EpisodeEvent, GripperState, SafetyEvent, Target};
+use fiveshot_msgs::fiveshot_msgs::{
+    ActionChunk, EpisodeEvent, GripperState, SafetyEvent, SkillChoice, Target,
+};
 use fiveshot_msgs::geometry_msgs::{Point, Pose};
 use fiveshot_msgs::sensor_msgs::{Image, JointState};
 use fiveshot_msgs::std_msgs::Header;
@@ -189,6 +191,13 @@ fn write_episode(dir: &Path) -> PathBuf {
             &chunk,
         )
         .unwrap();
+        let skill = SkillChoice {
+            header: Header::new(stamp, "tcp"),
+            codes: chunk.skill_codes.clone(),
+            probabilities: vec![0.9, 0.5],
+        };
+        w.write("/policy/skill", T0 + stamp + 20 * MS, Some(stamp), &skill)
+            .unwrap();
     }
     let safety = SafetyEvent {
         header: Header::new(500 * MS, "base_link"),
@@ -426,6 +435,7 @@ fn skill_codes_of_the_prior_and_of_the_encoder_go_on_the_timeline() {
     let reviewed = fiveshot_review::review_labelled(&review_args, &labelled).unwrap();
     assert_eq!(reviewed[0].logged.skill_labels, 20);
     assert_eq!(reviewed[0].logged.prior_skills, CHUNKS as u64);
+    assert_eq!(reviewed[0].logged.skill_choices, CHUNKS as u64);
 
     let (entities, _) = read_rrd(&rrd);
     let get = |path: &str| {
@@ -446,6 +456,9 @@ fn skill_codes_of_the_prior_and_of_the_encoder_go_on_the_timeline() {
         let p = get(&paths::skill_level("prior", level));
         assert_eq!(p.rows as i64, CHUNKS, "level {level}");
         assert!(p.timelines.contains_key(paths::TIMELINE_FRAME));
+        // And its probability of each, from the rollout's `/policy/skill`.
+        let p = get(&paths::skill_probability(level));
+        assert_eq!(p.rows as i64, CHUNKS, "level {level}");
     }
     assert_eq!(get(paths::SKILL_TEXT).rows, 4);
 

@@ -12,6 +12,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/GripperState.msg"
   "msg/EpisodeEvent.msg"
   "msg/ActionChunk.msg"
+  "msg/SkillChoice.msg"
   "msg/SafetyEvent.msg"
   "msg/RobotStatus.msg"
   DEPENDENCIES geometry_msgs std_msgs
