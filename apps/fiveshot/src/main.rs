@@ -106,6 +106,11 @@ enum Command {
     },
     /// Review episodes in the Rerun viewer (or save them as .rrd).
     Review(fiveshot_review::ReviewArgs),
+    /// Episodes in another tool's format.
+    Export {
+        #[command(subcommand)]
+        command: ExportCli,
+    },
     /// The robot description: URDF / MJCF export, forward and inverse kinematics.
     Robot {
         #[command(subcommand)]
@@ -299,8 +304,36 @@ fn main() -> Result<()> {
             command: EpisodesCli::Coverage { dir, task, tasks },
         } => episodes_coverage(&dir, task.as_deref(), &tasks),
         Command::Review(args) => review(&args),
+        Command::Export {
+            command: ExportCli::Lerobot(args),
+        } => {
+            let done = fiveshot_lerobot::export(&args)?;
+            println!(
+                "{}: LeRobot {} dataset, {} episodes, {} frames at {} Hz, {} task(s), videos {}",
+                done.out.display(),
+                fiveshot_lerobot::CODEBASE_VERSION,
+                done.episodes,
+                done.frames,
+                args.fps,
+                done.tasks.len(),
+                done.image_sizes
+                    .iter()
+                    .map(|(camera, (w, h))| format!("{camera} {w}x{h}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+            Ok(())
+        }
         Command::Robot { command } => robot(command),
     }
+}
+
+/// `fiveshot export`.
+#[derive(Debug, Subcommand)]
+enum ExportCli {
+    /// A LeRobot dataset (format v3.0: Parquet tables, one MP4 per camera), loadable with
+    /// `LeRobotDataset(repo_id, root=OUT)` (docs/LEROBOT.md).
+    Lerobot(fiveshot_lerobot::ExportArgs),
 }
 
 /// `fiveshot episodes`: the episode-format commands, and coverage, which joins the episodes'
