@@ -127,6 +127,37 @@ pub struct AdaptArgs {
     pub from_scratch: bool,
 }
 
+impl AdaptArgs {
+    /// What `fiveshot adapt --demos DEMOS --out OUT` runs: the command line's defaults for
+    /// every other flag (BooST, fine-tuning the shipped Stage II when the skills ship one).
+    /// Callers set the fields they change; a test keeps this equal to the parsed defaults.
+    pub fn new(demos: Vec<PathBuf>, out: impl Into<PathBuf>) -> Self {
+        Self {
+            demos,
+            out: out.into(),
+            skills: None,
+            bc: false,
+            minutes: 9.0,
+            max_steps: 2000,
+            batch: 32,
+            lr: 3e-4,
+            skill_source: SkillSource::Prior,
+            seed: 0,
+            cache: None,
+            no_task_tokens: false,
+            views: Augment::ADAPT.views,
+            no_skill_decoder: false,
+            proprio_noise: 0.0,
+            threads: None,
+            backbone: None,
+            allow_damaged: false,
+            init: None,
+            stream: false,
+            from_scratch: false,
+        }
+    }
+}
+
 /// At most this many data-parallel shards by default: batches of 32 split further only add
 /// merging.
 pub const MAX_THREADS: usize = 4;
@@ -1211,6 +1242,20 @@ fn add_noise(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn new_holds_the_command_lines_defaults() {
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            args: AdaptArgs,
+        }
+        let parsed = <Cli as clap::Parser>::try_parse_from(["adapt", "--demos", "d", "--out", "o"])
+            .unwrap()
+            .args;
+        let made = AdaptArgs::new(vec![PathBuf::from("d")], "o");
+        assert_eq!(format!("{made:?}"), format!("{parsed:?}"));
+    }
 
     #[test]
     fn proprio_noise_has_the_asked_spread_and_follows_the_seed() {

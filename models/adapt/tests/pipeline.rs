@@ -178,7 +178,7 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     use fiveshot_adapt::adapt::{AdaptArgs, PolicyInfo};
     use fiveshot_adapt::pretrain::PretrainArgs;
     use fiveshot_models::stage1::SkillEncoder;
-    use fiveshot_models::stage2::{SkillSource, Stage2};
+    use fiveshot_models::stage2::Stage2;
 
     let dir = tempfile::tempdir().unwrap();
     let corpus = dir.path().join("corpus");
@@ -253,27 +253,12 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
 
     let policy = dir.path().join("policy");
     let mut adapt = AdaptArgs {
-        demos: vec![corpus.clone()],
-        out: policy.clone(),
         skills: Some(skills.clone()),
-        bc: false,
         minutes: 5.0,
         max_steps: 4,
         batch: 8,
-        lr: 3e-4,
-        skill_source: SkillSource::Prior,
-        seed: 0,
-        cache: None,
         views: 1,
-        no_task_tokens: false,
-        no_skill_decoder: false,
-        proprio_noise: 0.0,
-        threads: None,
-        backbone: None,
-        allow_damaged: false,
-        init: None,
-        stream: false,
-        from_scratch: false,
+        ..AdaptArgs::new(vec![corpus.clone()], policy.clone())
     };
     let summary = fiveshot_adapt::adapt::run(&adapt).unwrap();
     assert_eq!(summary.steps, 4);

@@ -135,27 +135,15 @@ fn shipped_skills_load_and_label_real_episodes() {
     );
     let policy = tmp.path().join("policy");
     fiveshot_adapt::adapt::run(&fiveshot_adapt::adapt::AdaptArgs {
-        demos: vec![dataset.episodes[0].path.clone()],
-        out: policy.clone(),
-        skills: None,
-        bc: false,
         minutes: 5.0,
         max_steps: 2,
         batch: 4,
-        lr: 3e-4,
-        skill_source: fiveshot_models::stage2::SkillSource::Prior,
-        seed: 0,
-        cache: None,
         views: 0,
-        no_task_tokens: false,
-        no_skill_decoder: false,
-        proprio_noise: 0.0,
         threads: Some(1),
-        backbone: None,
-        allow_damaged: false,
-        init: None,
-        stream: false,
-        from_scratch: false,
+        ..fiveshot_adapt::adapt::AdaptArgs::new(
+            vec![dataset.episodes[0].path.clone()],
+            policy.clone(),
+        )
     })
     .unwrap();
     let tuned = fiveshot_adapt::adapt::PolicyInfo::load(&policy).unwrap();

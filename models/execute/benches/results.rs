@@ -58,7 +58,6 @@ use fiveshot_adapt::adapt::AdaptArgs;
 use fiveshot_corpus::{CorpusArgs, generate};
 use fiveshot_execute::eval::{EVAL_SEED_BASE, EvalArgs, EvalReport, wilson95};
 use fiveshot_integration::report;
-use fiveshot_models::stage2::SkillSource;
 
 /// The same allocator as the `fiveshot` binary, so the figures are the ones users get.
 #[global_allocator]
@@ -689,35 +688,26 @@ fn run_one(
         let _ = std::fs::remove_file(&key_file);
         let t = Instant::now();
         fiveshot_adapt::adapt::run(&AdaptArgs {
-            demos: files.to_vec(),
-            out: policy.clone(),
-            skills: None,
             bc: method.starts_with("bc"),
             minutes: 120.0,
             max_steps: o.steps,
-            batch: 32,
-            lr: 3e-4,
-            skill_source: SkillSource::Prior,
             seed,
             cache: Some(dir.join("cache")),
-            views: fiveshot_adapt::features::Augment::ADAPT.views,
             no_task_tokens: method == "boost-no-task-tokens",
             no_skill_decoder: method == "boost-no-decoder",
-            proprio_noise: 0.0,
             // Children of `--jobs 2` share the cores: one thread each.
             threads: (o.jobs > 1).then_some(1),
             backbone: (method == "boost-scratch")
                 .then_some(fiveshot_backbones::BackboneKind::Scratch),
-            allow_damaged: false,
             // BC pretrained: the same network trained without skills on the same corpus
             // (`<skills>/stage2-bc`, docs/ADAPT.md), fine-tuned like BooST's.
             init: (method == "bc-pretrained").then(|| {
                 fiveshot_adapt::adapt::shipped_skills()
                     .join(fiveshot_adapt::adapt::PRETRAINED_BC_DIR)
             }),
-            stream: false,
             // "boost" fine-tunes the shipped pretrained Stage II when there is one.
             from_scratch: method == "boost-scratch-stage2",
+            ..AdaptArgs::new(files.to_vec(), policy.clone())
         })?;
         println!(
             "{trained_on} {method} seed {seed}: adapted in {:.0} s",

@@ -267,29 +267,12 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
     step(3, "adapting BooST Stage II to the demonstrations");
     let policy = out.join("policy");
     let adapt = fiveshot_adapt::adapt::AdaptArgs {
-        demos: vec![demos.clone()],
-        out: policy.clone(),
         skills: Some(skills),
-        bc: false,
         minutes: args.minutes,
-        max_steps: 2000,
-        batch: 32,
-        lr: 3e-4,
-        skill_source: fiveshot_models::stage2::SkillSource::Prior,
-        seed: 0,
-        cache: None,
         // Two augmented views, not four: encoding them costs about 30 s per view here, and the
         // demo has a 15-minute budget.
         views: 2,
-        no_task_tokens: false,
-        no_skill_decoder: false,
-        proprio_noise: 0.0,
-        threads: None,
-        backbone: None,
-        allow_damaged: false,
-        init: None,
-        stream: false,
-        from_scratch: false,
+        ..fiveshot_adapt::adapt::AdaptArgs::new(vec![demos.clone()], policy.clone())
     };
     let summary = fiveshot_adapt::adapt::run(&adapt)?;
     println!(

@@ -18,7 +18,6 @@ use fiveshot_corpus::{CorpusArgs, generate};
 use fiveshot_execute::eval::{EVAL_SEED_BASE, EvalArgs};
 use fiveshot_execute::execute::ExecuteArgs;
 use fiveshot_integration::free_port;
-use fiveshot_models::stage2::SkillSource;
 use fiveshot_msgs::fiveshot_msgs::{ActionChunk, SkillChoice};
 use fiveshot_recordings::EpisodeFile;
 
@@ -64,27 +63,13 @@ fn policy(dir: &Path) -> PathBuf {
     .unwrap();
     let policy = dir.join("policy");
     fiveshot_adapt::adapt::run(&AdaptArgs {
-        demos: vec![demos],
-        out: policy.clone(),
         skills: Some(skills),
-        bc: false,
         minutes: 5.0,
         max_steps: 4,
         batch: 8,
-        lr: 3e-4,
-        skill_source: SkillSource::Prior,
-        seed: 0,
         cache: Some(dir.join("cache")),
         views: 0,
-        no_task_tokens: false,
-        no_skill_decoder: false,
-        proprio_noise: 0.0,
-        threads: None,
-        backbone: None,
-        allow_damaged: false,
-        init: None,
-        stream: false,
-        from_scratch: false,
+        ..AdaptArgs::new(vec![demos], policy.clone())
     })
     .unwrap();
     policy
