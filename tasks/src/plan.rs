@@ -14,6 +14,8 @@
 
 use std::ops::Range;
 
+use image::ImageEncoder;
+
 use crate::spec::{Layout, Task, TaskError};
 
 /// The seeds of the layout sample the planner optimises over (never demonstration, evaluation,
@@ -313,6 +315,232 @@ pub fn coverage_summary(task: &Task, seeds: &[u64]) -> Result<(String, Option<St
     Ok((text, Some(warning)))
 }
 
+/// Where a set of demonstrations covers a task's layout space, one panel per named object: at
+/// each position of the object's placement range, the share of the task's layout sample
+/// ([`COVERAGE_SEEDS`]) that lies within `radius_m` of a demonstration (the bench's metric)
+/// once that object is moved there, the other objects where the sample has them.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CoverageMap {
+    pub task: String,
+    pub radius_m: f64,
+    /// Size of one cell, m.
+    pub cell_m: f64,
+    pub panels: Vec<CoveragePanel>,
+}
+
+/// One named object's map: `cols` cells along x (low to high), `rows` along y (high to low,
+/// a plan view with x to the right and y up), row-major in `share`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CoveragePanel {
+    pub object: String,
+    pub x_m: [f64; 2],
+    pub y_m: [f64; 2],
+    pub cols: usize,
+    pub rows: usize,
+    pub share: Vec<f64>,
+    /// The object's position in each demonstration.
+    pub demos: Vec<[f64; 2]>,
+}
+
+impl CoveragePanel {
+    /// The centre of cell `(col, row)`, m.
+    pub fn cell_centre(&self, col: usize, row: usize) -> [f64; 2] {
+        let dx = (self.x_m[1] - self.x_m[0]) / self.cols as f64;
+        let dy = (self.y_m[1] - self.y_m[0]) / self.rows as f64;
+        [
+            self.x_m[0] + (col as f64 + 0.5) * dx,
+            self.y_m[1] - (row as f64 + 0.5) * dy,
+        ]
+    }
+}
+
+/// The [`CoverageMap`] of `demos` at `radius_m`, in cells of about `cell_m`.
+pub fn coverage_map(
+    task: &Task,
+    demos: &[Layout],
+    radius_m: f64,
+    cell_m: f64,
+) -> Result<CoverageMap, TaskError> {
+    let sample = layouts(task, COVERAGE_SEEDS)?;
+    let demo_pos: Vec<Vec<[f64; 2]>> = demos.iter().map(|d| named_positions(task, d)).collect();
+    let named: Vec<(&crate::spec::ObjectTemplate, &crate::spec::Placement)> = task
+        .file
+        .objects
+        .iter()
+        .zip(task.placements())
+        .filter(|(o, _)| !o.distractor)
+        .collect();
+    let mut panels = Vec::new();
+    for (k, (object, place)) in named.iter().enumerate() {
+        // A sample layout with object k moved to p is within the radius of demonstration d
+        // iff its other objects are (`others`) and p is within the radius of d's object k. So
+        // per sample layout, the set of demonstrations its other objects are near (a bit
+        // mask), counted by set.
+        let mut by_set: std::collections::BTreeMap<u128, usize> = Default::default();
+        for layout in &sample {
+            let mut set = 0u128;
+            for (i, d) in demo_pos.iter().take(128).enumerate() {
+                let others = layout
+                    .iter()
+                    .zip(d)
+                    .enumerate()
+                    .filter(|(j, _)| *j != k)
+                    .map(|(_, (p, q))| (p[0] - q[0]).hypot(p[1] - q[1]))
+                    .fold(0.0, f64::max);
+                if others <= radius_m {
+                    set |= 1 << i;
+                }
+            }
+            *by_set.entry(set).or_default() += 1;
+        }
+        let cells = |[lo, hi]: [f64; 2]| (((hi - lo) / cell_m).round() as usize).max(1);
+        let (cols, rows) = (cells(place.x_m), cells(place.y_m));
+        let mut panel = CoveragePanel {
+            object: object.name.clone(),
+            x_m: place.x_m,
+            y_m: place.y_m,
+            cols,
+            rows,
+            share: Vec::with_capacity(cols * rows),
+            demos: demo_pos.iter().map(|d| d[k]).collect(),
+        };
+        for row in 0..rows {
+            for col in 0..cols {
+                let p = panel.cell_centre(col, row);
+                let near = panel
+                    .demos
+                    .iter()
+                    .take(128)
+                    .enumerate()
+                    .filter(|(_, q)| (p[0] - q[0]).hypot(p[1] - q[1]) <= radius_m)
+                    .fold(0u128, |m, (i, _)| m | 1 << i);
+                let covered: usize = by_set
+                    .iter()
+                    .filter(|(set, _)| *set & near != 0)
+                    .map(|(_, n)| n)
+                    .sum();
+                panel
+                    .share
+                    .push(covered as f64 / sample.len().max(1) as f64);
+            }
+        }
+        panels.push(panel);
+    }
+    Ok(CoverageMap {
+        task: task.id().to_owned(),
+        radius_m,
+        cell_m,
+        panels,
+    })
+}
+
+/// Pixels per cell of [`CoverageMap::to_png`], and the gap between panels.
+const PNG_CELL_PX: u32 = 4;
+const PNG_GAP_PX: u32 = 16;
+
+impl CoverageMap {
+    /// The picture: the panels side by side on white, each cell shaded from light grey (no
+    /// layout covered) to green (every layout covered), each demonstration's object a black dot
+    /// with a ring of the radius.
+    pub fn to_png(&self) -> Result<Vec<u8>, image::ImageError> {
+        let width: u32 = self
+            .panels
+            .iter()
+            .map(|p| p.cols as u32 * PNG_CELL_PX + PNG_GAP_PX)
+            .sum::<u32>()
+            + PNG_GAP_PX;
+        let height = self
+            .panels
+            .iter()
+            .map(|p| p.rows as u32 * PNG_CELL_PX)
+            .max()
+            .unwrap_or(0)
+            + 2 * PNG_GAP_PX;
+        let mut img =
+            image::RgbImage::from_pixel(width.max(1), height.max(1), image::Rgb([255; 3]));
+        let mut left = PNG_GAP_PX;
+        for panel in &self.panels {
+            let px_per_m = f64::from(PNG_CELL_PX) / self.cell_m;
+            for row in 0..panel.rows {
+                for col in 0..panel.cols {
+                    let s = panel.share[row * panel.cols + col].clamp(0.0, 1.0);
+                    let mix = |a: f64, b: f64| (a + (b - a) * s).round() as u8;
+                    let colour =
+                        image::Rgb([mix(225.0, 20.0), mix(225.0, 150.0), mix(225.0, 70.0)]);
+                    for dy in 0..PNG_CELL_PX {
+                        for dx in 0..PNG_CELL_PX {
+                            img.put_pixel(
+                                left + col as u32 * PNG_CELL_PX + dx,
+                                PNG_GAP_PX + row as u32 * PNG_CELL_PX + dy,
+                                colour,
+                            );
+                        }
+                    }
+                }
+            }
+            // Demonstrations: a dot, and the radius as a ring, clipped to the panel.
+            let (w, h) = (
+                panel.cols as u32 * PNG_CELL_PX,
+                panel.rows as u32 * PNG_CELL_PX,
+            );
+            for d in &panel.demos {
+                let cx = (d[0] - panel.x_m[0]) * px_per_m;
+                let cy = (panel.y_m[1] - d[1]) * px_per_m;
+                let ring = self.radius_m * px_per_m;
+                for y in 0..h {
+                    for x in 0..w {
+                        let r = (f64::from(x) + 0.5 - cx).hypot(f64::from(y) + 0.5 - cy);
+                        if r <= 2.5 || (r - ring).abs() <= 0.6 {
+                            img.put_pixel(left + x, PNG_GAP_PX + y, image::Rgb([0, 0, 0]));
+                        }
+                    }
+                }
+            }
+            left += w + PNG_GAP_PX;
+        }
+        let mut out = Vec::new();
+        image::codecs::png::PngEncoder::new(&mut out).write_image(
+            img.as_raw(),
+            img.width(),
+            img.height(),
+            image::ExtendedColorType::Rgb8,
+        )?;
+        Ok(out)
+    }
+
+    /// One line per panel: which object, its range, where it is least covered.
+    pub fn legend(&self) -> String {
+        let mut lines = vec![format!(
+            "{}: share of layouts within {:.0} mm of a demonstration, per named object moved over its range (panels left to right; x to the right, y up; {:.1} mm cells; black: the demonstrations, ring: {:.0} mm)",
+            self.task,
+            self.radius_m * 1e3,
+            self.cell_m * 1e3,
+            self.radius_m * 1e3
+        )];
+        for p in &self.panels {
+            let (worst, share) = p
+                .share
+                .iter()
+                .enumerate()
+                .min_by(|a, b| a.1.total_cmp(b.1))
+                .map(|(i, s)| (p.cell_centre(i % p.cols, i / p.cols), *s))
+                .unwrap_or(([0.0; 2], 0.0));
+            lines.push(format!(
+                "  {}: x {:.0}-{:.0} mm, y {:.0}-{:.0} mm; least covered at ({:.0}, {:.0}) mm: {:.0}%",
+                p.object,
+                p.x_m[0] * 1e3,
+                p.x_m[1] * 1e3,
+                p.y_m[0] * 1e3,
+                p.y_m[1] * 1e3,
+                worst[0] * 1e3,
+                worst[1] * 1e3,
+                share * 100.0
+            ));
+        }
+        lines.join("\n")
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -415,5 +643,67 @@ mod tests {
         );
         // The distance is the largest displacement of the named objects.
         assert_eq!(layout_distance_m(task, &first[0], &first[0]), 0.0);
+    }
+
+    /// The map is the coverage metric seen per object: no layout is covered with the object
+    /// farther than the radius from every demonstration's, the demonstrations' own cells are,
+    /// and the picture has one panel per named object with the demonstrations drawn.
+    #[test]
+    fn the_coverage_map_is_covered_near_the_demonstrations_only() {
+        let registry = Registry::embedded().unwrap();
+        let task = registry.task("bowl_red_block").unwrap().clone();
+        let demos: Vec<Layout> = (1_000_000..1_000_005)
+            .map(|s| task.layout(s).unwrap())
+            .collect();
+        let map = coverage_map(&task, &demos, 0.04, 0.005).unwrap();
+        let named = task.file.objects.iter().filter(|o| !o.distractor).count();
+        assert_eq!(map.panels.len(), named);
+        let mut anywhere_covered = false;
+        for panel in &map.panels {
+            assert_eq!(panel.share.len(), panel.cols * panel.rows);
+            assert_eq!(
+                panel.cols,
+                ((panel.x_m[1] - panel.x_m[0]) / 0.005).round() as usize
+            );
+            let mut far = 0;
+            for row in 0..panel.rows {
+                for col in 0..panel.cols {
+                    let p = panel.cell_centre(col, row);
+                    let s = panel.share[row * panel.cols + col];
+                    assert!((0.0..=1.0).contains(&s));
+                    let nearest = panel
+                        .demos
+                        .iter()
+                        .map(|q| (p[0] - q[0]).hypot(p[1] - q[1]))
+                        .fold(f64::INFINITY, f64::min);
+                    if nearest > 0.04 {
+                        assert_eq!(s, 0.0, "{} at {p:?}", panel.object);
+                        far += 1;
+                    }
+                    anywhere_covered |= s > 0.0;
+                }
+            }
+            // The wide tier's 16 x 17 cm range is not all within 40 mm of five points.
+            assert!(far > 0, "{}", panel.object);
+        }
+        assert!(anywhere_covered);
+
+        let png = map.to_png().unwrap();
+        let img = image::load_from_memory(&png).unwrap().to_rgb8();
+        let expected_w: u32 = map
+            .panels
+            .iter()
+            .map(|p| p.cols as u32 * PNG_CELL_PX + PNG_GAP_PX)
+            .sum::<u32>()
+            + PNG_GAP_PX;
+        assert_eq!(img.width(), expected_w);
+        // The first demonstration's object in the first panel is a black dot.
+        let p = &map.panels[0];
+        let d = p.demos[0];
+        let px_per_m = f64::from(PNG_CELL_PX) / map.cell_m;
+        let x = PNG_GAP_PX + ((d[0] - p.x_m[0]) * px_per_m) as u32;
+        let y = PNG_GAP_PX + ((p.y_m[1] - d[1]) * px_per_m) as u32;
+        assert_eq!(img.get_pixel(x, y).0, [0, 0, 0]);
+        assert!(map.legend().contains(&p.object));
     }
 }

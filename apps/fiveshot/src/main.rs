@@ -301,8 +301,14 @@ fn main() -> Result<()> {
             command: EpisodesCli::Format(command),
         } => fiveshot_recordings::episodes(&fiveshot_recordings::EpisodesArgs { command }),
         Command::Episodes {
-            command: EpisodesCli::Coverage { dir, task, tasks },
-        } => episodes_coverage(&dir, task.as_deref(), &tasks),
+            command:
+                EpisodesCli::Coverage {
+                    dir,
+                    task,
+                    png,
+                    tasks,
+                },
+        } => episodes_coverage(&dir, task.as_deref(), png.as_deref(), &tasks),
         Command::Review(args) => review(&args),
         Command::Export {
             command: ExportCli::Lerobot(args),
@@ -350,6 +356,11 @@ enum EpisodesCli {
         /// Only this task's episodes (default: every task in the folder).
         #[arg(long)]
         task: Option<String>,
+        /// Also draw each task's coverage into this folder: `coverage-<task>-<tier>.png`, one
+        /// panel per named object, the share of layouts within 40 mm of a demonstration with
+        /// that object at each place of its range (docs/TASKS.md, "Planned demonstrations").
+        #[arg(long)]
+        png: Option<PathBuf>,
         #[command(flatten)]
         tasks: fiveshot_tasks::cli::TasksArgs,
     },
@@ -377,6 +388,7 @@ fn review(args: &fiveshot_review::ReviewArgs) -> Result<()> {
 fn episodes_coverage(
     dir: &std::path::Path,
     only: Option<&str>,
+    png: Option<&std::path::Path>,
     tasks: &fiveshot_tasks::cli::TasksArgs,
 ) -> Result<()> {
     let registry = tasks.registry()?;
@@ -416,6 +428,26 @@ fn episodes_coverage(
         println!("({tier} tier) {text}");
         if let Some(w) = warning {
             println!("WARNING: {w}");
+        }
+        if let Some(out) = png {
+            let demos = seeds
+                .iter()
+                .map(|&s| task.layout(s))
+                .collect::<Result<Vec<_>, _>>()?;
+            // About 40 cells across the widest range (1.25 mm on the paper tier's 5 cm, 4 mm on
+            // the wide tier's 16-17 cm), at most 5 mm.
+            let extent = task
+                .placements()
+                .iter()
+                .map(|p| (p.x_m[1] - p.x_m[0]).max(p.y_m[1] - p.y_m[0]))
+                .fold(0.0, f64::max);
+            let cell_m = (extent / 40.0).clamp(0.001, 0.005);
+            let map = fiveshot_tasks::plan::coverage_map(&task, &demos, 0.04, cell_m)?;
+            std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+            let path = out.join(format!("coverage-{task_id}-{tier}.png"));
+            std::fs::write(&path, map.to_png()?)
+                .with_context(|| format!("writing {}", path.display()))?;
+            println!("{}\n  picture: {}", map.legend(), path.display());
         }
     }
     Ok(())
