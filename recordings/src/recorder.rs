@@ -193,6 +193,7 @@ pub fn record_with_stop(
         spawn(ctx.state(&runtime, &bus, &topics::target(), false))?;
         spawn(ctx.state(&runtime, &bus, &topics::action_chunk(), false))?;
         spawn(ctx.state(&runtime, &bus, &topics::skill_choice(), false))?;
+        spawn(ctx.state(&runtime, &bus, &topics::attention(), false))?;
         // Latched by the writer loop between episodes.
         spawn(ctx.state(&runtime, &bus, &topics::status(), true))?;
         for camera in Camera::ALL {

@@ -372,13 +372,20 @@ fn review(args: &fiveshot_review::ReviewArgs) -> Result<()> {
     let mut tracks = std::collections::BTreeMap::new();
     if let Some(skills) = &args.skills {
         for path in fiveshot_review::episode_inputs(&args.inputs)? {
-            let labels = fiveshot_adapt::probe::episode_skills(skills, &path, args.allow_damaged)
+            let labelled = fiveshot_adapt::probe::episode_skills(skills, &path, args.allow_damaged)
                 .with_context(|| {
-                format!("labelling {} with {}", path.display(), skills.display())
-            })?;
-            let samples = labels.into_iter().map(|(t, c)| (t, c.to_vec())).collect();
-            let source = skills.display().to_string();
-            tracks.insert(path, fiveshot_review::SkillTrack { source, samples });
+                    format!("labelling {} with {}", path.display(), skills.display())
+                })?;
+            let track = fiveshot_review::SkillTrack {
+                source: skills.display().to_string(),
+                samples: labelled
+                    .labels
+                    .into_iter()
+                    .map(|(t, c)| (t, c.to_vec()))
+                    .collect(),
+                attention: labelled.attention,
+            };
+            tracks.insert(path, track);
         }
     }
     fiveshot_review::run_labelled(args, &tracks)

@@ -8,7 +8,8 @@ use std::marker::PhantomData;
 
 use fiveshot_msgs::Message;
 use fiveshot_msgs::fiveshot_msgs::{
-    ActionChunk, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, SkillChoice, Target,
+    ActionChunk, Attention, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, SkillChoice,
+    Target,
 };
 use fiveshot_msgs::geometry_msgs::PoseStamped;
 use fiveshot_msgs::rosgraph_msgs::Clock;
@@ -236,6 +237,12 @@ pub fn skill_choice() -> Topic<SkillChoice> {
     Topic::new("policy/skill", Class::Event)
 }
 
+/// `policy/attention`: fiveshot_msgs/Attention, where a running policy's task-aware encoder
+/// looked at each step (policies with task tokens).
+pub fn attention() -> Topic<Attention> {
+    Topic::new("policy/attention", Class::Event)
+}
+
 /// One row of the key table: suffix, ROS 2 type, who publishes it.
 #[derive(Debug, Clone)]
 pub struct KeyRow {
@@ -274,6 +281,7 @@ pub fn table() -> Vec<KeyRow> {
     rows.push(row(&episode_events(), "teleop, expert, policy"));
     rows.push(row(&action_chunk(), "policy"));
     rows.push(row(&skill_choice(), "policy"));
+    rows.push(row(&attention(), "policy"));
     rows
 }
 

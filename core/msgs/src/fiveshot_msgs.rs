@@ -186,6 +186,52 @@ float32[] probabilities           # the prior's probability of each code (level 
 "
 );
 
+/// `fiveshot_msgs/msg/Attention`: where a policy's task-aware encoder looked: the attention of
+/// each instruction query over each camera's grid of visual tokens (the paper's eq. 3).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Attention {
+    pub header: Header,
+    pub cameras: Vec<String>,
+    pub queries: u32,
+    pub rows: u32,
+    pub cols: u32,
+    pub weights: Vec<f32>,
+}
+crate::ros_message!(
+    Attention,
+    ATTENTION,
+    "fiveshot_msgs/msg/Attention",
+    [HEADER],
+    "# Where a policy's task-aware encoder looked for the observation at header.stamp: the
+# softmax attention of each instruction query over every camera's rows x cols visual tokens
+# (token (r, c) covers that cell of the camera image, row 0 at the top).
+std_msgs/Header header
+string[] cameras                  # camera names, in weight order
+uint32 queries
+uint32 rows
+uint32 cols
+float32[] weights                 # [camera][query][row][col]; each query sums to 1 over all cameras
+"
+);
+
+impl Attention {
+    /// Camera `camera`'s weights of query `query` (`rows * cols`, row-major), if in range.
+    pub fn grid(&self, camera: usize, query: usize) -> Option<&[f32]> {
+        let cells = self.rows as usize * self.cols as usize;
+        let start = (camera * self.queries as usize + query) * cells;
+        self.weights.get(start..start + cells)
+    }
+
+    /// Whether `weights` holds exactly `cameras x queries x rows x cols` values.
+    pub fn is_consistent(&self) -> bool {
+        self.cameras.len() as u64
+            * u64::from(self.queries)
+            * u64::from(self.rows)
+            * u64::from(self.cols)
+            == self.weights.len() as u64
+    }
+}
+
 /// `fiveshot_msgs/msg/SafetyEvent`: a target rejected or a stop triggered by the motion layer.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct SafetyEvent {

@@ -137,6 +137,7 @@ pub fn all_definitions() -> Vec<&'static MsgDef> {
         &fiveshot_msgs::EPISODE_EVENT,
         &fiveshot_msgs::ACTION_CHUNK,
         &fiveshot_msgs::SKILL_CHOICE,
+        &fiveshot_msgs::ATTENTION,
         &fiveshot_msgs::SAFETY_EVENT,
         &fiveshot_msgs::ROBOT_STATUS,
     ]

@@ -5,7 +5,8 @@
 
 use fiveshot_msgs::builtin_interfaces::Time;
 use fiveshot_msgs::fiveshot_msgs::{
-    ActionChunk, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, SkillChoice, Target,
+    ActionChunk, Attention, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, SkillChoice,
+    Target,
 };
 use fiveshot_msgs::geometry_msgs::{
     Point, Pose, PoseStamped, Quaternion, Transform, TransformStamped, Twist, TwistStamped, Vector3,
@@ -239,6 +240,14 @@ fn every_type_round_trips() {
         header: h.clone(),
         codes: vec![3, 11],
         probabilities: vec![0.875, 0.25],
+    });
+    round_trip(&Attention {
+        header: h.clone(),
+        cameras: vec!["front".into(), "wrist".into()],
+        queries: 1,
+        rows: 1,
+        cols: 2,
+        weights: vec![0.5, 0.25, 0.125, 0.125],
     });
     round_trip(&SafetyEvent {
         header: h.clone(),

@@ -170,7 +170,8 @@ fn the_ros2_package_holds_the_rust_definitions() {
 #[test]
 fn rosbags_decodes_our_cdr_with_the_package_types() {
     use fiveshot_msgs::fiveshot_msgs::{
-        ActionChunk, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, SkillChoice, Target,
+        ActionChunk, Attention, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, SkillChoice,
+        Target,
     };
     use fiveshot_msgs::std_msgs::Header;
     let py = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.deps/py/bin/python3");
@@ -215,6 +216,14 @@ fn rosbags_decodes_our_cdr_with_the_package_types() {
             header: header.clone(),
             codes: vec![3, 14],
             probabilities: vec![0.75, 0.5],
+        }),
+        sample(&Attention {
+            header: header.clone(),
+            cameras: vec!["front".into(), "wrist".into()],
+            queries: 1,
+            rows: 1,
+            cols: 2,
+            weights: vec![0.5, 0.25, 0.125, 0.125],
         }),
         sample(&GripperState {
             header: header.clone(),

@@ -24,6 +24,7 @@ use fiveshot_backbones::BackboneKind;
 use fiveshot_models::norm::Normalizer;
 use fiveshot_models::stage1::SkillEncoder;
 use fiveshot_models::stage2::Stage2;
+use fiveshot_msgs::fiveshot_msgs::Attention;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -332,16 +333,27 @@ pub struct SkillsReport {
     pub phases: Vec<PhaseConsistency>,
 }
 
-/// The episodes encoded with `inputs`' frozen backbone, actions in its frame.
+/// What the frozen Stage I encoder makes of one episode, per 10 Hz sample ([`episode_skills`]).
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeSkills {
+    /// `(stamp ns, [level 1, level 2])`: the label Stage II trains on.
+    pub labels: Vec<(i64, [u32; 2])>,
+    /// Per sample, stamped with it: the task-aware encoder's attention (eq. 3) of each
+    /// instruction query over each camera's tokens (front, wrist). Empty when the backbone's
+    /// tokens are not a square grid (CLIP's class token).
+    pub attention: Vec<Attention>,
+}
+
 /// The frozen Stage I encoder's skill label (`[level 1, level 2]`) of every sample of
 /// `episode`, with the sample's capture stamp (ns): the label Stage II trains on (the
-/// visuo-linguistic pathway on the sample and on the one `H` steps on, clamped to the last).
-/// What `fiveshot review --skills` shows on the timeline.
+/// visuo-linguistic pathway on the sample and on the one `H` steps on, clamped to the last);
+/// and the task-aware encoder's attention over each camera's tokens at the sample. The skills'
+/// own frozen backbone encodes the episode. What `fiveshot review --skills` shows.
 pub fn episode_skills(
     skills: &std::path::Path,
     episode: &std::path::Path,
     allow_damaged: bool,
-) -> anyhow::Result<Vec<(i64, [u32; 2])>> {
+) -> anyhow::Result<EpisodeSkills> {
     let device = Device::Cpu;
     let encoder = SkillEncoder::load(skills, &device)
         .with_context(|| format!("loading the Stage I skills in {}", skills.display()))?;
@@ -365,14 +377,66 @@ pub fn episode_skills(
     )?;
     let (actions, proprio) = corpus.fit_normalizers().map_err(anyhow::Error::msg)?;
     let sampler = Stage2Sampler::new(&corpus, Some(&encoder), 1, actions, proprio, &device)?;
-    Ok(dataset.episodes[0]
+    let stamps: Vec<i64> = dataset.episodes[0]
         .samples
         .iter()
         .map(|s| s.stamp_ns)
+        .collect();
+    let labels = stamps
+        .iter()
+        .copied()
         .zip(sampler.labels().iter().copied())
-        .collect())
+        .collect();
+    let attention = match corpus.episodes.first() {
+        Some(e) => episode_attention(&encoder, e, &corpus.text, &stamps)?,
+        None => Vec::new(),
+    };
+    Ok(EpisodeSkills { labels, attention })
 }
 
+/// The task-aware encoder's attention at every sample of `e`.
+fn episode_attention(
+    encoder: &SkillEncoder,
+    e: &crate::features::EpisodeFeatures,
+    text: &std::collections::HashMap<String, Vec<f32>>,
+    stamps: &[i64],
+) -> anyhow::Result<Vec<Attention>> {
+    let (samples, _, tokens, _) = e.vision.dims4()?;
+    let side = (tokens as f64).sqrt().round() as usize;
+    if side * side != tokens {
+        return Ok(Vec::new());
+    }
+    let sentence = text
+        .get(&e.instruction)
+        .with_context(|| format!("no embedding for {:?}", e.instruction))?;
+    let device = e.vision.device();
+    let mut out = Vec::with_capacity(samples);
+    // In batches: the encoder is small, the samples are a few hundred.
+    for start in (0..samples).step_by(64) {
+        let n = (samples - start).min(64);
+        let vision = e
+            .vision
+            .narrow(0, start, n)?
+            .flatten(1, 2)?
+            .to_dtype(DType::F32)?;
+        let text = Tensor::new(sentence.as_slice(), device)?
+            .unsqueeze(0)?
+            .repeat((n, 1))?;
+        let (_, attn) = encoder.task_encoder().forward(&vision, &text)?;
+        let attn: Vec<Vec<Vec<f32>>> = attn.to_dtype(DType::F32)?.to_vec3()?;
+        for (i, per_query) in attn.iter().enumerate() {
+            let stamp = stamps.get(start + i).copied().unwrap_or_default();
+            out.push(crate::runtime::attention_message(
+                fiveshot_msgs::std_msgs::Header::new(stamp, "tcp"),
+                per_query,
+                side,
+            )?);
+        }
+    }
+    Ok(out)
+}
+
+/// The episodes encoded with `inputs`' frozen backbone, actions in its frame.
 fn encode(
     episodes: &[PathBuf],
     inputs: &SkillBackbone,

@@ -17,13 +17,15 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Context, bail};
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use fiveshot_backbones::{
     BackboneKind, Clip, DefaultWeights, EfficientNetLite0, Fit, RgbFrame, ScratchCnn,
     VisionBackbone, frames_to_tensor,
 };
 use fiveshot_models::stage1::SkillEncoder;
 use fiveshot_models::stage2::{Observation, Stage2};
+use fiveshot_msgs::fiveshot_msgs::Attention;
+use fiveshot_msgs::std_msgs::Header;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -40,6 +42,54 @@ pub struct LiveObservation<'a> {
     /// `base_link_from_tcp`.
     pub tcp: Isometry3<f64>,
     pub gripper_opening_m: f64,
+}
+
+/// The cameras of a policy's observation, in token order.
+pub const CAMERA_NAMES: [&str; 2] = ["front", "wrist"];
+
+/// An [`Attention`] message from the task-aware encoder's map of one observation:
+/// `per_query[q]` holds query `q`'s weights over every camera's `side x side` tokens, cameras
+/// in [`CAMERA_NAMES`] order.
+pub fn attention_message(
+    header: Header,
+    per_query: &[Vec<f32>],
+    side: usize,
+) -> anyhow::Result<Attention> {
+    let cells = side * side;
+    let total = per_query.first().map_or(0, Vec::len);
+    if cells == 0
+        || total == 0
+        || !total.is_multiple_of(cells)
+        || per_query.iter().any(|q| q.len() != total)
+    {
+        bail!(
+            "an attention map of {} queries x {total} tokens is not whole {side} x {side} grids per camera",
+            per_query.len()
+        );
+    }
+    let cams = total / cells;
+    let cameras = (0..cams)
+        .map(|c| {
+            CAMERA_NAMES
+                .get(c)
+                .map_or_else(|| format!("camera{c}"), |n| (*n).to_owned())
+        })
+        .collect();
+    let weights = (0..cams)
+        .flat_map(|c| {
+            per_query
+                .iter()
+                .flat_map(move |q| q[c * cells..(c + 1) * cells].iter().copied())
+        })
+        .collect();
+    Ok(Attention {
+        header,
+        cameras,
+        queries: per_query.len() as u32,
+        rows: side as u32,
+        cols: side as u32,
+        weights,
+    })
 }
 
 /// The skill a prior chose for one observation.
@@ -65,6 +115,9 @@ pub struct Chunk {
     pub targets: Vec<(Isometry3<f64>, f64)>,
     /// The skill the prior chose (None for behaviour cloning).
     pub skill: Option<ChosenSkill>,
+    /// Where the task-aware encoder's instruction queries looked (policies with task tokens
+    /// on a square token grid; None otherwise).
+    pub attention: Option<Attention>,
     /// Backbone + prior + policy, s.
     pub inference_s: f64,
 }
@@ -210,12 +263,30 @@ impl PolicyRunner {
             &self.device,
             self.camera_threads,
         )?;
-        let task = match &self.task_encoder {
-            Some(enc) => Some(
-                crate::data::task_tokens(enc, &tokens.unsqueeze(0)?, &self.text.squeeze(0)?)?
-                    .squeeze(0)?,
-            ),
-            None => None,
+        // The task tokens (the same computation as `data::task_tokens` in training), and where
+        // the instruction's queries looked.
+        let (task, attention) = match &self.task_encoder {
+            Some(enc) => {
+                let (cams, t, d) = tokens.dims3()?;
+                let frames = tokens.reshape((1, cams * t, d))?.to_dtype(DType::F32)?;
+                let (fused, attn) = enc
+                    .task_encoder()
+                    .forward(&frames, &self.text.reshape((1, ()))?.contiguous()?)?;
+                let side = (t as f64).sqrt().round() as usize;
+                let attention = if side * side == t {
+                    let per_query: Vec<Vec<f32>> =
+                        attn.squeeze(0)?.to_dtype(DType::F32)?.to_vec2()?;
+                    Some(attention_message(
+                        Header::at_secs(stamp_s, "tcp"),
+                        &per_query,
+                        side,
+                    )?)
+                } else {
+                    None
+                };
+                (Some(fused.squeeze(0)?), attention)
+            }
+            None => (None, None),
         };
         let p = self
             .info
@@ -279,6 +350,7 @@ impl PolicyRunner {
             actions,
             targets,
             skill,
+            attention,
             inference_s: start.elapsed().as_secs_f64(),
         })
     }
@@ -528,6 +600,7 @@ mod tests {
                 })
                 .collect(),
             skill: None,
+            attention: None,
             inference_s: 0.0,
         }
     }

@@ -234,7 +234,8 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
 
     // `fiveshot review --skills`: every sample of an episode labelled, with its stamp.
     let episode = fiveshot_recordings::episode_paths(&corpus).unwrap()[0].clone();
-    let labels = fiveshot_adapt::probe::episode_skills(&skills, &episode, false).unwrap();
+    let labelled = fiveshot_adapt::probe::episode_skills(&skills, &episode, false).unwrap();
+    let labels = &labelled.labels;
     let samples = fiveshot_recordings::dataset::load_episode(
         &episode,
         0,
@@ -250,6 +251,20 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
             .all(|((t, _), s)| *t == s.stamp_ns)
     );
     assert!(labels.iter().all(|(_, c)| c.iter().all(|&code| code < 16)));
+    // The task-aware encoder's attention at each sample, stamped with it: per camera a square
+    // token grid per query, each query's weights over both cameras summing to 1.
+    assert_eq!(labelled.attention.len(), samples.len());
+    for (a, s) in labelled.attention.iter().zip(&samples) {
+        assert_eq!(a.header.stamp.to_nanos(), s.stamp_ns);
+        assert_eq!(a.cameras, ["front", "wrist"]);
+        assert!(a.queries > 0 && a.rows == a.cols && a.is_consistent());
+        for q in 0..a.queries as usize {
+            let sum: f32 = (0..2)
+                .map(|c| a.grid(c, q).unwrap().iter().sum::<f32>())
+                .sum();
+            assert!((sum - 1.0).abs() < 1e-4, "query {q}: {sum}");
+        }
+    }
 
     let policy = dir.path().join("policy");
     let mut adapt = AdaptArgs {

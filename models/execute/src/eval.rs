@@ -266,6 +266,7 @@ impl ChunkSource for Replay {
             actions,
             targets,
             skill: None,
+            attention: None,
             inference_s: 0.0,
         })
     }

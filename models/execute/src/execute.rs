@@ -4,7 +4,8 @@
 //! stamps are within 20 ms, the dataset reader's tolerance) and the latest joint, TCP and gripper
 //! state go through [`PolicyRunner`]; every chunk is published on `policy/action_chunk` (with the
 //! skill codes the prior chose, so a recording shows them on `fiveshot review`'s timeline; the
-//! skill and the prior's probability of it also go on `policy/skill`) and
+//! skill and the prior's probability of it also go on `policy/skill`, where the task-aware
+//! encoder looked on `policy/attention`) and
 //! blended into the target stream by the temporal ensemble, which goes out at 50 Hz on `target`,
 //! through the driver's own Ruckig motion layer and safety limits.
 //!
@@ -28,7 +29,7 @@ use fiveshot_adapt::runtime::{Aggregator, Chunk, LiveObservation, PolicyRunner};
 use fiveshot_backbones::RgbFrame;
 use fiveshot_bus::{Bus, BusArgs, Camera, Publisher, Subscriber, control, topics};
 use fiveshot_msgs::fiveshot_msgs::{
-    ActionChunk, EpisodeEvent, GripperState, SafetyEvent, SkillChoice, Target,
+    ActionChunk, Attention, EpisodeEvent, GripperState, SafetyEvent, SkillChoice, Target,
 };
 use fiveshot_msgs::geometry_msgs::PoseStamped;
 use fiveshot_msgs::sensor_msgs::{Image, JointState};
@@ -407,6 +408,7 @@ struct Endpoints {
     cams: [Subscriber<Image>; 2],
     chunks: Publisher<ActionChunk>,
     skills: Publisher<SkillChoice>,
+    attention: Publisher<Attention>,
     events: Publisher<EpisodeEvent>,
 }
 
@@ -424,6 +426,7 @@ impl Endpoints {
             ],
             chunks: bus.publisher(&topics::action_chunk()).await?,
             skills: bus.publisher(&topics::skill_choice()).await?,
+            attention: bus.publisher(&topics::attention()).await?,
             events: bus.publisher(&topics::episode_events()).await?,
         };
         if tokio::time::timeout(Duration::from_secs(5), io.poses.recv())
@@ -653,6 +656,9 @@ impl Control {
             .map_err(reason("bus"))?;
         if let Some(skill) = skill_message(&chunk) {
             io.skills.put(&skill).await.map_err(reason("bus"))?;
+        }
+        if let Some(attention) = &chunk.attention {
+            io.attention.put(attention).await.map_err(reason("bus"))?;
         }
         lock(&self.stream)
             .map_err(reason("target stream"))?

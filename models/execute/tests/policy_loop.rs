@@ -18,7 +18,7 @@ use fiveshot_corpus::{CorpusArgs, generate};
 use fiveshot_execute::eval::{EVAL_SEED_BASE, EvalArgs};
 use fiveshot_execute::execute::ExecuteArgs;
 use fiveshot_integration::free_port;
-use fiveshot_msgs::fiveshot_msgs::{ActionChunk, SkillChoice};
+use fiveshot_msgs::fiveshot_msgs::{ActionChunk, Attention, SkillChoice};
 use fiveshot_recordings::EpisodeFile;
 
 const TASK: &str = "press_red_button";
@@ -208,6 +208,7 @@ fn execute_drives_the_simulator_over_the_bus_and_records() {
     let file = EpisodeFile::open(&episodes[0]).unwrap();
     let mut chunks = BTreeMap::new();
     let mut skills = Vec::new();
+    let mut attention = Vec::new();
     for m in file.messages().unwrap() {
         let m = m.unwrap();
         if m.channel.topic == "/policy/action_chunk" {
@@ -218,6 +219,9 @@ fn execute_drives_the_simulator_over_the_bus_and_records() {
         }
         if m.channel.topic == "/policy/skill" {
             skills.push(fiveshot_msgs::decode::<SkillChoice>(&m.data).unwrap());
+        }
+        if m.channel.topic == "/policy/attention" {
+            attention.push(fiveshot_msgs::decode::<Attention>(&m.data).unwrap());
         }
     }
     // The prior's choice at every step, on a topic of its own: the codes of the chunk of the
@@ -239,6 +243,24 @@ fn execute_drives_the_simulator_over_the_bus_and_records() {
         "{matched} skills recorded beside their chunks of {}",
         r.policy_steps
     );
+    // Where its task-aware encoder looked, every step: both cameras' token grids, each query's
+    // weights summing to 1 over them.
+    assert!(
+        attention.len() as f64 >= 0.7 * r.policy_steps as f64,
+        "{} attention maps of {} steps",
+        attention.len(),
+        r.policy_steps
+    );
+    for a in &attention {
+        assert!(
+            a.is_consistent() && a.cameras == ["front", "wrist"],
+            "{a:?}"
+        );
+        let sum: f32 = (0..2)
+            .map(|c| a.grid(c, 0).unwrap().iter().sum::<f32>())
+            .sum();
+        assert!((sum - 1.0).abs() < 1e-4, "{sum}");
+    }
     let chunks = chunks.len();
     assert!(
         chunks as f64 >= 0.7 * r.policy_steps as f64,

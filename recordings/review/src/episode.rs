@@ -3,9 +3,10 @@
 use std::collections::{BTreeMap, HashMap, VecDeque};
 
 use fiveshot_msgs::fiveshot_msgs::{
-    ActionChunk, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, SkillChoice, Target,
+    ActionChunk, Attention, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, SkillChoice,
+    Target,
 };
-use fiveshot_msgs::sensor_msgs::{CompressedImage, Image, JointState};
+use fiveshot_msgs::sensor_msgs::{CameraInfo, CompressedImage, Image, JointState};
 use fiveshot_recordings::EpisodeFile;
 use fiveshot_recordings::format::{self, ATTACHMENT_URDF};
 use fiveshot_robot::{JOINT_NAMES, RobotDescription, RobotModel};
@@ -28,6 +29,11 @@ const UNIX_STAMP_MIN_NS: i64 = 1_000_000_000_000_000_000;
 pub struct Logged {
     /// Frames per camera name.
     pub camera_frames: BTreeMap<String, u64>,
+    /// Image size (width, height) per camera name, from its first frame shown.
+    pub camera_sizes: BTreeMap<String, (u32, u32)>,
+    /// Attention overlays drawn on camera images (a rollout's `/policy/attention`, or the
+    /// `--skills` labels' attention).
+    pub attention_overlays: u64,
     pub joint_states: u64,
     /// Joint states that also moved the 3D model (at most one per 10 ms).
     pub animated_states: u64,
@@ -380,6 +386,13 @@ impl State {
             let logged_frame = if compressed {
                 match fiveshot_msgs::decode::<CompressedImage>(data) {
                     Ok(img) => {
+                        if !logged.camera_sizes.contains_key(camera)
+                            && let Ok(rgb) = fiveshot_recordings::images::decompress(&img)
+                        {
+                            logged
+                                .camera_sizes
+                                .insert(camera.to_owned(), rgb.dimensions());
+                        }
                         rec.log(entity, &encoded_image(img))?;
                         true
                     }
@@ -389,10 +402,15 @@ impl State {
                     }
                 }
             } else {
+                let sizes = &mut logged.camera_sizes;
                 match fiveshot_msgs::decode::<Image>(data)
                     .map_err(|e| e.to_string())
-                    .and_then(raw_image)
-                {
+                    .and_then(|img| {
+                        sizes
+                            .entry(camera.to_owned())
+                            .or_insert((img.width, img.height));
+                        raw_image(img)
+                    }) {
                     Ok(img) => {
                         rec.log(entity, &img)?;
                         true
@@ -482,6 +500,29 @@ impl State {
                         )?;
                     }
                     logged.skill_choices += 1;
+                }
+                Err(e) => tracing::warn!("{topic}: {e}"),
+            },
+            // Not shown, but its size places the attention overlays before the first frame.
+            t if t.starts_with("/camera/") && t.ends_with("/camera_info") => {
+                if let Some(camera) = t
+                    .strip_prefix("/camera/")
+                    .and_then(|r| r.strip_suffix("/camera_info"))
+                    && let Ok(info) = fiveshot_msgs::decode::<CameraInfo>(data)
+                    && info.width > 0
+                    && info.height > 0
+                {
+                    logged
+                        .camera_sizes
+                        .entry(camera.to_owned())
+                        .or_insert((info.width, info.height));
+                }
+                logged.skipped += 1;
+            }
+            "/policy/attention" => match fiveshot_msgs::decode::<Attention>(data) {
+                Ok(a) => {
+                    logged.attention_overlays +=
+                        crate::attention::log_attention(rec, &a, &logged.camera_sizes)?;
                 }
                 Err(e) => tracing::warn!("{topic}: {e}"),
             },
@@ -1019,26 +1060,31 @@ fn log_codes<T: Copy + Into<f64>>(
 }
 
 /// Logs `track` on the capture timeline (only: a label is no camera frame): every sample's
-/// codes per level, and a text line where the pair changes. Returns the samples logged.
+/// codes per level, a text line where the pair changes, and its attention over each camera
+/// (overlaid on the cameras of `sizes`). Returns the samples and the overlays logged.
 pub fn log_skill_track(
     rec: &RecordingStream,
     track: &crate::SkillTrack,
-) -> rerun::RecordingStreamResult<u64> {
+    sizes: &BTreeMap<String, (u32, u32)>,
+) -> rerun::RecordingStreamResult<(u64, u64)> {
     let Some(&(first, _)) = track.samples.first() else {
-        return Ok(0);
+        return Ok((0, 0));
     };
     let unix = first >= UNIX_STAMP_MIN_NS;
-    let mut previous: Option<&[u32]> = None;
-    for (stamp_ns, codes) in &track.samples {
+    let at = |stamp_ns: i64| {
         rec.reset_time();
         rec.set_time(
             paths::TIMELINE_CAPTURE,
             if unix {
-                TimeCell::from_timestamp_nanos_since_epoch(*stamp_ns)
+                TimeCell::from_timestamp_nanos_since_epoch(stamp_ns)
             } else {
-                TimeCell::from_duration_nanos(*stamp_ns)
+                TimeCell::from_duration_nanos(stamp_ns)
             },
         );
+    };
+    let mut previous: Option<&[u32]> = None;
+    for (stamp_ns, codes) in &track.samples {
+        at(*stamp_ns);
         log_codes(rec, "encoder", codes)?;
         if previous != Some(codes.as_slice()) {
             let pair: Vec<String> = codes.iter().map(u32::to_string).collect();
@@ -1049,7 +1095,12 @@ pub fn log_skill_track(
             previous = Some(codes);
         }
     }
-    Ok(track.samples.len() as u64)
+    let mut overlays = 0;
+    for a in &track.attention {
+        at(a.header.stamp.to_nanos());
+        overlays += crate::attention::log_attention(rec, a, sizes)?;
+    }
+    Ok((track.samples.len() as u64, overlays))
 }
 
 #[cfg(test)]

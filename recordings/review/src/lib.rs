@@ -10,6 +10,7 @@
 //!   the `capture_time` and `frame` timelines.
 //! - [`paths`] names every entity and timeline; docs/REVIEW.md describes the layout.
 
+mod attention;
 pub mod blueprint;
 mod episode;
 mod live;
@@ -143,12 +144,15 @@ pub struct Reviewed {
 
 /// One episode's skill labels, made outside this crate (the Stage I encoder lives in the
 /// models layer): each sample's capture stamp (ns, the episode's own clock) and its
-/// residual-VQ codes, coarse first.
-#[derive(Debug, Clone, Default, PartialEq, Eq)]
+/// residual-VQ codes, coarse first; and where the encoder's instruction queries looked.
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct SkillTrack {
     /// What labelled them (the Stage I folder), for the text track.
     pub source: String,
     pub samples: Vec<(i64, Vec<u32>)>,
+    /// Per sample (stamped in its header): the task-aware encoder's attention over each
+    /// camera's tokens, overlaid on the cameras (may be empty).
+    pub attention: Vec<fiveshot_msgs::fiveshot_msgs::Attention>,
 }
 
 /// The episode files named by `inputs` (folders expanded, sorted by name).
@@ -270,7 +274,10 @@ fn review_one(
         .map_err(rerun_err)?;
     let mut logged = log_episode(&rec, episode)?;
     if let Some(track) = skills {
-        logged.skill_labels = episode::log_skill_track(&rec, track).map_err(rerun_err)?;
+        let (labels, overlays) =
+            episode::log_skill_track(&rec, track, &logged.camera_sizes).map_err(rerun_err)?;
+        logged.skill_labels = labels;
+        logged.attention_overlays += overlays;
     }
     rec.flush_blocking().map_err(|e| ReviewError::Flush {
         path: episode.path.clone(),

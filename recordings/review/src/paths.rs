@@ -79,8 +79,8 @@ pub const METADATA: &str = "episode/metadata";
 /// The sync report (`fiveshot.sync`) as a markdown document.
 pub const SYNC: &str = "episode/sync";
 
-/// The model's side: skill codes (below) and, reserved for a later issue, attention maps
-/// (`policy/attention/<camera>`); the blueprint keeps a tab for them.
+/// The model's side: skill codes and attention grids (below; the attention overlays sit under
+/// the cameras, [`attention_overlay`]).
 pub const POLICY: &str = "policy";
 
 /// One residual-VQ level's code over time (level 1 the coarse one): `source` is `prior` (the
@@ -94,6 +94,18 @@ pub fn skill_level(source: &str, level: usize) -> String {
 /// rollout's `/policy/skill`: beside, not inside, the codes' plot (another scale).
 pub fn skill_probability(level: usize) -> String {
     format!("policy/skill_probability/level_{level}")
+}
+
+/// The task-aware encoder's attention over camera `camera`'s tokens, as a heat overlay above
+/// the image: `cameras/<camera>/attention` (a child of the camera, so its view shows both).
+pub fn attention_overlay(camera: &str) -> String {
+    format!("cameras/{camera}/attention")
+}
+
+/// The same per instruction query, as a tensor `[queries, rows, cols]`:
+/// `policy/attention/<camera>`.
+pub fn attention_grid(camera: &str) -> String {
+    format!("policy/attention/{camera}")
 }
 
 /// The encoder's label where it changes, as text (`skill 3·7`).

@@ -8,7 +8,7 @@ use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
 use fiveshot_msgs::fiveshot_msgs::{
-    ActionChunk, EpisodeEvent, GripperState, SafetyEvent, SkillChoice, Target,
+    ActionChunk, Attention, EpisodeEvent, GripperState, SafetyEvent, SkillChoice, Target,
 };
 use fiveshot_msgs::geometry_msgs::{Point, Pose};
 use fiveshot_msgs::sensor_msgs::{Image, JointState};
@@ -84,6 +84,53 @@ fn frame(i: i64, camera: &str) -> Image {
     )
 }
 
+/// Where a policy looked at `stamp`: one query over 2 x 2 tokens per camera, most of it on
+/// the front camera's bottom-right token.
+fn attention(stamp: i64) -> Attention {
+    Attention {
+        header: Header::new(stamp, "tcp"),
+        cameras: vec!["front".into(), "wrist".into()],
+        queries: 1,
+        rows: 2,
+        cols: 2,
+        weights: vec![0.05, 0.05, 0.05, 0.45, 0.1, 0.1, 0.1, 0.1],
+    }
+}
+
+/// The overlays logged on `entity`, decoded: (width, height, alpha at the bottom-right and at
+/// the top-left pixel).
+fn overlays(path: &Path, entity: &str) -> Vec<(u32, u32, u8, u8)> {
+    let file = std::fs::File::open(path).unwrap();
+    let mut out = Vec::new();
+    for msg in DecoderApp::decode_lazy(BufReader::new(file)) {
+        let LogMsg::ArrowMsg(store, arrow) = msg.unwrap() else {
+            continue;
+        };
+        if store.kind() != rerun::StoreKind::Recording {
+            continue;
+        }
+        let chunk = Chunk::from_arrow_msg(&arrow).unwrap();
+        if chunk.entity_path().to_string() != format!("/{entity}") {
+            continue;
+        }
+        for row in chunk.iter_component::<rerun::components::Blob>(
+            rerun::EncodedImage::descriptor_blob().component,
+        ) {
+            for blob in row.iter() {
+                let img = image::load_from_memory(&blob.0).unwrap().to_rgba8();
+                let (w, h) = img.dimensions();
+                out.push((
+                    w,
+                    h,
+                    img.get_pixel(w - 1, h - 1).0[3],
+                    img.get_pixel(0, 0).0[3],
+                ));
+            }
+        }
+    }
+    out
+}
+
 /// An episode as the recorder writes it, with the real UR3 URDF attached.
 fn write_episode(dir: &Path) -> PathBuf {
     let path = dir.join(format::episode_file_name("pick_cube", 3));
@@ -153,6 +200,18 @@ fn write_episode(dir: &Path) -> PathBuf {
         };
         w.write("/target", T0 + stamp, Some(stamp), &t).unwrap();
     }
+    // Camera frames first: the recorder writes in arrival order, and a policy step follows
+    // the frames it saw.
+    for i in 0..FRAMES {
+        let log = T0 + i * 33 * MS + MS;
+        let front = frame(i, "front");
+        let stamp = front.header.stamp.to_nanos();
+        w.write("/camera/front/image", log, Some(stamp), &front)
+            .unwrap();
+        let wrist = images::compress(&frame(i, "wrist"), ImageFormat::Jpeg, 90).unwrap();
+        w.write("/camera/wrist/image/compressed", log, Some(stamp), &wrist)
+            .unwrap();
+    }
     for i in 0..CHUNKS {
         // A replayed demonstration chunk: each step the episode's own later TCP, as an offset
         // in the base frame from the TCP the chunk was predicted at, gripper absolute.
@@ -198,6 +257,13 @@ fn write_episode(dir: &Path) -> PathBuf {
         };
         w.write("/policy/skill", T0 + stamp + 20 * MS, Some(stamp), &skill)
             .unwrap();
+        w.write(
+            "/policy/attention",
+            T0 + stamp + 20 * MS,
+            Some(stamp),
+            &attention(stamp),
+        )
+        .unwrap();
     }
     let safety = SafetyEvent {
         header: Header::new(500 * MS, "base_link"),
@@ -207,16 +273,6 @@ fn write_episode(dir: &Path) -> PathBuf {
     };
     w.write("/safety/events", T0 + 500 * MS, Some(500 * MS), &safety)
         .unwrap();
-    for i in 0..FRAMES {
-        let log = T0 + i * 33 * MS + MS;
-        let front = frame(i, "front");
-        let stamp = front.header.stamp.to_nanos();
-        w.write("/camera/front/image", log, Some(stamp), &front)
-            .unwrap();
-        let wrist = images::compress(&frame(i, "wrist"), ImageFormat::Jpeg, 90).unwrap();
-        w.write("/camera/wrist/image/compressed", log, Some(stamp), &wrist)
-            .unwrap();
-    }
     let end = EpisodeEvent {
         header: Header::new(999 * MS, ""),
         kind: EpisodeEvent::END_SUCCESS,
@@ -428,6 +484,7 @@ fn skill_codes_of_the_prior_and_of_the_encoder_go_on_the_timeline() {
         samples: (0..20)
             .map(|i| (i * 50 * MS, vec![(i / 5) as u32, 7]))
             .collect(),
+        attention: (0..20).map(|i| attention(i * 50 * MS)).collect(),
     };
     let mut review_args = args(vec![episode.clone()], rrd.clone());
     review_args.skills = Some("skills".into());
@@ -461,6 +518,25 @@ fn skill_codes_of_the_prior_and_of_the_encoder_go_on_the_timeline() {
         assert_eq!(p.rows as i64, CHUNKS, "level {level}");
     }
     assert_eq!(get(paths::SKILL_TEXT).rows, 4);
+
+    // Where it looked, from the rollout's `/policy/attention` and from the labels' attention:
+    // an overlay of the camera's own size per sample and camera (front frames are 32 x 24 raw,
+    // wrist frames JPEG), brightest on the token it looked at most; each query's grid too.
+    assert_eq!(
+        reviewed[0].logged.attention_overlays,
+        2 * (CHUNKS as u64 + 20)
+    );
+    for camera in ["front", "wrist"] {
+        let shown = overlays(&rrd, &paths::attention_overlay(camera));
+        assert_eq!(shown.len() as i64, CHUNKS + 20, "{camera}");
+        assert!(
+            shown.iter().all(|&(w, h, _, _)| (w, h) == (32, 24)),
+            "{camera}: {shown:?}"
+        );
+        assert_eq!(get(&paths::attention_grid(camera)).rows as i64, CHUNKS + 20);
+    }
+    let front = overlays(&rrd, &paths::attention_overlay("front"));
+    assert!(front.iter().all(|&(_, _, br, tl)| br > tl), "{front:?}");
 
     // Without the labels the fiveshot binary makes, --skills is an error that says so.
     let err = fiveshot_review::run_labelled(&review_args, &BTreeMap::new())

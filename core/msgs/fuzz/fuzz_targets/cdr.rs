@@ -7,7 +7,8 @@
 
 use fiveshot_msgs::builtin_interfaces::Time;
 use fiveshot_msgs::fiveshot_msgs::{
-    ActionChunk, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, SkillChoice, Target,
+    ActionChunk, Attention, EpisodeEvent, GripperState, RobotStatus, SafetyEvent, SkillChoice,
+    Target,
 };
 use fiveshot_msgs::geometry_msgs::{
     Point, Pose, PoseStamped, Quaternion, Transform, TransformStamped, Twist, TwistStamped,
@@ -57,7 +58,7 @@ fuzz_target!(|data: &[u8]| {
             StringMsg, Point, Quaternion, Vector3, Pose, PoseStamped, Twist, TwistStamped,
             Transform, TransformStamped, TfMessage, Clock, JointState, CompressedImage, CameraInfo,
             RegionOfInterest, Target, GripperState, EpisodeEvent, ActionChunk, SafetyEvent,
-            RobotStatus, SkillChoice,
+            RobotStatus, SkillChoice, Attention,
         ]),
     }
 });

@@ -13,6 +13,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/EpisodeEvent.msg"
   "msg/ActionChunk.msg"
   "msg/SkillChoice.msg"
+  "msg/Attention.msg"
   "msg/SafetyEvent.msg"
   "msg/RobotStatus.msg"
   DEPENDENCIES geometry_msgs std_msgs
