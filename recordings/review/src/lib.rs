@@ -207,10 +207,11 @@ pub fn review_labelled(
         }
         _ => None,
     };
+    let names = rrd_names(&paths)?;
     let mut out = Vec::new();
-    for ((episode, damage), path) in episodes.iter().zip(damage).zip(&paths) {
+    for (((episode, damage), path), name) in episodes.iter().zip(damage).zip(&paths).zip(&names) {
         let rrd = match (&output, &save_dir) {
-            (Output::Save(_), Some(dir)) => Some(dir.join(rrd_name(&episode.path))),
+            (Output::Save(_), Some(dir)) => Some(dir.join(name)),
             (Output::Save(path), None) => Some(path.clone()),
             _ => None,
         };
@@ -223,6 +224,41 @@ pub fn review_labelled(
         });
     }
     Ok(out)
+}
+
+/// The `.rrd` name of each episode in a `--save` folder: [`rrd_name`], and where two episodes
+/// of different folders share a file name (a session's `demos/` and `rollouts/` both start at
+/// `_0000`), `<folder>-<name>.rrd` for each, so neither overwrites the other. Still equal:
+/// an error naming both, before anything is written.
+fn rrd_names(paths: &[PathBuf]) -> Result<Vec<String>, ReviewError> {
+    let plain: Vec<String> = paths.iter().map(|p| rrd_name(p)).collect();
+    let names: Vec<String> = paths
+        .iter()
+        .zip(&plain)
+        .map(|(p, name)| {
+            if plain.iter().filter(|n| *n == name).count() > 1 {
+                let folder = p
+                    .parent()
+                    .and_then(Path::file_name)
+                    .map(|f| f.to_string_lossy().into_owned())
+                    .unwrap_or_default();
+                format!("{folder}-{name}")
+            } else {
+                name.clone()
+            }
+        })
+        .collect();
+    let mut seen: BTreeMap<&str, &Path> = BTreeMap::new();
+    for (name, path) in names.iter().zip(paths) {
+        if let Some(first) = seen.insert(name, path) {
+            return Err(ReviewError::Usage(format!(
+                "{} and {} would both be saved as {name}: review them into separate folders",
+                first.display(),
+                path.display()
+            )));
+        }
+    }
+    Ok(names)
 }
 
 /// `pick_cube_0003.mcap` (or `.mcap.part`) to `pick_cube_0003.rrd`.
@@ -331,11 +367,16 @@ pub fn run_labelled(
             Some(rrd) => format!("saved {}", rrd.display()),
             None => "sent to the viewer".to_owned(),
         };
-        let labels = if r.logged.skill_labels > 0 {
-            format!(", {} skill labels", r.logged.skill_labels)
-        } else {
-            String::new()
-        };
+        let mut labels = String::new();
+        if r.logged.skill_labels > 0 {
+            labels += &format!(", {} skill labels", r.logged.skill_labels);
+        }
+        if r.logged.predicted_paths > 0 {
+            labels += &format!(", {} predicted paths", r.logged.predicted_paths);
+        }
+        if r.logged.attention_overlays > 0 {
+            labels += &format!(", {} attention overlays", r.logged.attention_overlays);
+        }
         println!(
             "{}: {target}: frames {}, {} joint states, {} targets, {} events{labels}; URDF {}{}",
             r.episode.display(),

@@ -603,7 +603,7 @@ fn a_folder_gives_one_rrd_per_episode_and_a_generated_urdf_without_attachment() 
     w.finish(Label::Failure, "", T0 + MS, &[]).unwrap();
     write_episode(&episodes);
     let out = dir.path().join("rrd");
-    let reviewed = fiveshot_review::review(&args(vec![episodes], out.clone())).unwrap();
+    let reviewed = fiveshot_review::review(&args(vec![episodes.clone()], out.clone())).unwrap();
     let names: Vec<String> = reviewed
         .iter()
         .map(|r| {
@@ -626,6 +626,27 @@ fn a_folder_gives_one_rrd_per_episode_and_a_generated_urdf_without_attachment() 
         entities[&format!("/{}", paths::joint_position("elbow_joint"))].rows,
         1
     );
+
+    // A session's demos/ and rollouts/ both hold `pick_cube_0003.mcap`: each keeps its own
+    // .rrd, named after its folder, and neither overwrites the other.
+    let rollouts = dir.path().join("rollouts");
+    std::fs::create_dir(&rollouts).unwrap();
+    write_episode(&rollouts);
+    let out = dir.path().join("both");
+    let reviewed = fiveshot_review::review(&args(
+        vec![episodes.join("pick_cube_0003.mcap"), rollouts.clone()],
+        out.clone(),
+    ))
+    .unwrap();
+    let saved: Vec<PathBuf> = reviewed.iter().map(|r| r.rrd.clone().unwrap()).collect();
+    assert_eq!(
+        saved,
+        [
+            out.join("episodes-pick_cube_0003.rrd"),
+            out.join("rollouts-pick_cube_0003.rrd")
+        ]
+    );
+    assert!(saved.iter().all(|p| p.exists()));
 }
 
 #[test]
