@@ -12,6 +12,7 @@
 
 mod attention;
 pub mod blueprint;
+pub mod compare;
 mod episode;
 mod live;
 pub mod paths;
@@ -93,6 +94,14 @@ pub struct ReviewArgs {
     /// prior chose, show without it (`policy/skill/prior/level_N`).
     #[arg(long, value_name = "SKILLS", conflicts_with = "live")]
     pub skills: Option<PathBuf>,
+    /// With `--skills`, instead of reviewing: a contact sheet of where each level-1 skill code
+    /// starts across the episodes (one row per code, the front camera at each start, episodes
+    /// taking turns), written as this PNG, and its legend printed.
+    #[arg(long, value_name = "SHEET.png", requires = "skills")]
+    pub compare: Option<PathBuf>,
+    /// `--compare`: thumbnails per row.
+    #[arg(long, default_value_t = 8, requires = "compare")]
+    pub per_code: usize,
     /// Save to an .rrd file instead of showing (one episode), or into this folder as
     /// `<episode>.rrd` (several episodes).
     #[arg(long, value_name = "OUT.rrd", conflicts_with_all = ["spawn", "connect"])]
@@ -339,6 +348,19 @@ pub fn run_labelled(
             "--skills {}: the skill labels are made by the `fiveshot` binary (fiveshot review --skills)",
             dir.display()
         );
+    }
+    if let Some(out) = &args.compare {
+        let sheet = compare::compare_sheet(skills, args.per_code, args.allow_damaged)?;
+        compare::write_sheet(&sheet, out)?;
+        println!(
+            "{}\n{}: {} x {} px, {} codes",
+            sheet.legend(),
+            out.display(),
+            sheet.width,
+            sheet.height,
+            sheet.rows.len()
+        );
+        return Ok(());
     }
     if let Some(robot) = &args.live {
         let stop = fiveshot_bus::stop_on_signals()?;

@@ -87,6 +87,8 @@ async fn a_session_with_scene_resets_reviews_in_order_on_the_session_timeline() 
         allow_damaged: false,
         duration_s: Some(30.0),
         skills: None,
+        compare: None,
+        per_code: 8,
     };
     let stop = Arc::new(AtomicBool::new(false));
     let review = {

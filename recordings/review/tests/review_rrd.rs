@@ -366,6 +366,8 @@ fn args(inputs: Vec<PathBuf>, save: PathBuf) -> ReviewArgs {
         allow_damaged: false,
         duration_s: None,
         skills: None,
+        compare: None,
+        per_code: 8,
     }
 }
 
