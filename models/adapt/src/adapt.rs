@@ -1187,8 +1187,8 @@ fn train(
     Ok((steps, last))
 }
 
-/// The demonstrations' camera frame size (streamed: the first episode's, read again; a
-/// corpus's episodes share one).
+/// The demonstrations' camera frame size (streamed: the first episode's front camera_info, or
+/// its first frame; a corpus's episodes share one).
 fn frame_size(
     args: &AdaptArgs,
     dataset: Option<&fiveshot_recordings::dataset::Dataset>,
@@ -1206,6 +1206,16 @@ fn frame_size(
             let Some(file) = files.first() else {
                 return Ok((0, 0));
             };
+            // Streamed: the front camera's calibration says its size (written at each START,
+            // near the file's beginning); decoding the whole first episode is the fallback.
+            if let Some(info) =
+                fiveshot_recordings::EpisodeFile::open(file)?
+                    .first::<fiveshot_msgs::sensor_msgs::CameraInfo>("/camera/front/camera_info")?
+                && info.width > 0
+                && info.height > 0
+            {
+                return Ok((info.width, info.height));
+            }
             let ep = fiveshot_recordings::dataset::load_episode(
                 file,
                 0,

@@ -295,6 +295,8 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     );
     SkillEncoder::load(&policy.join("skills"), &Device::Cpu).unwrap();
     let info = PolicyInfo::load(&policy).unwrap();
+    let frame = (info.image_width, info.image_height);
+    assert!(frame.0 > 0 && frame.1 > 0);
     assert_eq!(info.augment_views, 1);
     assert!(info.adapt_wall_s >= info.train_wall_s);
     assert_eq!(info.task_id, "press_green_button");
@@ -332,6 +334,8 @@ fn pretrain_and_adapt_commands_write_loadable_folders() {
     };
     fiveshot_adapt::adapt::run(&multi).unwrap();
     let info = PolicyInfo::load(&multi.out).unwrap();
+    // Streamed, the frame size comes from the first episode's camera_info: the same.
+    assert_eq!((info.image_width, info.image_height), frame);
     let mut tasks = info.task_ids();
     tasks.sort();
     assert_eq!(tasks, ["press_blue_button", "press_green_button"]);
