@@ -11,7 +11,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use fiveshot_bus::{BusArgs, topics};
-use fiveshot_msgs::sensor_msgs::JointState;
+use fiveshot_msgs::fiveshot_msgs::{ActionChunk, Attention, SkillChoice};
+use fiveshot_msgs::sensor_msgs::{Image, JointState};
 use fiveshot_msgs::std_msgs::Header;
 use fiveshot_review::{ReviewArgs, live, paths};
 use fiveshot_robot::JOINT_NAMES;
@@ -71,6 +72,13 @@ async fn a_session_with_scene_resets_reviews_in_order_on_the_session_timeline() 
         .await
         .unwrap();
     let joints = bus.publisher(&topics::joint_states()).await.unwrap();
+    let front = bus
+        .publisher(&topics::image(topics::Camera::Front))
+        .await
+        .unwrap();
+    let chunks = bus.publisher(&topics::action_chunk()).await.unwrap();
+    let skills = bus.publisher(&topics::skill_choice()).await.unwrap();
+    let attention = bus.publisher(&topics::attention()).await.unwrap();
     let dir = tempfile::tempdir().unwrap();
     let rrd = dir.path().join("session.rrd");
     let args = ReviewArgs {
@@ -102,19 +110,60 @@ async fn a_session_with_scene_resets_reviews_in_order_on_the_session_timeline() 
             .unwrap(),
         "the live review did not subscribe"
     );
-    // Three episodes of 0.6 s each, the clock restarting at 0 for each (as after sim/reset).
+    // Three episodes of 0.6 s each, the clock restarting at 0 for each (as after sim/reset),
+    // with what a running policy publishes every 100 ms: a chunk, its skill and where it
+    // looked (the live review shows them as an episode's review does).
     let mut interval = tokio::time::interval(Duration::from_millis(10));
     for _episode in 0..3 {
         for i in 0..60 {
             interval.tick().await;
+            let stamp = i * 10 * MS;
             let msg = JointState {
-                header: Header::new(i * 10 * MS, "base_link"),
+                header: Header::new(stamp, "base_link"),
                 name: JOINT_NAMES.iter().map(|n| (*n).to_owned()).collect(),
                 position: vec![i as f64 * 1e-3; 6],
                 velocity: vec![0.0; 6],
                 effort: vec![0.0; 6],
             };
             joints.put(&msg).await.unwrap();
+            if i % 10 == 5 {
+                let header = Header::new(stamp, "tcp");
+                front
+                    .put(&Image::rgb8(header.clone(), 16, 12, vec![90; 16 * 12 * 3]))
+                    .await
+                    .unwrap();
+                chunks
+                    .put(&ActionChunk {
+                        header: header.clone(),
+                        dt_s: 0.1,
+                        horizon: 1,
+                        action_dim: 3,
+                        action_names: vec!["dx".into(), "dy".into(), "dz".into()],
+                        actions: vec![0.01, 0.0, 0.0],
+                        skill_codes: vec![3, 1],
+                    })
+                    .await
+                    .unwrap();
+                skills
+                    .put(&SkillChoice {
+                        header: header.clone(),
+                        codes: vec![3, 1],
+                        probabilities: vec![0.8, 0.6],
+                    })
+                    .await
+                    .unwrap();
+                attention
+                    .put(&Attention {
+                        header,
+                        cameras: vec!["front".into(), "wrist".into()],
+                        queries: 1,
+                        rows: 1,
+                        cols: 2,
+                        weights: vec![0.7, 0.1, 0.1, 0.1],
+                    })
+                    .await
+                    .unwrap();
+            }
         }
     }
     tokio::time::sleep(Duration::from_millis(300)).await;
@@ -125,6 +174,12 @@ async fn a_session_with_scene_resets_reviews_in_order_on_the_session_timeline() 
         .unwrap();
     assert_eq!(logged.segments, 2, "two restarts of the clock");
     assert!(logged.joint_states >= 170, "{logged:?}");
+    // The policy's side, live: 18 steps published (events may drop under load, most arrive).
+    assert!(logged.predicted_paths >= 12, "{logged:?}");
+    assert!(logged.skill_choices >= 12, "{logged:?}");
+    // Overlays on the front camera, whose size the first frame gave (no wrist frames: none).
+    assert!(logged.attention_overlays >= 12, "{logged:?}");
+    assert_eq!(logged.camera_sizes.get("front"), Some(&(16, 12)));
 
     let rows = rows(&rrd, &paths::joint_position(JOINT_NAMES[0]));
     assert!(rows.len() >= 170, "{}", rows.len());
