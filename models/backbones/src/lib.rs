@@ -131,18 +131,21 @@ impl FromStr for BackboneKind {
 }
 
 /// The models directory: `$FIVESHOT_MODELS_DIR` if set, else `.deps/models` (where `.ci/setup`
-/// puts the embedded weights) in the working directory if there is one, else in the checkout
-/// the binary was built from.
+/// puts the embedded weights) in the working directory or the nearest folder above it that has
+/// one (a test runs in its crate's folder of the checkout), else in the checkout the binary was
+/// built from. The compile-time checkout comes last: a build reused from another clone of the
+/// same workspace (cargo keys path crates by their place in the workspace) would point there.
 pub fn models_dir() -> PathBuf {
     match std::env::var_os(MODELS_DIR_ENV) {
         Some(dir) if !dir.is_empty() => PathBuf::from(dir),
         _ => {
-            let here = Path::new(".deps/models");
-            if here.is_dir() {
-                here.to_path_buf()
-            } else {
-                Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.deps/models")
-            }
+            let found = std::env::current_dir().ok().and_then(|cwd| {
+                cwd.ancestors()
+                    .map(|d| d.join(".deps/models"))
+                    .find(|d| d.is_dir())
+            });
+            found
+                .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.deps/models"))
         }
     }
 }
