@@ -87,17 +87,26 @@ pub fn state_names() -> Vec<String> {
         .collect()
 }
 
-/// Writes `args.episodes` as a LeRobot v3.0 dataset in `args.out`.
+/// Writes `args.episodes` as a LeRobot v3.0 dataset in `args.out`. On an error the folder's
+/// partial contents are removed (it was new or empty); the episodes are only read.
 pub fn export(args: &ExportArgs) -> anyhow::Result<Exported> {
     if args.fps == 0 {
         bail!("--fps 0: a positive rate in Hz");
     }
-    let fps = f64::from(args.fps);
     let files = Dataset::files(&args.episodes)?;
     if files.is_empty() {
         bail!("no episode files in {:?}", args.episodes);
     }
     prepare_out(&args.out)?;
+    let done = write_all(args, &files);
+    if done.is_err() {
+        let _ = std::fs::remove_dir_all(&args.out);
+    }
+    done
+}
+
+fn write_all(args: &ExportArgs, files: &[PathBuf]) -> anyhow::Result<Exported> {
+    let fps = f64::from(args.fps);
     let cfg = DatasetConfig {
         rate_hz: fps,
         horizon: 1,

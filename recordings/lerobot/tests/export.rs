@@ -304,4 +304,9 @@ fn bad_input_is_refused_naming_it_and_writes_nothing_into_a_used_folder() {
         "{err}"
     );
     assert!(err.contains("without a front frame"), "{err}");
+    // Nothing half-written is left: the good episode before it had started the videos.
+    let mut a = args(dir.path().join("out-partial"));
+    a.episodes = vec![episode.clone(), dir.path().join("stack_0003.mcap")];
+    assert!(export(&a).is_err());
+    assert!(!dir.path().join("out-partial").exists());
 }
