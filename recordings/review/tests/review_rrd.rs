@@ -97,9 +97,8 @@ fn attention(stamp: i64) -> Attention {
     }
 }
 
-/// The overlays logged on `entity`, decoded: (width, height, alpha at the bottom-right and at
-/// the top-left pixel).
-fn overlays(path: &Path, entity: &str) -> Vec<(u32, u32, u8, u8)> {
+/// The recording's chunks of `entity` (temporal and static), in the order logged.
+fn entity_chunks(path: &Path, entity: &str) -> Vec<Chunk> {
     let file = std::fs::File::open(path).unwrap();
     let mut out = Vec::new();
     for msg in DecoderApp::decode_lazy(BufReader::new(file)) {
@@ -110,9 +109,18 @@ fn overlays(path: &Path, entity: &str) -> Vec<(u32, u32, u8, u8)> {
             continue;
         }
         let chunk = Chunk::from_arrow_msg(&arrow).unwrap();
-        if chunk.entity_path().to_string() != format!("/{entity}") {
-            continue;
+        if chunk.entity_path().to_string() == format!("/{entity}") {
+            out.push(chunk);
         }
+    }
+    out
+}
+
+/// The overlays logged on `entity`, decoded: (width, height, alpha at the bottom-right and at
+/// the top-left pixel).
+fn overlays(path: &Path, entity: &str) -> Vec<(u32, u32, u8, u8)> {
+    let mut out = Vec::new();
+    for chunk in entity_chunks(path, entity) {
         for row in chunk.iter_component::<rerun::components::Blob>(
             rerun::EncodedImage::descriptor_blob().component,
         ) {
@@ -326,19 +334,8 @@ fn read_rrd(path: &Path) -> (BTreeMap<String, Entity>, usize) {
 
 /// Every line strip logged on `entity` in the .rrd, in the order logged.
 fn strips(path: &Path, entity: &str) -> Vec<Vec<[f32; 3]>> {
-    let file = std::fs::File::open(path).unwrap();
     let mut out = Vec::new();
-    for msg in DecoderApp::decode_lazy(BufReader::new(file)) {
-        let LogMsg::ArrowMsg(store, arrow) = msg.unwrap() else {
-            continue;
-        };
-        if store.kind() != rerun::StoreKind::Recording {
-            continue;
-        }
-        let chunk = Chunk::from_arrow_msg(&arrow).unwrap();
-        if chunk.entity_path().to_string() != format!("/{entity}") {
-            continue;
-        }
+    for chunk in entity_chunks(path, entity) {
         for row in chunk.iter_component::<rerun::components::LineStrip3D>(
             rerun::LineStrips3D::descriptor_strips().component,
         ) {
