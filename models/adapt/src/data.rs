@@ -416,8 +416,19 @@ impl<'a> Stage2Sampler<'a> {
 /// cameras, as in pretraining) and one instruction embedding `[text_dim]`:
 /// `[n, queries, width]`. Training and execution both call this.
 pub fn task_tokens(encoder: &SkillEncoder, vision: &Tensor, text: &Tensor) -> Result<Tensor> {
+    Ok(task_tokens_and_attention(encoder, vision, text)?.0)
+}
+
+/// [`task_tokens`] and the attention that made them: `[n, queries, 2 * tokens]`, each
+/// query's softmax over both cameras' tokens (front first). Execution publishes it and
+/// `fiveshot review --skills` draws it.
+pub fn task_tokens_and_attention(
+    encoder: &SkillEncoder,
+    vision: &Tensor,
+    text: &Tensor,
+) -> Result<(Tensor, Tensor)> {
     let (n, cams, t, d) = vision.dims4()?;
-    let mut out = Vec::new();
+    let (mut fused, mut attention) = (Vec::new(), Vec::new());
     for start in (0..n).step_by(256) {
         let len = (n - start).min(256);
         let frames = vision
@@ -425,10 +436,11 @@ pub fn task_tokens(encoder: &SkillEncoder, vision: &Tensor, text: &Tensor) -> Re
             .reshape((len, cams * t, d))?
             .to_dtype(candle_core::DType::F32)?;
         let text = text.unsqueeze(0)?.broadcast_as((len, text.dim(0)?))?;
-        let (fused, _) = encoder
+        let (f, a) = encoder
             .task_encoder()
             .forward(&frames, &text.contiguous()?)?;
-        out.push(fused);
+        fused.push(f);
+        attention.push(a);
     }
-    Tensor::cat(&out, 0)
+    Ok((Tensor::cat(&fused, 0)?, Tensor::cat(&attention, 0)?))
 }

@@ -394,43 +394,27 @@ pub fn episode_skills(
     Ok(EpisodeSkills { labels, attention })
 }
 
-/// The task-aware encoder's attention at every sample of `e`.
+/// The task-aware encoder's attention at every sample of `e` (empty when its tokens are not
+/// a square grid per camera).
 fn episode_attention(
     encoder: &SkillEncoder,
     e: &crate::features::EpisodeFeatures,
     text: &std::collections::HashMap<String, Vec<f32>>,
     stamps: &[i64],
 ) -> anyhow::Result<Vec<Attention>> {
-    let (samples, _, tokens, _) = e.vision.dims4()?;
-    let side = (tokens as f64).sqrt().round() as usize;
-    if side * side != tokens {
-        return Ok(Vec::new());
-    }
     let sentence = text
         .get(&e.instruction)
         .with_context(|| format!("no embedding for {:?}", e.instruction))?;
-    let device = e.vision.device();
-    let mut out = Vec::with_capacity(samples);
-    // In batches: the encoder is small, the samples are a few hundred.
-    for start in (0..samples).step_by(64) {
-        let n = (samples - start).min(64);
-        let vision = e
-            .vision
-            .narrow(0, start, n)?
-            .flatten(1, 2)?
-            .to_dtype(DType::F32)?;
-        let text = Tensor::new(sentence.as_slice(), device)?
-            .unsqueeze(0)?
-            .repeat((n, 1))?;
-        let (_, attn) = encoder.task_encoder().forward(&vision, &text)?;
-        let attn: Vec<Vec<Vec<f32>>> = attn.to_dtype(DType::F32)?.to_vec3()?;
-        for (i, per_query) in attn.iter().enumerate() {
-            let stamp = stamps.get(start + i).copied().unwrap_or_default();
-            out.push(crate::runtime::attention_message(
-                fiveshot_msgs::std_msgs::Header::new(stamp, "tcp"),
-                per_query,
-                side,
-            )?);
+    let text = Tensor::new(sentence.as_slice(), e.vision.device())?;
+    let (_, attn) = crate::data::task_tokens_and_attention(encoder, &e.vision, &text)?;
+    let attn: Vec<Vec<Vec<f32>>> = attn.to_dtype(DType::F32)?.to_vec3()?;
+    let tokens = e.vision.dim(2)?;
+    let mut out = Vec::with_capacity(attn.len());
+    for (per_query, stamp) in attn.iter().zip(stamps) {
+        let header = fiveshot_msgs::std_msgs::Header::new(*stamp, "tcp");
+        match crate::runtime::attention_message(header, per_query, tokens)? {
+            Some(a) => out.push(a),
+            None => return Ok(Vec::new()),
         }
     }
     Ok(out)

@@ -48,13 +48,18 @@ pub struct LiveObservation<'a> {
 pub const CAMERA_NAMES: [&str; 2] = ["front", "wrist"];
 
 /// An [`Attention`] message from the task-aware encoder's map of one observation:
-/// `per_query[q]` holds query `q`'s weights over every camera's `side x side` tokens, cameras
-/// in [`CAMERA_NAMES`] order.
+/// `per_query[q]` holds query `q`'s weights over every camera's `tokens_per_camera` tokens,
+/// cameras in [`CAMERA_NAMES`] order. `None` when a camera's tokens are not a square grid
+/// (CLIP's class token), which no image overlay can show.
 pub fn attention_message(
     header: Header,
     per_query: &[Vec<f32>],
-    side: usize,
-) -> anyhow::Result<Attention> {
+    tokens_per_camera: usize,
+) -> anyhow::Result<Option<Attention>> {
+    let side = (tokens_per_camera as f64).sqrt().round() as usize;
+    if side * side != tokens_per_camera {
+        return Ok(None);
+    }
     let cells = side * side;
     let total = per_query.first().map_or(0, Vec::len);
     if cells == 0
@@ -82,14 +87,14 @@ pub fn attention_message(
                 .flat_map(move |q| q[c * cells..(c + 1) * cells].iter().copied())
         })
         .collect();
-    Ok(Attention {
+    Ok(Some(Attention {
         header,
         cameras,
         queries: per_query.len() as u32,
         rows: side as u32,
         cols: side as u32,
         weights,
-    })
+    }))
 }
 
 /// The skill a prior chose for one observation.
@@ -263,27 +268,18 @@ impl PolicyRunner {
             &self.device,
             self.camera_threads,
         )?;
-        // The task tokens (the same computation as `data::task_tokens` in training), and where
-        // the instruction's queries looked.
+        // The task tokens, as training computes them, and where the instruction's queries
+        // looked.
         let (task, attention) = match &self.task_encoder {
             Some(enc) => {
-                let (cams, t, d) = tokens.dims3()?;
-                let frames = tokens.reshape((1, cams * t, d))?.to_dtype(DType::F32)?;
-                let (fused, attn) = enc
-                    .task_encoder()
-                    .forward(&frames, &self.text.reshape((1, ()))?.contiguous()?)?;
-                let side = (t as f64).sqrt().round() as usize;
-                let attention = if side * side == t {
-                    let per_query: Vec<Vec<f32>> =
-                        attn.squeeze(0)?.to_dtype(DType::F32)?.to_vec2()?;
-                    Some(attention_message(
-                        Header::at_secs(stamp_s, "tcp"),
-                        &per_query,
-                        side,
-                    )?)
-                } else {
-                    None
-                };
+                let (fused, attn) = crate::data::task_tokens_and_attention(
+                    enc,
+                    &tokens.unsqueeze(0)?,
+                    &self.text.squeeze(0)?,
+                )?;
+                let per_query: Vec<Vec<f32>> = attn.squeeze(0)?.to_dtype(DType::F32)?.to_vec2()?;
+                let attention =
+                    attention_message(Header::at_secs(stamp_s, "tcp"), &per_query, tokens.dim(1)?)?;
                 (Some(fused.squeeze(0)?), attention)
             }
             None => (None, None),
