@@ -230,18 +230,19 @@ struct State {
     last_animated_ns: Option<i64>,
     tcp_path: Vec<[f32; 3]>,
     tcp_targets: Vec<[f32; 3]>,
-    /// The measured TCP of the latest joint states (every one, not only the animated ones),
-    /// with their stamps: where each action chunk's predicted path starts.
-    recent_tcp: VecDeque<(i64, [f64; 3])>,
+    /// The arm joints of the latest joint states (every one, not only the animated ones),
+    /// with their stamps: each action chunk's predicted path starts at the TCP of one of them
+    /// (forward kinematics only for those, at the policy's rate).
+    recent_joints: VecDeque<(i64, [f64; 6])>,
     last_status: Option<(String, String, bool)>,
     /// Live review: when it started (the session timeline's origin), the scene segment, and
     /// the latest joint-state stamp (a drop of more than [`CLOCK_RESTART_NS`] is a reset).
     session: Option<Session>,
 }
 
-/// How many recent measured TCP positions [`State`] keeps for the predicted paths (a
-/// second of a 500 Hz joint stream).
-const RECENT_TCP: usize = 512;
+/// How many recent joint states [`State`] keeps for the predicted paths (a second of a
+/// 500 Hz joint stream).
+const RECENT_JOINTS: usize = 512;
 
 /// A chunk's predicted path starts at the joint state it was predicted from; one older than
 /// this (a gap in the stream) starts none.
@@ -319,7 +320,7 @@ impl State {
             last_animated_ns: None,
             tcp_path: Vec::new(),
             tcp_targets: Vec::new(),
-            recent_tcp: VecDeque::with_capacity(RECENT_TCP),
+            recent_joints: VecDeque::with_capacity(RECENT_JOINTS),
             last_status: None,
             session: None,
         }
@@ -361,7 +362,7 @@ impl State {
             s.segment += 1;
             self.tcp_path.clear();
             self.tcp_targets.clear();
-            self.recent_tcp.clear();
+            self.recent_joints.clear();
             self.last_animated_ns = None;
         }
         restarted
@@ -476,7 +477,7 @@ impl State {
                         logged.prior_skills += 1;
                     }
                     if let Some(path) = self
-                        .tcp_at(stamp_ns)
+                        .tcp_at(model, stamp_ns)
                         .and_then(|o| predicted_path(o, &chunk))
                     {
                         rec.log(
@@ -603,13 +604,12 @@ impl State {
                 rec.log(paths::joint_velocity(name), &rerun::Scalars::single(*v))?;
             }
         }
-        // The TCP from the arm joints, in driver order, with fiveshot-robot's kinematics.
-        let tcp = arm_positions(js).map(|q| model.robot.fk_tcp(&q).translation.vector);
-        if let Some(tcp) = tcp {
-            if self.recent_tcp.len() == RECENT_TCP {
-                self.recent_tcp.pop_front();
+        let q = arm_positions(js);
+        if let Some(q) = q {
+            if self.recent_joints.len() == RECENT_JOINTS {
+                self.recent_joints.pop_front();
             }
-            self.recent_tcp.push_back((stamp_ns, [tcp.x, tcp.y, tcp.z]));
+            self.recent_joints.push_back((stamp_ns, q));
         }
         let due = self
             .last_animated_ns
@@ -626,9 +626,11 @@ impl State {
                 rec.log(paths::joint_transform(name), &t)?;
             }
         }
-        let Some(tcp) = tcp else {
+        // The TCP from the arm joints, in driver order, with fiveshot-robot's kinematics.
+        let Some(q) = q else {
             return Ok(());
         };
+        let tcp = model.robot.fk_tcp(&q).translation.vector;
         let p = [tcp.x as f32, tcp.y as f32, tcp.z as f32];
         for (axis, value) in ["x", "y", "z"].iter().zip([tcp.x, tcp.y, tcp.z]) {
             rec.log(paths::tcp_axis(axis), &rerun::Scalars::single(value))?;
@@ -646,13 +648,16 @@ impl State {
     /// The measured TCP a chunk stamped `stamp_ns` was predicted from: the latest joint state
     /// at or before the stamp (the policy's observation), if one is at most
     /// [`PREDICTION_ORIGIN_MAX_AGE_NS`] older.
-    fn tcp_at(&self, stamp_ns: i64) -> Option<[f64; 3]> {
-        self.recent_tcp
+    fn tcp_at(&self, model: &Model, stamp_ns: i64) -> Option<[f64; 3]> {
+        self.recent_joints
             .iter()
             .rev()
             .find(|(t, _)| *t <= stamp_ns)
             .filter(|(t, _)| stamp_ns - t <= PREDICTION_ORIGIN_MAX_AGE_NS)
-            .map(|(_, p)| *p)
+            .map(|(_, q)| {
+                let p = model.robot.fk_tcp(q).translation.vector;
+                [p.x, p.y, p.z]
+            })
     }
 
     fn log_target(
