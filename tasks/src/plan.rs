@@ -354,6 +354,18 @@ impl CoveragePanel {
     }
 }
 
+/// The cell size a [`CoverageMap`] of `task` is drawn at: about 40 cells across its widest
+/// placement range (1.25 mm on the paper tier's 5 cm, 4 mm on the wide tier's 16-17 cm), at
+/// most 5 mm.
+pub fn coverage_cell_m(task: &Task) -> f64 {
+    let extent = task
+        .placements()
+        .iter()
+        .map(|p| (p.x_m[1] - p.x_m[0]).max(p.y_m[1] - p.y_m[0]))
+        .fold(0.0, f64::max);
+    (extent / 40.0).clamp(0.001, 0.005)
+}
+
 /// The [`CoverageMap`] of `demos` at `radius_m`, in cells of about `cell_m`.
 pub fn coverage_map(
     task: &Task,

@@ -441,14 +441,7 @@ fn episodes_coverage(
                 .iter()
                 .map(|&s| task.layout(s))
                 .collect::<Result<Vec<_>, _>>()?;
-            // About 40 cells across the widest range (1.25 mm on the paper tier's 5 cm, 4 mm on
-            // the wide tier's 16-17 cm), at most 5 mm.
-            let extent = task
-                .placements()
-                .iter()
-                .map(|p| (p.x_m[1] - p.x_m[0]).max(p.y_m[1] - p.y_m[0]))
-                .fold(0.0, f64::max);
-            let cell_m = (extent / 40.0).clamp(0.001, 0.005);
+            let cell_m = fiveshot_tasks::plan::coverage_cell_m(&task);
             let map = fiveshot_tasks::plan::coverage_map(&task, &demos, 0.04, cell_m)?;
             std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
             let path = out.join(format!("coverage-{task_id}-{tier}.png"));
