@@ -4,8 +4,9 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic
 
+mod common;
+
 use std::collections::BTreeMap;
-use std::io::BufReader;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
@@ -16,24 +17,14 @@ use fiveshot_msgs::sensor_msgs::{Image, JointState};
 use fiveshot_msgs::std_msgs::Header;
 use fiveshot_review::{ReviewArgs, live, paths};
 use fiveshot_robot::JOINT_NAMES;
-use rerun::external::re_log_encoding::DecoderApp;
-use rerun::log::{Chunk, LogMsg};
 
 const MS: i64 = 1_000_000;
 
 /// Every (session time, segment, capture time) row logged on `entity`, sorted by session time.
 fn rows(rrd: &std::path::Path, entity: &str) -> Vec<(i64, i64, i64)> {
-    let file = std::fs::File::open(rrd).unwrap();
     let mut out = Vec::new();
-    for msg in DecoderApp::decode_lazy(BufReader::new(file)) {
-        let LogMsg::ArrowMsg(store, arrow) = msg.unwrap() else {
-            continue;
-        };
-        if store.kind() != rerun::StoreKind::Recording {
-            continue;
-        }
-        let chunk = Chunk::from_arrow_msg(&arrow).unwrap();
-        if chunk.entity_path().to_string() != format!("/{entity}") || chunk.is_static() {
+    for chunk in common::entity_chunks(rrd, entity) {
+        if chunk.is_static() {
             continue;
         }
         let timelines: BTreeMap<String, Vec<i64>> = chunk

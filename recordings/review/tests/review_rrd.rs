@@ -3,10 +3,13 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests may panic
 
+mod common;
+
 use std::collections::{BTreeMap, BTreeSet};
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
+use common::entity_chunks;
 use fiveshot_msgs::fiveshot_msgs::{
     ActionChunk, Attention, EpisodeEvent, GripperState, SafetyEvent, SkillChoice, Target,
 };
@@ -95,25 +98,6 @@ fn attention(stamp: i64) -> Attention {
         cols: 2,
         weights: vec![0.05, 0.05, 0.05, 0.45, 0.1, 0.1, 0.1, 0.1],
     }
-}
-
-/// The recording's chunks of `entity` (temporal and static), in the order logged.
-fn entity_chunks(path: &Path, entity: &str) -> Vec<Chunk> {
-    let file = std::fs::File::open(path).unwrap();
-    let mut out = Vec::new();
-    for msg in DecoderApp::decode_lazy(BufReader::new(file)) {
-        let LogMsg::ArrowMsg(store, arrow) = msg.unwrap() else {
-            continue;
-        };
-        if store.kind() != rerun::StoreKind::Recording {
-            continue;
-        }
-        let chunk = Chunk::from_arrow_msg(&arrow).unwrap();
-        if chunk.entity_path().to_string() == format!("/{entity}") {
-            out.push(chunk);
-        }
-    }
-    out
 }
 
 /// The overlays logged on `entity`, decoded: (width, height, alpha at the bottom-right and at
