@@ -57,10 +57,40 @@ pub const OFFERED_QOS_RELIABLE: &str = "- history: 3
     nsec: 4294967295
   avoid_ros_namespace_conventions: false";
 
+/// The ROS `camera_calibration` YAML for `info` (what camera_info_manager reads).
+pub fn calibration_yaml(camera: &str, info: &fiveshot_msgs::sensor_msgs::CameraInfo) -> String {
+    let list = |v: &[f64]| {
+        v.iter()
+            .map(|x| format!("{x}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    format!(
+        "image_width: {}\nimage_height: {}\ncamera_name: {camera}\nframe_id: {}\n\
+camera_matrix:\n  rows: 3\n  cols: 3\n  data: [{}]\n\
+distortion_model: {}\ndistortion_coefficients:\n  rows: 1\n  cols: {}\n  data: [{}]\n\
+rectification_matrix:\n  rows: 3\n  cols: 3\n  data: [{}]\n\
+projection_matrix:\n  rows: 3\n  cols: 4\n  data: [{}]\n",
+        info.width,
+        info.height,
+        info.header.frame_id,
+        list(&info.k),
+        info.distortion_model,
+        info.d.len(),
+        list(&info.d),
+        list(&info.r),
+        list(&info.p),
+    )
+}
+
 /// The MCAP topic of a bus key suffix: ROS 2 style with a leading slash (`/joint_states`).
 pub fn mcap_topic(suffix: &str) -> String {
     format!("/{suffix}")
 }
+
+/// The MCAP topic of the episode events (the bus key `episode/events`; the recorder's tests
+/// check the two agree): verification reads the episode's span from it.
+pub const EPISODE_EVENTS_TOPIC: &str = "/episode/events";
 
 /// How an episode ended.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]

@@ -1,5 +1,6 @@
 //! fiveshot episodes: one crash-safe MCAP file per demonstration, the tools around them, and the
-//! dataset reader that turns them into training samples.
+//! dataset reader that turns them into training samples. No bus and no async runtime: the
+//! recorder process that writes episodes from the bus is `fiveshot-recorder`.
 //!
 //! - [`EpisodeWriter`] writes one episode in the ROS 2 MCAP profile (`cdr` messages, `ros2msg`
 //!   schemas, zstd chunks flushed at a bounded interval) as `NAME.mcap.part` and renames it to
@@ -7,8 +8,6 @@
 //!   [`SyncReport`], and the URDF and camera calibration as attachments.
 //! - [`EpisodeFile`] reads what a file says about itself (summary, metadata) without reading
 //!   the data; [`verify`] checks everything; [`recover`] rebuilds an interrupted file.
-//! - [`record`] is `fiveshot record`: it subscribes to one robot's topics on the bus and
-//!   starts and stops episodes on `episode/events` (and terminal keys).
 //! - [`dataset`] aligns episodes into fixed-rate samples (images, proprioception, action chunk).
 //! - [`episodes`] is `fiveshot episodes list|info|verify|recover`.
 //!
@@ -20,7 +19,6 @@ mod error;
 pub mod format;
 pub mod images;
 mod read;
-mod recorder;
 mod recover;
 pub mod sync;
 mod writer;
@@ -35,7 +33,6 @@ pub use images::ImageFormat;
 pub use read::{
     AttachmentInfo, ChannelInfo, EpisodeFile, Verification, episode_paths, read_messages, verify,
 };
-pub use recorder::{RecordArgs, RecordSummary, record, record_with_stop};
 pub use recover::{Recovered, default_output, recover};
 pub use sync::{LeftOut, LeftOutReason, SyncConfig, SyncReport, SyncTracker};
 pub use writer::{Attachment, EpisodeWriter, FinishedEpisode, WriterOptions};

@@ -604,7 +604,7 @@ fn verify_all(path: &Path) -> Pass {
             .into_iter()
             .map(|d| (d.name, d))
             .collect();
-    let events_topic = format::mcap_topic(fiveshot_bus::topics::episode_events().suffix());
+    let events_topic = format::EPISODE_EVENTS_TOPIC;
     let mut times = TopicTimes::default();
     let result = scan(&mut file, options, |r| {
         match r {
@@ -671,7 +671,7 @@ fn verify_all(path: &Path) -> Pass {
         v.problems
             .push(RecordingError::from_mcap(path, &e).to_string());
     }
-    for p in times.problems(&events_topic) {
+    for p in times.problems(events_topic) {
         v.problems.push(format!("{}: {p}", path.display()));
     }
     for (topic, (n, first)) in decode_errors {
@@ -821,11 +821,11 @@ fn check_channel(
 
 type Check = fn(&[u8]) -> Result<(), fiveshot_msgs::DecodeError>;
 
-/// Decoders by ROS 2 type name, from the bus key table.
+/// Decoders by ROS 2 type name: every message type fiveshot knows.
 fn decoders() -> HashMap<&'static str, Check> {
-    fiveshot_bus::topics::table()
+    fiveshot_msgs::all_definitions()
         .into_iter()
-        .map(|row| (row.type_name, row.check))
+        .map(|def| (def.name, def.check))
         .collect()
 }
 

@@ -79,7 +79,7 @@ impl Attachment {
         Self {
             name: format::calibration_attachment(camera),
             media_type: "application/yaml".into(),
-            data: crate::recorder::calibration_yaml(camera, info).into_bytes(),
+            data: format::calibration_yaml(camera, info).into_bytes(),
         }
     }
 }

@@ -1,13 +1,9 @@
-//! `fiveshot tasks list|show` and `fiveshot expert`.
+//! `fiveshot tasks list|show|plan`.
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
-use std::sync::atomic::AtomicBool;
-
-use fiveshot_bus::BusArgs;
 
 use crate::Registry;
-use crate::device::{BusEpisode, DeviceError, DeviceOptions, run_expert_on_bus};
 use crate::scene::ObjectKind;
 use crate::spec::{ExpertSpec, Predicate, Split, Task, TaskError, Tier};
 
@@ -364,88 +360,4 @@ pub fn run_tasks(args: &TasksArgs, command: &TasksCommand) -> Result<(), TaskErr
         }
     }
     Ok(())
-}
-
-/// Flags of `fiveshot expert`.
-#[derive(Clone, Debug, clap::Args)]
-pub struct ExpertArgs {
-    /// Task id (`fiveshot tasks list`).
-    #[arg(long)]
-    pub task: String,
-    /// Scene and style seed of the first episode.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Episodes to run, with seeds seed, seed+1, ...
-    #[arg(long, default_value_t = 1)]
-    pub episodes: u64,
-    /// Drive the scene as it is instead of resetting the simulator to the task and seed.
-    #[arg(long)]
-    pub no_reset: bool,
-    #[command(flatten)]
-    pub tasks: TasksArgs,
-}
-
-/// Why `fiveshot expert` failed.
-#[derive(Debug, thiserror::Error)]
-pub enum ExpertCliError {
-    #[error(transparent)]
-    Task(#[from] TaskError),
-    #[error(transparent)]
-    Device(#[from] DeviceError),
-    #[error(transparent)]
-    Bus(#[from] fiveshot_bus::BusError),
-    #[error("{0}")]
-    Usage(String),
-}
-
-/// Runs the expert on the bus for `args.episodes` episodes; prints one line per episode.
-pub async fn run_expert(
-    bus_args: &BusArgs,
-    args: &ExpertArgs,
-    stop: &AtomicBool,
-) -> Result<Vec<BusEpisode>, ExpertCliError> {
-    let registry = args.tasks.registry()?;
-    let task = registry.task(&args.task)?;
-    let bus = bus_args.open().await?;
-    let mut episodes = Vec::new();
-    let seeds =
-        crate::seed_range(args.seed, args.episodes, "--seed").map_err(ExpertCliError::Usage)?;
-    for seed in seeds {
-        let episode = run_expert_on_bus(
-            &bus,
-            task,
-            seed,
-            DeviceOptions {
-                reset: !args.no_reset,
-                stop_at_success: false,
-            },
-            stop,
-        )
-        .await?;
-        println!(
-            "{} seed {}: {} in {:.1} s ({} targets){}",
-            episode.task_id,
-            episode.seed,
-            if episode.success { "success" } else { "FAILED" },
-            episode.duration_s,
-            episode.targets_sent,
-            if episode.success {
-                String::new()
-            } else {
-                format!(
-                    ": {}",
-                    episode
-                        .expert_failure
-                        .clone()
-                        .unwrap_or_else(|| episode.verdicts.join("; "))
-                )
-            }
-        );
-        episodes.push(episode);
-        if stop.load(std::sync::atomic::Ordering::Relaxed) {
-            break;
-        }
-    }
-    let _ = bus.close().await;
-    Ok(episodes)
 }

@@ -7,7 +7,6 @@
 //! folder of task files loads the same way ([`Registry::load_dir`]).
 
 pub mod cli;
-mod device;
 mod expert;
 pub mod plan;
 mod scene;
@@ -16,7 +15,6 @@ mod success;
 
 use std::path::Path;
 
-pub use device::{BusEpisode, DeviceError, DeviceOptions, reset_scene, run_expert_on_bus};
 pub use expert::{EXPERT_RATE_HZ, Expert, ExpertCommand, Observation, Step, Style, down_rotation};
 pub use scene::{
     BOWL_WALL_M, BUTTON_CAP_M, BUTTON_HOUSING_M, ObjectKind, ObjectSpec, ObjectState, ResetReply,

@@ -63,7 +63,7 @@ enum Command {
         #[command(flatten)]
         bus: BusArgs,
         #[command(flatten)]
-        expert: fiveshot_tasks::cli::ExpertArgs,
+        expert: fiveshot_expert::ExpertArgs,
     },
     /// Drive the arm from a keyboard, gamepad, SpaceMouse or the task's expert, with recording
     /// controls (episode events for `fiveshot record`) and a status line.
@@ -74,7 +74,7 @@ enum Command {
         teleop: fiveshot_teleop::TeleopArgs,
     },
     /// Record episodes: one MCAP file per demonstration, started and stopped by episode events.
-    Record(fiveshot_recordings::RecordArgs),
+    Record(fiveshot_recorder::RecordArgs),
     /// Generate a Stage I pretraining corpus: the task family's experts on the simulated UR3,
     /// headless and faster than real time, recorded as ordinary episodes.
     Corpus(fiveshot_corpus::CorpusArgs),
@@ -256,8 +256,7 @@ fn main() -> Result<()> {
         Command::Expert { bus, expert } => {
             let stop = fiveshot_bus::stop_on_signals()?;
             let runtime = tokio::runtime::Runtime::new()?;
-            let episodes =
-                runtime.block_on(fiveshot_tasks::cli::run_expert(&bus, &expert, &stop))?;
+            let episodes = runtime.block_on(fiveshot_expert::run_expert(&bus, &expert, &stop))?;
             if episodes.iter().any(|e| !e.success) {
                 std::process::exit(1);
             }
@@ -274,7 +273,7 @@ fn main() -> Result<()> {
             );
             Ok(())
         }
-        Command::Record(args) => fiveshot_recordings::record(&args).map(drop),
+        Command::Record(args) => fiveshot_recorder::record(&args).map(drop),
         Command::Corpus(args) => Ok(fiveshot_corpus::run(&args).map(drop)?),
         Command::Adapt(args) => {
             let summary = fiveshot_adapt::adapt::run(&args)?;

@@ -32,6 +32,9 @@ pub struct MsgDef {
     pub text: &'static str,
     /// Message types this definition refers to.
     pub deps: &'static [&'static MsgDef],
+    /// Decodes a payload as this type, discarding the value: what a reader that knows only
+    /// the type name (an MCAP schema's) needs to check a message.
+    pub check: fn(&[u8]) -> Result<(), DecodeError>,
 }
 
 impl MsgDef {
@@ -97,6 +100,7 @@ macro_rules! ros_message {
             name: $name,
             text: $text,
             deps: &[$(&$dep),*],
+            check: |bytes| $crate::decode::<$ty>(bytes).map(drop),
         };
         impl $crate::Message for $ty {
             const DEF: &'static $crate::MsgDef = &$def;

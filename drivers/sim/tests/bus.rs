@@ -344,11 +344,11 @@ fn the_expert_solves_tasks_through_the_bus() {
             .unwrap();
         let mut episodes = Vec::new();
         for (id, seed) in [("press_red_button", 5), ("bowl_red_block", 2)] {
-            let episode = fiveshot_tasks::run_expert_on_bus(
+            let episode = fiveshot_expert::run_expert_on_bus(
                 &bus,
                 registry.task(id).unwrap(),
                 seed,
-                fiveshot_tasks::DeviceOptions {
+                fiveshot_expert::DeviceOptions {
                     reset: true,
                     stop_at_success: true,
                 },

@@ -7,10 +7,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use fiveshot_bus::{Bus, BusArgs, BusError, Camera, Publisher, topics};
+use fiveshot_expert::{DeviceOptions, run_expert_on_bus};
 use fiveshot_msgs::fiveshot_msgs::{EpisodeEvent, Target};
 use fiveshot_msgs::std_msgs::Header;
 use fiveshot_tasks::cli::TasksArgs;
-use fiveshot_tasks::{DeviceOptions, Registry, Task, run_expert_on_bus};
+use fiveshot_tasks::{Registry, Task};
 
 use crate::gamepad::Gamepad;
 use crate::input::{DeviceError, InputDevice, InputEvent};
@@ -81,7 +82,7 @@ pub enum TeleopError {
     #[error(transparent)]
     Task(#[from] fiveshot_tasks::TaskError),
     #[error(transparent)]
-    Expert(#[from] fiveshot_tasks::DeviceError),
+    Expert(#[from] fiveshot_expert::DeviceError),
     #[error("{0}")]
     Usage(String),
 }
@@ -196,13 +197,13 @@ impl Session<'_> {
 
     /// Resets a simulator to the task and the current seed; a real robot has no `sim/reset` and
     /// is left as it is.
-    async fn reset_scene(&mut self) -> Result<bool, fiveshot_tasks::DeviceError> {
+    async fn reset_scene(&mut self) -> Result<bool, fiveshot_expert::DeviceError> {
         let Some(task) = self.task else {
             return Ok(false);
         };
         let request = fiveshot_tasks::ResetRequest::task(task, self.seed);
         let reply =
-            fiveshot_tasks::reset_scene(self.bus, &request, Duration::from_secs(10)).await?;
+            fiveshot_expert::reset_scene(self.bus, &request, Duration::from_secs(10)).await?;
         self.tier = reply
             .as_ref()
             .and_then(|r| r.tier)

@@ -361,7 +361,7 @@ impl Session<'_> {
         let mut tier = String::new();
         if let Some(task) = self.task {
             let request = fiveshot_tasks::ResetRequest::task(task, seed);
-            match fiveshot_tasks::reset_scene(bus, &request, Duration::from_secs(10)).await? {
+            match fiveshot_expert::reset_scene(bus, &request, Duration::from_secs(10)).await? {
                 Some(reply) => {
                     simulated = true;
                     tier = reply.tier.map(|t| t.to_string()).unwrap_or_default();
@@ -929,19 +929,19 @@ pub fn run_with_keys(
     // A multi-task policy refuses a task it was not trained on before the robot moves.
     let trained = runner.info().conditioning(&task_id, None)?;
     let recorder = args.record.as_ref().map(|dir| {
-        let rec_args = fiveshot_recordings::RecordArgs {
+        let rec_args = fiveshot_recorder::RecordArgs {
             bus: bus_args.clone(),
             out: dir.clone(),
             task: task_id.clone(),
             instruction: trained.instruction.clone(),
             operator: "policy".into(),
             no_keys: true,
-            ..fiveshot_recordings::RecordArgs::default()
+            ..fiveshot_recorder::RecordArgs::default()
         };
         let rec_stop = Arc::new(AtomicBool::new(false));
         let handle = {
             let rec_stop = rec_stop.clone();
-            std::thread::spawn(move || fiveshot_recordings::record_with_stop(&rec_args, &rec_stop))
+            std::thread::spawn(move || fiveshot_recorder::record_with_stop(&rec_args, &rec_stop))
         };
         (handle, rec_stop)
     });

@@ -13,9 +13,8 @@ use fiveshot_bus::{Bus, BusArgs, Camera, Publisher, topics};
 use fiveshot_msgs::fiveshot_msgs::{EpisodeEvent, RobotStatus};
 use fiveshot_msgs::sensor_msgs::{CameraInfo, Image, JointState};
 use fiveshot_msgs::std_msgs::Header;
-use fiveshot_recordings::{
-    EpisodeFile, ImageFormat, Label, RecordArgs, list_table, record_with_stop, verify_dir,
-};
+use fiveshot_recorder::{RecordArgs, RecordSummary, record_with_stop};
+use fiveshot_recordings::{EpisodeFile, ImageFormat, Label, list_table, verify_dir};
 
 fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0")
@@ -149,10 +148,7 @@ impl Driver {
 async fn bus_and_recorder(
     robot: &str,
     args: RecordArgs,
-) -> (
-    Bus,
-    std::thread::JoinHandle<anyhow::Result<fiveshot_recordings::RecordSummary>>,
-) {
+) -> (Bus, std::thread::JoinHandle<anyhow::Result<RecordSummary>>) {
     let port = free_port();
     let bus = BusArgs::loopback(robot, Some(port), &[])
         .open()

@@ -1,16 +1,20 @@
 //! The scripted expert as a bus device: it drives any robot on the bus that answers the sim-only
 //! ground-truth query, sending the same `target` messages a teleoperator's device sends, so its
-//! demonstrations flow through the same driver, motion layer and recorder.
+//! demonstrations flow through the same driver, motion layer and recorder; and `fiveshot
+//! expert`, which runs it for a range of seeds.
+//!
+//! The task family (`fiveshot-tasks`: scenes, success checks, the expert's state machine) has no
+//! bus; this crate puts the expert on it, as `fiveshot-teleop` puts a person's device on it.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use fiveshot_bus::{Bus, BusError, control, topics};
-
-use crate::expert::{EXPERT_RATE_HZ, Expert, Observation, Step};
-use crate::scene::{ResetReply, ResetRequest, WorldState};
-use crate::spec::Task;
-use crate::success::{Gripper, SuccessTracker};
+use fiveshot_bus::{Bus, BusArgs, BusError, control, topics};
+use fiveshot_tasks::cli::TasksArgs;
+use fiveshot_tasks::{
+    EXPERT_RATE_HZ, Expert, Gripper, Observation, ResetReply, ResetRequest, Step, SuccessTracker,
+    Task, TaskError, WorldState,
+};
 
 /// How long the expert waits for the robot's state before giving up.
 const STATE_TIMEOUT: Duration = Duration::from_secs(3);
@@ -212,4 +216,88 @@ pub async fn run_expert_on_bus(
             .map(|v| v.detail.clone())
             .collect(),
     })
+}
+
+/// Flags of `fiveshot expert`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct ExpertArgs {
+    /// Task id (`fiveshot tasks list`).
+    #[arg(long)]
+    pub task: String,
+    /// Scene and style seed of the first episode.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Episodes to run, with seeds seed, seed+1, ...
+    #[arg(long, default_value_t = 1)]
+    pub episodes: u64,
+    /// Drive the scene as it is instead of resetting the simulator to the task and seed.
+    #[arg(long)]
+    pub no_reset: bool,
+    #[command(flatten)]
+    pub tasks: TasksArgs,
+}
+
+/// Why `fiveshot expert` failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ExpertCliError {
+    #[error(transparent)]
+    Task(#[from] TaskError),
+    #[error(transparent)]
+    Device(#[from] DeviceError),
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    #[error("{0}")]
+    Usage(String),
+}
+
+/// Runs the expert on the bus for `args.episodes` episodes; prints one line per episode.
+pub async fn run_expert(
+    bus_args: &BusArgs,
+    args: &ExpertArgs,
+    stop: &AtomicBool,
+) -> Result<Vec<BusEpisode>, ExpertCliError> {
+    let registry = args.tasks.registry()?;
+    let task = registry.task(&args.task)?;
+    let bus = bus_args.open().await?;
+    let mut episodes = Vec::new();
+    let seeds = fiveshot_tasks::seed_range(args.seed, args.episodes, "--seed")
+        .map_err(ExpertCliError::Usage)?;
+    for seed in seeds {
+        let episode = run_expert_on_bus(
+            &bus,
+            task,
+            seed,
+            DeviceOptions {
+                reset: !args.no_reset,
+                stop_at_success: false,
+            },
+            stop,
+        )
+        .await?;
+        println!(
+            "{} seed {}: {} in {:.1} s ({} targets){}",
+            episode.task_id,
+            episode.seed,
+            if episode.success { "success" } else { "FAILED" },
+            episode.duration_s,
+            episode.targets_sent,
+            if episode.success {
+                String::new()
+            } else {
+                format!(
+                    ": {}",
+                    episode
+                        .expert_failure
+                        .clone()
+                        .unwrap_or_else(|| episode.verdicts.join("; "))
+                )
+            }
+        );
+        episodes.push(episode);
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+    }
+    let _ = bus.close().await;
+    Ok(episodes)
 }

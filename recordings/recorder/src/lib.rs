@@ -24,10 +24,12 @@ use fiveshot_msgs::sensor_msgs::{CameraInfo, CompressedImage, Image};
 use fiveshot_msgs::{Message, MsgDef};
 use fiveshot_robot::RobotModel;
 
-use crate::format::{self, EpisodeMeta, Label};
-use crate::images::{self, ImageFormat};
-use crate::sync::LeftOutReason;
-use crate::writer::{Attachment, EpisodeWriter, FinishedEpisode, WriterOptions};
+use fiveshot_recordings::format::{self, EpisodeMeta, Label};
+use fiveshot_recordings::images::{self, ImageFormat};
+use fiveshot_recordings::{
+    Attachment, EpisodeWriter, FinishedEpisode, LeftOutReason, WriterOptions, camera_topic,
+    episode_paths,
+};
 
 /// Flags of `fiveshot record`.
 #[derive(Clone, Debug, clap::Args)]
@@ -153,7 +155,7 @@ pub fn record_with_stop(
 ) -> anyhow::Result<RecordSummary> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating the episode folder {}", args.out.display()))?;
-    for path in crate::episode_paths(&args.out)? {
+    for path in episode_paths(&args.out)? {
         if format::final_path_of_part(&path).is_some() {
             tracing::warn!(
                 "{} is an interrupted episode: `fiveshot episodes recover {}` rebuilds it",
@@ -365,7 +367,7 @@ impl Forward {
         let topic = topics::image(camera);
         let sub = Self::subscribe(runtime, bus, &topic)?;
         let (tx, recording, stop) = (self.tx.clone(), self.recording.clone(), self.stop.clone());
-        let mcap_topic = crate::camera_topic(camera.name(), format != ImageFormat::Raw);
+        let mcap_topic = camera_topic(camera.name(), format != ImageFormat::Raw);
         let (drain, ack) = (self.drain.clone(), self.drain.register());
         Self::spawn_thread(&format!("rec camera {camera}"), move || {
             while !stop.load(Ordering::Relaxed) {
@@ -1037,7 +1039,7 @@ impl<'a> Session<'a> {
 /// One more than the highest episode index of `task` in `dir` (0 if none).
 fn next_free_index(dir: &Path, task: &str) -> u32 {
     let prefix = format!("{}_", format::file_stem_chunk(task));
-    crate::episode_paths(dir)
+    episode_paths(dir)
         .unwrap_or_default()
         .iter()
         .filter_map(|p| {
@@ -1049,28 +1051,17 @@ fn next_free_index(dir: &Path, task: &str) -> u32 {
         .map_or(0, |m| m + 1)
 }
 
-/// The ROS `camera_calibration` YAML for `info` (what camera_info_manager reads).
-pub fn calibration_yaml(camera: &str, info: &CameraInfo) -> String {
-    let list = |v: &[f64]| {
-        v.iter()
-            .map(|x| format!("{x}"))
-            .collect::<Vec<_>>()
-            .join(", ")
-    };
-    format!(
-        "image_width: {}\nimage_height: {}\ncamera_name: {camera}\nframe_id: {}\n\
-camera_matrix:\n  rows: 3\n  cols: 3\n  data: [{}]\n\
-distortion_model: {}\ndistortion_coefficients:\n  rows: 1\n  cols: {}\n  data: [{}]\n\
-rectification_matrix:\n  rows: 3\n  cols: 3\n  data: [{}]\n\
-projection_matrix:\n  rows: 3\n  cols: 4\n  data: [{}]\n",
-        info.width,
-        info.height,
-        info.header.frame_id,
-        list(&info.k),
-        info.distortion_model,
-        info.d.len(),
-        list(&info.d),
-        list(&info.r),
-        list(&info.p),
-    )
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The episode format names the events' MCAP topic without the bus; it must be where this
+    /// recorder writes the bus's events.
+    #[test]
+    fn the_format_and_the_bus_agree_on_the_events_topic() {
+        assert_eq!(
+            format::mcap_topic(topics::episode_events().suffix()),
+            format::EPISODE_EVENTS_TOPIC
+        );
+    }
 }
