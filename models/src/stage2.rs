@@ -13,8 +13,9 @@
 //!   of an isotropic Gaussian over the action chunk with a fixed std (BAKU).
 //!
 //! Loss: `CE(prior, z^q) + alpha * NLL(policy | sg(z))`, where z is sampled from the prior
-//! ([`SkillSource::Prior`], the paper's choice) or the encoder's label ([`SkillSource::Encoder`],
-//! teacher forcing). `use_skills = false` gives plain behaviour cloning with the same network.
+//! ([`SkillSource::Prior`], the paper's choice), the prior's pick as execution makes it
+//! ([`SkillSource::PriorPick`]), or the encoder's label ([`SkillSource::Encoder`], teacher
+//! forcing). `use_skills = false` gives plain behaviour cloning with the same network.
 //!
 //! With `decoder_hidden > 0` the model also carries a frozen copy of the Stage I action decoder
 //! `D_act`, and the policy's mean chunk is `D_act(z, (f_vl)_t)` (mapped from the corpus's action
@@ -39,6 +40,9 @@ use crate::stage1::{ActionDecoder, DecoderShape};
 pub enum SkillSource {
     /// Sampled from the prior under stop-gradient (paper eq. 7).
     Prior,
+    /// The prior's pick as execution makes it ([`Stage2Config::sampling`]: its argmax by
+    /// default), under stop-gradient: the policy trains on the skills it will be given.
+    PriorPick,
     /// The frozen encoder's label (teacher forcing).
     Encoder,
 }
@@ -766,23 +770,16 @@ impl Stage2 {
                 let accuracy = hit.mean_all()?.to_scalar::<f32>()?;
                 let indices = match c.skill_source {
                     SkillSource::Encoder => batch.labels.clone(),
-                    SkillSource::Prior => {
-                        let s1 = pick(
-                            &l1.detach(),
-                            SkillSampling::TopK {
+                    SkillSource::Prior | SkillSource::PriorPick => {
+                        let sampling = match c.skill_source {
+                            SkillSource::PriorPick => c.sampling,
+                            _ => SkillSampling::TopK {
                                 k: c.codes,
                                 temperature: 1.0,
                             },
-                            rng,
-                        )?;
-                        let s2 = pick(
-                            &prior.logits2(&h.detach(), &s1)?.detach(),
-                            SkillSampling::TopK {
-                                k: c.codes,
-                                temperature: 1.0,
-                            },
-                            rng,
-                        )?;
+                        };
+                        let s1 = pick(&l1.detach(), sampling, rng)?;
+                        let s2 = pick(&prior.logits2(&h.detach(), &s1)?.detach(), sampling, rng)?;
                         Tensor::stack(&[&s1, &s2], 1)?
                     }
                 };
@@ -1138,7 +1135,9 @@ impl Stage2Trainer {
         device: &Device,
     ) -> std::result::Result<(), crate::checkpoint::CheckpointError> {
         use crate::checkpoint::CheckpointError;
-        let theirs: Stage2Config = crate::checkpoint::load_config(dir, CHECKPOINT_KIND)?;
+        let mut theirs: Stage2Config = crate::checkpoint::load_config(dir, CHECKPOINT_KIND)?;
+        // Where the policy's training skill comes from shapes no weight: fine-tuning may change it.
+        theirs.skill_source = self.model.cfg.skill_source;
         if theirs != self.model.cfg {
             let (a, b) = (
                 serde_json::to_value(&theirs).unwrap_or_default(),

@@ -112,6 +112,7 @@ fn stage1_learns_distinct_codes_for_distinct_motions() {
 fn stage2_prior_learns_labels_and_policy_learns_actions() {
     for (use_skills, source) in [
         (true, SkillSource::Prior),
+        (true, SkillSource::PriorPick),
         (true, SkillSource::Encoder),
         (false, SkillSource::Prior),
     ] {
@@ -167,7 +168,8 @@ fn one_seed_trains_identically() {
 
 /// Fine-tuning starts where the checkpoint ended: a trainer initialised from a trained Stage II
 /// (another seed, so other initial weights) takes its first step at the trained loss, not at a
-/// fresh network's; a checkpoint of another config is refused, naming the field.
+/// fresh network's; a checkpoint of another config is refused, naming the field, one trained
+/// with another skill source is not.
 #[test]
 fn stage2_fine_tunes_from_a_trained_checkpoint() {
     let cfg = common::stage2_config(true, SkillSource::Prior);
@@ -211,4 +213,12 @@ fn stage2_fine_tunes_from_a_trained_checkpoint() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("history"), "{err}");
+
+    // The training skill's source shapes no weight: another one fine-tunes the same checkpoint.
+    let mut teacher = cfg.clone();
+    teacher.skill_source = SkillSource::PriorPick;
+    Stage2Trainer::new(&teacher, Some(&cb), &optim, 100, 2, &Device::Cpu)
+        .unwrap()
+        .init_from(dir.path(), &Device::Cpu)
+        .unwrap();
 }

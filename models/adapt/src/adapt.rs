@@ -61,8 +61,12 @@ pub struct AdaptArgs {
     pub batch: usize,
     #[arg(long, default_value_t = 3e-4)]
     pub lr: f64,
-    /// Skills the policy trains on: sampled from the prior (paper) or the encoder's labels.
-    #[arg(long, default_value = "prior", value_parser = parse_source)]
+    /// Skills the policy trains on: `encoder`, the frozen encoder's labels (teacher forcing;
+    /// the default, chosen on validation seeds: docs/RESULTS.md, "Teacher forcing"); `prior`
+    /// samples the prior's distribution (the paper's eq. 7); `prior-pick` takes the prior's
+    /// pick as execution makes it (its argmax). A training choice only: any of them can
+    /// fine-tune the pretrained Stage II.
+    #[arg(long, default_value = "encoder", value_parser = parse_source)]
     pub skill_source: SkillSource,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -121,8 +125,8 @@ pub struct AdaptArgs {
     /// Train Stage II from random weights even when the Stage I skills ship a pretrained one
     /// (`<skills>/stage2`, which BooST otherwise fine-tunes): the from-scratch ablation, and
     /// how that pretrained Stage II is itself trained. The other ablations (`--no-task-tokens`,
-    /// `--no-skill-decoder`, `--backbone scratch`, `--skill-source encoder`) train from random
-    /// weights anyway: their networks differ from the pretrained one.
+    /// `--no-skill-decoder`, `--backbone scratch`) train from random weights anyway: their
+    /// networks differ from the pretrained one.
     #[arg(long)]
     pub from_scratch: bool,
 }
@@ -141,7 +145,7 @@ impl AdaptArgs {
             max_steps: 2000,
             batch: 32,
             lr: 3e-4,
-            skill_source: SkillSource::Prior,
+            skill_source: SkillSource::Encoder,
             seed: 0,
             cache: None,
             no_task_tokens: false,
@@ -165,8 +169,11 @@ pub const MAX_THREADS: usize = 4;
 fn parse_source(s: &str) -> Result<SkillSource, String> {
     match s {
         "prior" => Ok(SkillSource::Prior),
+        "prior-pick" => Ok(SkillSource::PriorPick),
         "encoder" => Ok(SkillSource::Encoder),
-        _ => Err(format!("unknown skill source `{s}` (prior, encoder)")),
+        _ => Err(format!(
+            "unknown skill source `{s}` (prior, prior-pick, encoder)"
+        )),
     }
 }
 
@@ -850,10 +857,6 @@ impl Method {
             (
                 args.backbone == Some(BackboneKind::Scratch),
                 "--backbone scratch",
-            ),
-            (
-                args.skill_source != SkillSource::Prior,
-                "--skill-source encoder",
             ),
         ]
         .into_iter()
