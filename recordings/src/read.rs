@@ -59,9 +59,12 @@ pub struct EpisodeFile {
     pub damage: Option<String>,
 }
 
-/// Largest non-chunk record the readers accept. A crash can leave a record whose length field
-/// is garbage; without a limit the reader would try to buffer it (or overflow computing it).
-const RECORD_LENGTH_LIMIT: usize = 1 << 30;
+/// Largest non-chunk record the readers accept: 64 MiB, well above the largest record an
+/// episode holds (a raw 4K RGB frame is 25 MB). A crash or a crafted file can leave a record
+/// whose length field is garbage; the reader buffers up to this much before it can tell, so
+/// the limit bounds what a few bytes make it allocate (1 GiB before the episode fuzzer found a
+/// 10 KB file that took seconds to read; docs/RECORDING.md).
+const RECORD_LENGTH_LIMIT: usize = 1 << 26;
 
 /// Linear reader options with the record length limit set.
 pub(crate) fn reader_options() -> LinearReaderOptions {
