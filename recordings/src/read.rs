@@ -584,7 +584,6 @@ fn verify_all(path: &Path) -> Pass {
             }
         }
     }
-    let checks = decoders();
     let mut schema_checked: HashMap<u16, bool> = HashMap::new();
     let mut counts: HashMap<String, u64> = HashMap::new();
     let mut decode_errors: BTreeMap<String, (u64, String)> = BTreeMap::new();
@@ -646,9 +645,9 @@ fn verify_all(path: &Path) -> Pass {
                     }
                     entry.insert(problem.is_none());
                 }
-                match checks.get(type_name.as_str()) {
-                    Some(check) => {
-                        if let Err(e) = check(&data) {
+                match defs.get(type_name.as_str()) {
+                    Some(def) => {
+                        if let Err(e) = (def.check)(&data) {
                             let entry = decode_errors
                                 .entry(channel.topic.clone())
                                 .or_insert((0, e.to_string()));
@@ -820,16 +819,6 @@ fn check_channel(
         ));
     }
     None
-}
-
-type Check = fn(&[u8]) -> Result<(), fiveshot_msgs::DecodeError>;
-
-/// Decoders by ROS 2 type name: every message type fiveshot knows.
-fn decoders() -> HashMap<&'static str, Check> {
-    fiveshot_msgs::all_definitions()
-        .into_iter()
-        .map(|def| (def.name, def.check))
-        .collect()
 }
 
 /// The episode files (`*.mcap` and interrupted `*.mcap.part`) in `dir`, sorted by name.

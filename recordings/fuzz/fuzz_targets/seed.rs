@@ -38,7 +38,7 @@ fn write(dir: &Path, name: &str, zstd_level: u32, finish: bool) -> std::io::Resu
     };
     let err = |e: fiveshot_recordings::RecordingError| std::io::Error::other(e.to_string());
     let mut w = EpisodeWriter::create(&final_path, meta, &[], options).map_err(err)?;
-    let joints: Vec<String> = joint_names();
+    let joints: Vec<String> = fiveshot_robot::JOINT_NAMES.map(String::from).to_vec();
     let mut pose = Pose::default();
     pose.orientation.w = 1.0;
     w.write(
@@ -111,19 +111,6 @@ fn write(dir: &Path, name: &str, zstd_level: u32, finish: bool) -> std::io::Resu
         std::fs::rename(&part, dir.join(format!("{name}.part")))?;
     }
     Ok(())
-}
-
-fn joint_names() -> Vec<String> {
-    [
-        "shoulder_pan_joint",
-        "shoulder_lift_joint",
-        "elbow_joint",
-        "wrist_1_joint",
-        "wrist_2_joint",
-        "wrist_3_joint",
-    ]
-    .map(String::from)
-    .to_vec()
 }
 
 fn main() -> std::io::Result<()> {
